@@ -1,0 +1,43 @@
+"""Command line: `python -m platoon <command> [args]`.
+
+Each command is the `main(argv)` of the module that owns it, so every module stays usable on its own.
+
+    bench noise     time reset_noise() + forward, factorised vs independent noise (platoon.noisy)
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+
+# command -> (module, function); the bench sub-command picks the module by its first argument
+COMMANDS = {
+    "bench": None,
+}
+BENCHES = {
+    "noise": "platoon.noisy",
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    usage = f"usage: python -m platoon <command> [args]; commands: {', '.join(sorted(COMMANDS))}"
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__.strip())
+        return 0
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        print(f"unknown command {command!r}; {usage}", file=sys.stderr)
+        return 2
+    if command == "bench":
+        if not rest or rest[0] not in BENCHES:
+            got = repr(rest[0]) if rest else "nothing"
+            print(f"bench needs one of {', '.join(sorted(BENCHES))}; got {got}", file=sys.stderr)
+            return 2
+        module = importlib.import_module(BENCHES[rest[0]])
+        return int(module.bench(rest[1:]) or 0)
+    module = importlib.import_module(COMMANDS[command])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
