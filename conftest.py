@@ -2,5 +2,4 @@
 import os
 
 os.environ["PLATOON_QUICK"] = "1"
-os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("MPLBACKEND", "Agg")

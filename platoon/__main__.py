@@ -15,6 +15,7 @@ COMMANDS = {
 }
 BENCHES = {
     "noise": "platoon.noisy",
+    "env": "platoon.env",
 }
 
 

@@ -483,3 +483,103 @@ def register() -> None:
     """Register ``platoon-overtaking-v0`` with Gymnasium (done on ``import platoon``)."""
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point="platoon.env:PlatoonOvertakingEnv")
+
+
+def record_frames(env: PlatoonOvertakingEnv, policy=scripted_actions, steps: int = 100, every: int = 10,
+                  seed: int | None = None) -> list[np.ndarray]:
+    """Drive one episode with ``policy(env) -> actions`` and keep every ``every``-th rendered frame (H, W, 3)."""
+    if env.render_mode != "rgb_array":
+        raise ValueError(f"record_frames needs an env made with render_mode='rgb_array', got {env.render_mode!r}")
+    env.reset(seed=seed)
+    frames = [env.render()]
+    for t in range(1, steps + 1):
+        _, _, terminated, truncated, _ = env.step(policy(env))
+        if t % every == 0 or terminated or truncated:
+            frames.append(env.render())
+        if terminated or truncated:
+            break
+    return frames
+
+
+def save_frame_strip(frames: list[np.ndarray], path) -> np.ndarray:
+    """Stack frames top to bottom into one PNG at ``path``; returns the image (H * len(frames), W, 3)."""
+    import matplotlib.pyplot as plt  # a dependency of highway-env
+
+    if not frames:
+        raise ValueError("no frames to save")
+    strip = np.concatenate(frames, axis=0)
+    plt.imsave(path, strip)
+    return strip
+
+
+def bench_steps(fast_observation: bool, density: str = "high", episodes: int = 3, seed: int = 0) -> tuple[int, float]:
+    """(env steps, seconds) of ``episodes`` episodes with seeded random actions, crashes not terminating."""
+    import time
+
+    env = make_env(density, fast_observation=fast_observation, terminate_on_crash=False)
+    rng = np.random.default_rng(seed)
+    actions = rng.integers(0, len(ACTIONS), size=(episodes, env.config["duration"], env.config["controlled_vehicles"]))
+    steps, start = 0, time.perf_counter()
+    for ep in range(episodes):
+        env.reset(seed=seed + ep)
+        for a in actions[ep]:
+            _, _, terminated, truncated, _ = env.step(a)
+            steps += 1
+            if terminated or truncated:
+                break
+    return steps, time.perf_counter() - start
+
+
+def profile_step(density: str = "high", episodes: int = 3, seed: int = 0) -> dict[str, float]:
+    """Share of a fast-observation step spent in each part (cProfile cumulative times)."""
+    import cProfile
+    import pstats
+
+    from highway_env.vehicle.objects import RoadObject
+
+    profiler = cProfile.Profile()
+    profiler.enable()
+    bench_steps(True, density, episodes, seed)
+    profiler.disable()
+    stats = pstats.Stats(profiler).stats  # {(file, line, name): (calls, prim. calls, own time, cum. time, callers)}
+
+    def cum(function) -> float:
+        code = function.__code__
+        return stats.get((code.co_filename, code.co_firstlineno, code.co_name), (0, 0, 0, 0.0))[3]
+
+    total = cum(PlatoonOvertakingEnv.step)
+    parts = {
+        "vehicle kinematics (Vehicle.step)": cum(Vehicle.step),
+        "driver models (Road.act: IDM/MOBIL, MDPVehicle)": cum(Road.act),
+        "collision checks (handle_collisions)": cum(RoadObject.handle_collisions),
+        "observation (FastKinematicObservation)": cum(FastKinematicObservation.observe),
+        "reward terms + info": cum(PlatoonOvertakingEnv._reward) + cum(PlatoonOvertakingEnv._info),
+    }
+    parts["the rest (step loop, action check, numpy glue)"] = total - sum(parts.values())
+    return {k: v / total for k, v in parts.items()}
+
+
+def bench(argv: list[str] | None = None) -> int:
+    """``python -m platoon bench env``: steps/s with the numpy and with highway-env's observation, and the ratio."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m platoon bench env", description=bench.__doc__)
+    parser.add_argument("--density", default="high", choices=list(DENSITIES))
+    parser.add_argument("--episodes", type=int, default=3, help="episodes of 100 steps per measurement")
+    parser.add_argument("--repeats", type=int, default=3, help="alternating measurements of each; the best is kept")
+    parser.add_argument("--no-profile", action="store_true", help="skip the breakdown of a step")
+    args = parser.parse_args(argv)
+    best = {True: 0.0, False: 0.0}
+    for _ in range(args.repeats):  # alternate, so both see the same machine load
+        for fast in (True, False):
+            steps, seconds = bench_steps(fast, args.density, args.episodes)
+            best[fast] = max(best[fast], steps / seconds)
+    print(f"density={args.density}, {args.episodes} episodes x 100 steps, random actions, best of {args.repeats}")
+    print(f"  numpy observation (fast_observation=True):        {best[True]:8.1f} steps/s")
+    print(f"  highway-env KinematicObservation (False):          {best[False]:8.1f} steps/s")
+    print(f"  speed-up: {best[True] / best[False]:.2f}x")
+    if not args.no_profile:
+        print("where the time of a fast step goes (cProfile, cumulative):")
+        for part, share in profile_step(args.density, args.episodes).items():
+            print(f"  {share:6.1%}  {part}")
+    return 0
