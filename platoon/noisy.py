@@ -1,0 +1,290 @@
+"""Step 1: the noisy linear layer of NoisyNet (paper §2.2, Eq. 2-6; Fortunato et al. 2018, §3).
+
+A linear layer y = w x + b (Eq. 2) with p inputs and q outputs becomes (Eq. 3)
+
+    y = (μ_w + σ_w ⊙ ε_w) x + μ_b + σ_b ⊙ ε_b,
+
+where μ and σ are learned by gradient descent (Eq. 5-6: the gradient of the expected loss is estimated with
+one noise sample per step) and ε is noise with fixed statistics. Two kinds of noise:
+
+- factorised Gaussian (the paper's choice, Eq. 3-4): p + q unit Gaussians per draw,
+  ε_w[k, j] = f(ε_out[k]) f(ε_in[j]), ε_b[k] = f(ε_out[k]), f(x) = sgn(x) √|x|;
+- independent Gaussian: one unit Gaussian per weight and per bias, p·q + q per draw.
+
+Decisions (PAPER_NOTES §1):
+- Initialisation as in Fortunato et al. 2018 §3.2. Factorised: μ ~ U[-1/√p, +1/√p], σ_w = σ_b = σ0/√p with
+  σ0 = 0.5, p = in_features for the bias too (several public copies use σ0/√q for the bias: a deviation of
+  theirs). Independent: μ ~ U[-√(3/p), +√(3/p)], σ_w = σ_b = 0.017.
+- `sigma0` means the paper's σ0 for factorised noise (σ = σ0/√p) and the initial σ itself for independent
+  noise (no √p); left as None it takes the value of the chosen variant from `NoisyDefaults`.
+- Noise is drawn only by `reset_noise()`, never inside `forward`: the caller resamples before every action and
+  before every gradient step (Alg. 1 lines 6, 11-12). Training mode uses μ + σ ⊙ ε; evaluation mode
+  (`module.eval()`) uses the mean network μ only.
+- Draw order, so that a caller can reproduce the noise from a seeded generator: factorised draws
+  ε_in = randn(p) then ε_out = randn(q); independent draws ε_w = randn(q, p) then ε_b = randn(q).
+
+`python -m platoon bench noise` measures the paper's claim that factorised noise is cheaper to generate.
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import math
+import numbers
+import timeit
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass(frozen=True)
+class NoisyDefaults:
+    """Constants of the noisy layer (Fortunato et al. 2018 §3.2)."""
+
+    sigma0_factorised: float = 0.5
+    """σ0 of factorised noise: σ_w = σ_b = σ0/√p at initialisation."""
+    sigma_independent: float = 0.017
+    """Initial σ_w = σ_b of independent noise (not scaled by √p)."""
+
+
+DEFAULTS = NoisyDefaults()
+
+
+def _check_size(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    return value
+
+
+def _sign_sqrt(x: torch.Tensor) -> torch.Tensor:
+    # f(x) = sgn(x) √|x|   (Eq. 4)
+    return x.sign() * x.abs().sqrt()
+
+
+class NoisyLinear(nn.Module):
+    """y = (μ_w + σ_w ⊙ ε_w) x + μ_b + σ_b ⊙ ε_b in training mode, y = μ_w x + μ_b in evaluation mode.
+
+    in_features = p, out_features = q. Factorised noise (default) initialises σ_w = σ_b = sigma0/√p (p also
+    for the bias, as in Fortunato et al. 2018; public copies that use √q for the bias deviate from it);
+    independent noise initialises σ_w = σ_b = sigma0 (default 0.017). The module docstring gives the draw
+    order of the noise.
+    """
+
+    def __init__(self, in_features: int, out_features: int, sigma0: float | None = None,
+                 factorised: bool = True):
+        super().__init__()
+        self.in_features = _check_size("in_features", in_features)
+        self.out_features = _check_size("out_features", out_features)
+        if not isinstance(factorised, bool):
+            raise TypeError(f"factorised must be True or False, got {factorised!r}")
+        if sigma0 is None:
+            sigma0 = DEFAULTS.sigma0_factorised if factorised else DEFAULTS.sigma_independent
+        if isinstance(sigma0, bool) or not isinstance(sigma0, numbers.Real) or not math.isfinite(sigma0) \
+                or sigma0 < 0:
+            raise ValueError(f"sigma0 must be a finite number >= 0 (or None for the default), got {sigma0!r}")
+        self.sigma0 = float(sigma0)
+        self.factorised = factorised
+        q, p = out_features, in_features
+        self.weight_mu = nn.Parameter(torch.empty(q, p))     # (q, p)
+        self.weight_sigma = nn.Parameter(torch.empty(q, p))  # (q, p)
+        self.bias_mu = nn.Parameter(torch.empty(q))          # (q,)
+        self.bias_sigma = nn.Parameter(torch.empty(q))       # (q,)
+        self.register_buffer("weight_epsilon", torch.zeros(q, p))  # (q, p)
+        self.register_buffer("bias_epsilon", torch.zeros(q))       # (q,)
+        self.reset_parameters()
+        self.reset_noise()
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        """Initialise μ and σ (Fortunato et al. 2018 §3.2), from torch's global random generator."""
+        p = self.in_features
+        if self.factorised:
+            # μ ~ U[-1/√p, +1/√p],  σ_w = σ_b = σ0/√p
+            bound, sigma = 1 / math.sqrt(p), self.sigma0 / math.sqrt(p)
+        else:
+            # μ ~ U[-√(3/p), +√(3/p)],  σ_w = σ_b = σ0 (0.017)
+            bound, sigma = math.sqrt(3 / p), self.sigma0
+        self.weight_mu.uniform_(-bound, bound)
+        self.bias_mu.uniform_(-bound, bound)
+        self.weight_sigma.fill_(sigma)
+        self.bias_sigma.fill_(sigma)
+
+    @torch.no_grad()
+    def reset_noise(self, generator: torch.Generator | None = None) -> None:
+        """Draw a new ε_w, ε_b (from `generator`, or torch's global generator when None)."""
+        q, p = self.out_features, self.in_features
+        like = dict(generator=generator, device=self.weight_mu.device, dtype=self.weight_mu.dtype)
+        if self.factorised:
+            eps_in = torch.randn(p, **like)   # (p,)  ε_j, drawn first
+            eps_out = torch.randn(q, **like)  # (q,)  ε_k, drawn second
+            f_in, f_out = _sign_sqrt(eps_in), _sign_sqrt(eps_out)
+            # ε_w[k, j] = f(ε_k) f(ε_j)   (Eq. 3)
+            self.weight_epsilon.copy_(torch.outer(f_out, f_in))
+            # ε_b[k] = f(ε_k)   (Eq. 4)
+            self.bias_epsilon.copy_(f_out)
+        else:
+            # ε_w[k, j], ε_b[k] ~ N(0, 1), all independent
+            self.weight_epsilon.copy_(torch.randn(q, p, **like))
+            self.bias_epsilon.copy_(torch.randn(q, **like))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (..., p) -> (..., q)."""
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"NoisyLinear expects a torch.Tensor, got {type(x).__name__}")
+        if x.dim() == 0 or x.shape[-1] != self.in_features:
+            raise ValueError(f"NoisyLinear expects input of shape (..., {self.in_features}), "
+                             f"got {tuple(x.shape)}")
+        if not self.training:
+            # y = μ_w x + μ_b   (evaluation: the mean network)
+            return F.linear(x, self.weight_mu, self.bias_mu)
+        # y = (μ_w + σ_w ⊙ ε_w) x + μ_b + σ_b ⊙ ε_b   (Eq. 3)
+        weight = self.weight_mu + self.weight_sigma * self.weight_epsilon  # (q, p)
+        bias = self.bias_mu + self.bias_sigma * self.bias_epsilon          # (q,)
+        return F.linear(x, weight, bias)
+
+    def extra_repr(self) -> str:
+        return (f"in_features={self.in_features}, out_features={self.out_features}, "
+                f"sigma0={self.sigma0}, factorised={self.factorised}")
+
+
+def noisy_layers(module: nn.Module) -> list[NoisyLinear]:
+    """Every NoisyLinear inside `module` (itself included), in `module.modules()` order."""
+    if not isinstance(module, nn.Module):
+        raise TypeError(f"expected a torch.nn.Module, got {type(module).__name__}")
+    return [m for m in module.modules() if isinstance(m, NoisyLinear)]
+
+
+def reset_noise(module: nn.Module, generator: torch.Generator | None = None) -> int:
+    """Call reset_noise() on every NoisyLinear inside `module`; return how many there were."""
+    layers = noisy_layers(module)
+    for layer in layers:
+        layer.reset_noise(generator)
+    return len(layers)
+
+
+def mean_abs_sigma(module: nn.Module) -> float:
+    """Mean |σ| over every σ entry (weights and biases together) of every NoisyLinear inside `module`."""
+    layers = noisy_layers(module)
+    if not layers:
+        raise ValueError("mean_abs_sigma needs a module containing NoisyLinear layers, got "
+                         f"{type(module).__name__} with none")
+    with torch.no_grad():
+        sigmas = torch.cat([s.abs().flatten() for m in layers for s in (m.weight_sigma, m.bias_sigma)])
+        return sigmas.mean().item()
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Benchmark: is factorised noise cheaper to generate? (§2.2, the paper's reason for choosing it)
+# ------------------------------------------------------------------------------------------------------------
+
+# The Q-network of Fig. 3 (PAPER_NOTES §2) with V = 5 observed vehicles: presence, position and velocity
+# branches, the 128-unit layer and the 5 Q-values, as (in_features, out_features).
+QNET_LAYERS = ((5, 64), (10, 64), (10, 64), (192, 128), (128, 5))
+WIDE_LAYERS = ((512, 512),)
+BENCH_BATCHES = (1, 4, 128)  # acting with 1 agent, acting with 4 agents, a training minibatch
+
+
+@torch.no_grad()
+def _reset_and_forward(layers: list[NoisyLinear], inputs: list[torch.Tensor], forward: bool) -> None:
+    """One timed step: resample every layer, and run it on its input when `forward`."""
+    for layer, x in zip(layers, inputs):
+        layer.reset_noise()
+        if forward:
+            layer(x)
+
+
+def _seconds_per_call(fns: dict, repeats: int, target_s: float) -> dict:
+    """Min over `repeats` of the mean time of one call of each fn; one repeat runs about `target_s` seconds.
+
+    The functions take turns within every repeat, so a burst of load on a shared machine hits all of them.
+    """
+    timers = {key: timeit.Timer(fn) for key, fn in fns.items()}
+    numbers = {key: max(1, int(target_s / max(min(t.repeat(repeat=3, number=1)), 1e-9)))
+               for key, t in timers.items()}
+    best = {key: math.inf for key in fns}
+    for _ in range(repeats):
+        for key, timer in timers.items():
+            best[key] = min(best[key], timer.timeit(number=numbers[key]) / numbers[key])
+    return best
+
+
+def _time_layer_set(name: str, sizes, batches, repeats: int, target_s: float) -> list[dict]:
+    """The rows of time_noise() for one set of layers: reset_noise only, then reset + forward per batch."""
+    nets = {fact: [NoisyLinear(p, q, factorised=fact) for p, q in sizes] for fact in (True, False)}
+    rows = []
+    for batch in [None, *batches]:
+        inputs = [torch.randn(batch or 1, p) for p, _ in sizes]  # (batch, p) per layer
+        forward = batch is not None
+        steps = {fact: functools.partial(_reset_and_forward, layers, inputs, forward)
+                 for fact, layers in nets.items()}
+        seconds = _seconds_per_call(steps, repeats, target_s)
+        rows.append(dict(layers=name, batch=batch, factorised_s=seconds[True],
+                         independent_s=seconds[False], ratio=seconds[False] / seconds[True]))
+    return rows
+
+
+def time_noise(layer_sets: dict | None = None, batches=BENCH_BATCHES, repeats: int = 5,
+               target_s: float = 0.02, threads: int = 1, seed: int = 0) -> dict:
+    """Time reset_noise() alone and reset_noise() + forward, factorised vs independent noise.
+
+    layer_sets: name -> sequence of (in_features, out_features); every layer is reset and run on its own input
+    (batch, in_features), as the branches of the Q-network are. Timed in training mode under torch.no_grad(),
+    with torch.set_num_threads(threads) for the duration of the call (restored afterwards).
+    Returns {"threads", "repeats", "rows": [{"layers", "batch" (None: reset_noise only), "factorised_s",
+    "independent_s", "ratio" (independent / factorised)}]}.
+    """
+    if layer_sets is None:
+        layer_sets = {"Q-network (5 layers)": QNET_LAYERS, "512x512": WIDE_LAYERS}
+    for name, value in (("repeats", repeats), ("threads", threads)):
+        _check_size(name, value)
+    if not target_s > 0:
+        raise ValueError(f"target_s must be > 0 seconds, got {target_s!r}")
+    batches = [_check_size("batch", b) for b in batches]
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with torch.random.fork_rng(devices=[]):  # seeds torch's global generator, restores it afterwards
+            torch.manual_seed(seed)
+            rows = [row for name, sizes in layer_sets.items()
+                    for row in _time_layer_set(name, sizes, batches, repeats, target_s)]
+    finally:
+        torch.set_num_threads(previous_threads)
+    return dict(threads=threads, repeats=repeats, rows=rows)
+
+
+def format_table(result: dict) -> str:
+    """The rows of time_noise() as an aligned text table, times in microseconds."""
+    header = ("layers", "batch", "timed", "factorised µs", "independent µs", "indep/fact")
+    lines = [(r["layers"], "-" if r["batch"] is None else str(r["batch"]),
+              "reset_noise" if r["batch"] is None else "reset+forward",
+              f"{r['factorised_s'] * 1e6:.1f}", f"{r['independent_s'] * 1e6:.1f}", f"{r['ratio']:.2f}")
+             for r in result["rows"]]
+    widths = [max(len(row[i]) for row in [header, *lines]) for i in range(len(header))]
+
+    def fmt(row):  # text columns left-aligned, numbers right-aligned
+        return "  ".join(c.ljust(w) if i < 3 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
+
+    return "\n".join([fmt(header), "  ".join("-" * w for w in widths), *map(fmt, lines)])
+
+
+def bench(argv: list[str]) -> int:
+    """`python -m platoon bench noise [--repeats R] [--target-ms T] [--threads N] [--seed S]`."""
+    parser = argparse.ArgumentParser(
+        prog="python -m platoon bench noise",
+        description="time reset_noise() + forward, factorised vs independent noise")
+    parser.add_argument("--repeats", type=int, default=7, help="repeats per measurement; the minimum is kept")
+    parser.add_argument("--target-ms", type=float, default=50.0, help="length of one repeat in milliseconds")
+    parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads during the benchmark")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the layers' parameters and inputs")
+    args = parser.parse_args(argv)
+    try:
+        result = time_noise(repeats=args.repeats, target_s=args.target_ms / 1000, threads=args.threads,
+                            seed=args.seed)
+    except ValueError as error:
+        parser.error(str(error))
+    print(f"torch {torch.__version__}, {result['threads']} thread(s), min of {result['repeats']} repeats, "
+          "time per call (every layer of the set)")
+    print(format_table(result))
+    return 0
