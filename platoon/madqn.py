@@ -1,0 +1,534 @@
+"""Step 5: NoisyNet-MADQN and the plain MADQN baseline (paper §2.2, §3.3, Fig. 3, Alg. 1, Eq. 7).
+
+One Q-network (Fig. 3) is shared by the four AVs. Each step, every agent acts greedily on its own noise sample
+of that network (Alg. 1 lines 6-7); the four transitions go to one replay buffer (line 9); after a warm-up, each
+environment step makes one gradient step on a minibatch (lines 10-18) with the loss of Eq. 7,
+
+    L = E[(y - Q(s, a, ε; ζ))²],   y = r                              if s' is terminal,
+                                   y = r + γ max_a' Q(s', a', ε'; ζ⁻)  otherwise,
+
+online noise ε and target noise ε' drawn independently before every gradient step (lines 11-12), and the target
+network ζ⁻ copied from ζ every N⁻ steps (lines 19-21). MADQN is the same loop with plain linear layers and
+ε-greedy exploration.
+
+Decisions and deviations (README "Deviations"; PAPER_NOTES §2, §6):
+- Network (Fig. 3): presence (V), position (x, y: 2V) and velocity (vx, vy: 2V) branches of 64 units, concatenated
+  (192) into 128, then 5 Q-values; every linear layer noisy for NoisyNet-MADQN.
+- Hyperparameters the paper does not give come from [chen2021] or are ours; each `TrainConfig` field says which.
+- Time-limit truncation is not terminal: the target bootstraps through it. An episode ended by a crash is terminal
+  for every agent (the joint state is terminal).
+- Rewards are multiplied by `reward_scale` (0.01) inside the learner only, so Q-values stay O(1); every log and
+  evaluation reports the env's unscaled reward.
+- MADQN's ε decays with the episode count (linearly, 1 -> 0.05 over 100 episodes); each agent draws its own
+  ε-greedy choice. None of the bugs of [chen2021]'s code (PAPER_NOTES §6) are copied.
+- Greedy evaluation uses the mean network (NoisyNet) or ε = 0 (MADQN), on seeds never used for training.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from platoon.env import ACTIONS, DENSITIES, make_env, scripted_actions
+from platoon.noisy import NoisyLinear, mean_abs_sigma, reset_noise
+from platoon.replay import ReplayBuffer
+
+ALGOS = ("noisynet", "madqn")
+TRAIN_SEED_BASE = 1_000_000  # training episode e of seed s uses env seed 1e6 + 1e4 s + e: never an eval seed
+
+
+@dataclass
+class TrainConfig:
+    """Every hyperparameter of a run; source in brackets: paper, [chen2021], or ours."""
+
+    algo: str = "noisynet"
+    """"noisynet" (NoisyNet-MADQN) or "madqn" (plain layers + ε-greedy) [paper §4]."""
+    density: str = "low"
+    """Traffic density "low" | "middle" | "high" [paper Table 1]."""
+    episodes: int = 200
+    """Training episodes [paper §4]."""
+    seed: int = 0
+    """Seeds the network, noise, exploration, replay and the training episodes' env seeds [ours]."""
+    gamma: float = 0.99
+    """Discount γ [chen2021]."""
+    lr: float = 5e-4
+    """Learning rate [ours; chen2021 uses 1e-3 with RMSprop]."""
+    optimizer: str = "adam"
+    """"adam" or "rmsprop" [ours; chen2021: rmsprop]."""
+    batch_size: int = 128
+    """Minibatch N_T of agent transitions [chen2021]."""
+    buffer_capacity: int = 100_000
+    """Replay capacity in agent transitions: a whole 200-episode run [ours]."""
+    warmup_steps: int = 1_000
+    """Env steps before the first gradient step (about 10 episodes) [chen2021: 10 episodes]."""
+    target_period: int = 500
+    """N⁻: env steps between hard copies ζ⁻ <- ζ [ours]."""
+    sigma0: float = 0.5
+    """σ0 of the factorised noisy layers [fortunato2018]."""
+    eps_start: float = 1.0
+    """MADQN: ε at step 0 [ours]."""
+    eps_end: float = 0.05
+    """MADQN: ε floor [chen2021]."""
+    eps_decay_episodes: int = 100
+    """MADQN: episodes over which ε falls linearly to its floor (half the paper's 200) [ours]."""
+    reward_scale: float = 0.01
+    """Learner-side reward scale, so Q-values are O(1) [ours]."""
+    grad_clip: float = 10.0
+    """Max gradient L2 norm [ours]."""
+    eval_every: int = 20
+    """Greedy evaluation every this many episodes (0: never) [ours; paper Fig. 4]."""
+    eval_seeds: tuple[int, ...] = (100, 101, 102, 103, 104)
+    """Env seeds of the evaluation episodes, never used for training [ours]."""
+    checkpoint_every: int = 5
+    """Episodes between checkpoints (and one at the end) [ours]."""
+    env_config: dict = field(default_factory=dict)
+    """Extra platoon.env config keys, e.g. {"duration": 20} for a tiny run [ours]."""
+    torch_threads: int = 1
+    """torch threads: the networks are tiny, runs are parallelised across processes [ours]."""
+
+    def __post_init__(self):
+        self.eval_seeds = tuple(int(s) for s in self.eval_seeds)
+        checks = [
+            (self.algo in ALGOS, f"algo must be one of {ALGOS}, got {self.algo!r}"),
+            (self.density in DENSITIES, f"density must be one of {list(DENSITIES)}, got {self.density!r}"),
+            (self.episodes > 0, f"episodes must be > 0, got {self.episodes}"),
+            (0 < self.gamma <= 1, f"gamma must be in (0, 1], got {self.gamma}"),
+            (self.lr > 0, f"lr must be > 0, got {self.lr}"),
+            (self.optimizer in ("adam", "rmsprop"), f"optimizer must be 'adam' or 'rmsprop', got {self.optimizer!r}"),
+            (self.batch_size > 0, f"batch_size must be > 0, got {self.batch_size}"),
+            (self.batch_size <= self.buffer_capacity,
+             f"batch_size ({self.batch_size}) must not exceed buffer_capacity ({self.buffer_capacity})"),
+            (self.warmup_steps >= 0, f"warmup_steps must be >= 0, got {self.warmup_steps}"),
+            (self.target_period > 0, f"target_period must be > 0, got {self.target_period}"),
+            (self.sigma0 >= 0, f"sigma0 must be >= 0, got {self.sigma0}"),
+            (0 <= self.eps_end <= self.eps_start <= 1, f"need 0 <= eps_end <= eps_start <= 1, got "
+                                                       f"{self.eps_end}, {self.eps_start}"),
+            (self.eps_decay_episodes > 0, f"eps_decay_episodes must be > 0, got {self.eps_decay_episodes}"),
+            (self.reward_scale > 0, f"reward_scale must be > 0, got {self.reward_scale}"),
+            (self.grad_clip > 0, f"grad_clip must be > 0, got {self.grad_clip}"),
+            (self.eval_every >= 0, f"eval_every must be >= 0, got {self.eval_every}"),
+            (self.checkpoint_every > 0, f"checkpoint_every must be > 0, got {self.checkpoint_every}"),
+            (not (set(self.eval_seeds) & set(training_seeds(self))),
+             "eval_seeds overlap the training episodes' seeds"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "TrainConfig":
+        """A config from a dict; an unknown key raises, naming the valid ones."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(values) - set(names))
+        if unknown:
+            raise KeyError(f"unknown TrainConfig key(s) {unknown}; valid keys: {names}")
+        return cls(**values)
+
+
+def training_seeds(config: TrainConfig) -> range:
+    """Env seeds of the training episodes 0 .. episodes-1."""
+    start = TRAIN_SEED_BASE + 10_000 * config.seed
+    return range(start, start + config.episodes)
+
+
+# ----- the Q-network of Fig. 3 --------------------------------------------------------------------------------
+class QNetwork(nn.Module):
+    """obs (B, V, 5) -> Q (B, 5). Branches: presence (column 0), position (1-2), velocity (3-4), 64 units each."""
+
+    def __init__(self, vehicles: int = 5, n_actions: int = len(ACTIONS), noisy: bool = True, sigma0: float = 0.5):
+        super().__init__()
+        linear = (lambda p, q: NoisyLinear(p, q, sigma0)) if noisy else nn.Linear
+        self.vehicles, self.noisy = vehicles, noisy
+        self.presence = linear(vehicles, 64)
+        self.position = linear(2 * vehicles, 64)
+        self.velocity = linear(2 * vehicles, 64)
+        self.hidden = linear(3 * 64, 128)
+        self.out = linear(128, n_actions)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if obs.dim() != 3 or obs.shape[1:] != (self.vehicles, 5):
+            raise ValueError(f"QNetwork expects obs of shape (B, {self.vehicles}, 5), got {tuple(obs.shape)}")
+        b = obs.shape[0]
+        presence = F.relu(self.presence(obs[:, :, 0]))                   # (B, V) -> (B, 64)
+        position = F.relu(self.position(obs[:, :, 1:3].reshape(b, -1)))  # (B, 2V) -> (B, 64)
+        velocity = F.relu(self.velocity(obs[:, :, 3:5].reshape(b, -1)))  # (B, 2V) -> (B, 64)
+        h = F.relu(self.hidden(torch.cat([presence, position, velocity], dim=1)))  # (B, 192) -> (B, 128)
+        return self.out(h)                                                # (B, 5)
+
+
+def epsilon(config: TrainConfig, episode: int) -> float:
+    """MADQN's ε in episode 0, 1, ...: linear from eps_start to eps_end over eps_decay_episodes, then flat.
+
+    Counted in episodes, not steps: early MADQN episodes end in a crash after ~15 steps, so a step-based
+    schedule sized for 100-step episodes would leave ε near 1 for most of a 200-episode run."""
+    frac = min(episode / config.eps_decay_episodes, 1.0)
+    return config.eps_start + frac * (config.eps_end - config.eps_start)
+
+
+@torch.no_grad()
+def act(q_net: QNetwork, obs: np.ndarray, config: TrainConfig, episode: int, rng: np.random.Generator,
+        noise: torch.Generator) -> np.ndarray:
+    """Alg. 1 lines 6-7: one action per agent. obs (n_agents, V, 5) -> (n_agents,) int64."""
+    x = torch.as_tensor(obs)
+    if q_net.noisy:
+        actions = []
+        for i in range(len(obs)):  # ξ_i ~ ε: each agent acts on its own noise sample of the shared network
+            reset_noise(q_net, noise)
+            actions.append(int(q_net(x[i : i + 1]).argmax()))
+        return np.array(actions, dtype=np.int64)
+    greedy = q_net(x).argmax(dim=1).numpy()
+    explore = rng.random(len(obs)) < epsilon(config, episode)  # each agent draws its own ε-greedy choice
+    return np.where(explore, rng.integers(0, len(ACTIONS), len(obs)), greedy).astype(np.int64)
+
+
+def td_target(target_net: QNetwork, reward: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor,
+              gamma: float) -> torch.Tensor:
+    """y = r at a terminal s', else r + γ max_a' Q(s', a', ε'; ζ⁻)  (Alg. 1 lines 13-17). -> (B,)"""
+    with torch.no_grad():
+        return reward + gamma * (1.0 - terminated) * target_net(next_obs).max(dim=1).values
+
+
+def learn(q_net: QNetwork, target_net: QNetwork, optimizer: torch.optim.Optimizer, batch, config: TrainConfig,
+          noise: torch.Generator) -> float:
+    """One gradient step on (y - Q(s, a, ε; ζ))² (Eq. 7, Alg. 1 lines 10-18); returns the loss."""
+    if q_net.noisy:
+        reset_noise(q_net, noise)       # ξ ~ ε for the online network (line 11)
+        reset_noise(target_net, noise)  # ξ' ~ ε for the target network (line 12), independently
+    reward = batch.reward * config.reward_scale
+    y = td_target(target_net, reward, batch.next_obs, batch.terminated, config.gamma)          # (B,)
+    q = q_net(batch.obs).gather(1, batch.action[:, None]).squeeze(1)                           # (B,)
+    loss = F.mse_loss(q, y)
+    optimizer.zero_grad()
+    loss.backward()
+    nn.utils.clip_grad_norm_(q_net.parameters(), config.grad_clip)
+    optimizer.step()
+    return loss.detach().item()
+
+
+# ----- evaluation ---------------------------------------------------------------------------------------------
+def greedy_policy(q_net: QNetwork):
+    """The learned platoon without exploration: the mean network (NoisyNet) or ε = 0 (MADQN)."""
+
+    @torch.no_grad()
+    def policy(env, obs):
+        q_net.eval()
+        actions = q_net(torch.as_tensor(obs)).argmax(dim=1).numpy()
+        q_net.train()
+        return actions
+
+    return policy
+
+
+def random_policy(seed: int = 0):
+    rng = np.random.default_rng(seed)
+    return lambda env, obs: rng.integers(0, len(ACTIONS), len(obs))
+
+
+def scripted_policy(env, obs):
+    return scripted_actions(env)
+
+
+def evaluate(policy, density: str, seeds, env_config: dict | None = None) -> dict:
+    """Greedy episodes of ``policy(env, obs) -> actions`` on the given env seeds -> the summary metrics."""
+    env = make_env(density, **(env_config or {}))
+    rows = []
+    for seed in seeds:
+        obs, info = env.reset(seed=int(seed))
+        ret = 0.0
+        while True:
+            obs, reward, terminated, truncated, info = env.step(policy(env, obs))
+            ret += reward
+            if terminated or truncated:
+                break
+        rows.append((ret, info["crashed"], info["overtakes"] == info["hdvs_to_pass"], info["overtakes"],
+                     info["cohesion"], info["mean_speed"]))
+    r = np.array(rows, dtype=float)
+    names = ("mean_return", "collision_rate", "overtake_rate", "mean_overtakes", "cohesion", "mean_speed")
+    return {k: float(v) for k, v in zip(names, r.mean(axis=0))} | {"episodes": len(rows)}
+
+
+# ----- checkpoints and logs -----------------------------------------------------------------------------------
+EPISODE_FIELDS = ["episode", "return", "r_av0", "r_av1", "r_av2", "r_av3", "crashed", "overtakes", "mean_speed",
+                  "cohesion", "steps", "mean_loss", "exploration", "wall_s"]
+EVAL_FIELDS = ["episode", "step", "mean_return", "collision_rate", "overtake_rate", "mean_overtakes", "cohesion",
+               "mean_speed"]
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be read, or that belongs to another run."""
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Write atomically: a crash mid-write leaves the previous checkpoint intact."""
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
+    """Read a checkpoint; raise CheckpointError if it is corrupt or (given config) from a different run."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # torch raises many kinds for a damaged file
+        raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint ({type(err).__name__}: {err}); "
+                              "delete it (and its folder's CSVs) to start over") from err
+    if not isinstance(state, dict) or "config" not in state or "q_net" not in state:
+        raise CheckpointError(f"{path} is not a platoon training checkpoint")
+    if config is not None:
+        ours = {k: v for k, v in asdict(config).items() if k != "episodes"}
+        theirs = {k: v for k, v in state["config"].items() if k != "episodes"}
+        diff = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
+        if diff:
+            detail = ", ".join(f"{k}: checkpoint {theirs.get(k)!r} vs now {ours.get(k)!r}" for k in diff)
+            raise CheckpointError(f"checkpoint {path} belongs to a different run ({detail}); "
+                                  "use another --out folder or the same settings")
+    return state
+
+
+def truncate_csv(path: Path, fields: list[str], episodes_done: int) -> None:
+    """Keep the header and the rows of episodes <= episodes_done (rows logged after the last checkpoint go)."""
+    rows = []
+    if path.exists():
+        with open(path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["episode"]) <= episodes_done]
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fields)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def append_row(path: Path, fields: list[str], row: dict) -> None:
+    with open(path, "a", newline="") as f:
+        csv.DictWriter(f, fields).writerow(row)
+        f.flush()
+
+
+# ----- the training loop (Alg. 1) ----------------------------------------------------------------------------
+def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None = None, progress: bool = True) -> dict:
+    """Run Alg. 1 for ``config.episodes`` episodes; resume from ``out_dir/checkpoint.pt`` if there is one.
+
+    Returns {"config", "episodes" (list of row dicts), "evals" (list of row dicts), "q_net", "out_dir"}.
+    With ``out_dir`` None nothing is written (no checkpoint, no CSV).
+    """
+    from tqdm.auto import tqdm
+
+    config = config or TrainConfig()
+    torch.set_num_threads(config.torch_threads)
+    out = Path(out_dir) if out_dir is not None else None
+    torch.manual_seed(config.seed)
+    noisy = config.algo == "noisynet"
+    env = make_env(config.density, **config.env_config)
+    n_agents = env.config["controlled_vehicles"]
+    vehicles = env.config["vehicles_count"]
+    q_net = QNetwork(vehicles, noisy=noisy, sigma0=config.sigma0)
+    target_net = QNetwork(vehicles, noisy=noisy, sigma0=config.sigma0)
+    target_net.load_state_dict(q_net.state_dict())
+    opt_cls = torch.optim.Adam if config.optimizer == "adam" else torch.optim.RMSprop
+    optimizer = opt_cls(q_net.parameters(), lr=config.lr)
+    replay = ReplayBuffer(config.buffer_capacity, (vehicles, 5), seed=config.seed, n_actions=len(ACTIONS))
+    rng = np.random.default_rng(config.seed)        # ε-greedy draws
+    noise = torch.Generator().manual_seed(config.seed)  # every noise sample ξ
+    counters = {"episode": 0, "step": 0, "gradient_steps": 0}
+    episodes_log, evals_log = [], []
+    ckpt = out / "checkpoint.pt" if out else None
+
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(asdict(config), indent=2))
+        if ckpt.exists():
+            state = load_checkpoint(ckpt, config)
+            q_net.load_state_dict(state["q_net"])
+            target_net.load_state_dict(state["target_net"])
+            optimizer.load_state_dict(state["optimizer"])
+            replay.load_state_dict(state["replay"])
+            rng.bit_generator.state = state["rng"]
+            noise.set_state(state["noise"])
+            torch.set_rng_state(state["torch_rng"])
+            counters = state["counters"]
+            episodes_log, evals_log = state["episodes_log"], state["evals_log"]
+        truncate_csv(out / "episodes.csv", EPISODE_FIELDS, counters["episode"])
+        truncate_csv(out / "evals.csv", EVAL_FIELDS, counters["episode"])
+
+    def checkpoint():
+        if ckpt:
+            save_checkpoint(ckpt, {
+                "config": asdict(config), "counters": dict(counters), "q_net": q_net.state_dict(),
+                "target_net": target_net.state_dict(), "optimizer": optimizer.state_dict(),
+                "replay": replay.state_dict(), "rng": rng.bit_generator.state, "noise": noise.get_state(),
+                "torch_rng": torch.get_rng_state(), "episodes_log": episodes_log, "evals_log": evals_log,
+            })
+
+    seeds = training_seeds(config)
+    wall0 = time.perf_counter() - (episodes_log[-1]["wall_s"] if episodes_log else 0.0)
+    bar = tqdm(total=config.episodes, initial=counters["episode"], disable=not progress, desc=config.algo,
+               unit="ep", file=sys.stderr)
+    while counters["episode"] < config.episodes:
+        obs, info = env.reset(seed=seeds[counters["episode"]])
+        ret, local, losses, steps = 0.0, np.zeros(n_agents), [], 0
+        while True:
+            action = act(q_net, obs, config, counters["episode"], rng, noise)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            # line 9: the n agents' transitions; a crash ends the episode for all, truncation is not terminal
+            replay.push(obs, action, np.asarray(info["agents_rewards"], dtype=np.float32), next_obs,
+                        np.full(n_agents, terminated))
+            obs = next_obs
+            counters["step"] += 1
+            steps += 1
+            ret += reward
+            local += info["agents_rewards"]
+            if counters["step"] > config.warmup_steps and len(replay) >= config.batch_size:
+                batch = replay.sample(config.batch_size).as_tensors()
+                losses.append(learn(q_net, target_net, optimizer, batch, config, noise))
+                counters["gradient_steps"] += 1
+            if counters["step"] % config.target_period == 0:  # lines 19-21: ζ⁻ <- ζ every N⁻ steps
+                target_net.load_state_dict(q_net.state_dict())
+            if terminated or truncated:
+                break
+        counters["episode"] += 1
+        row = {"episode": counters["episode"], "return": ret,
+               **{f"r_av{i}": local[i] / steps for i in range(n_agents)},
+               "crashed": int(info["crashed"]), "overtakes": info["overtakes"], "mean_speed": info["mean_speed"],
+               "cohesion": info["cohesion"], "steps": steps,
+               "mean_loss": float(np.mean(losses)) if losses else math.nan,
+               "exploration": mean_abs_sigma(q_net) if noisy else epsilon(config, counters["episode"] - 1),
+               "wall_s": round(time.perf_counter() - wall0, 3)}
+        episodes_log.append(row)
+        if out:
+            append_row(out / "episodes.csv", EPISODE_FIELDS, row)
+        if config.eval_every and counters["episode"] % config.eval_every == 0:
+            metrics = evaluate(greedy_policy(q_net), config.density, config.eval_seeds, config.env_config)
+            eval_row = {"episode": counters["episode"], "step": counters["step"],
+                        **{k: metrics[k] for k in EVAL_FIELDS[2:]}}
+            evals_log.append(eval_row)
+            if out:
+                append_row(out / "evals.csv", EVAL_FIELDS, eval_row)
+        if counters["episode"] % config.checkpoint_every == 0 or counters["episode"] == config.episodes:
+            checkpoint()
+        bar.update(1)
+        bar.set_postfix(ret=f"{ret:.0f}", crashes=sum(r["crashed"] for r in episodes_log))
+    bar.close()
+    return {"config": config, "episodes": episodes_log, "evals": evals_log, "q_net": q_net, "out_dir": out}
+
+
+# ----- command line -------------------------------------------------------------------------------------------
+def parse_seeds(text: str) -> list[int]:
+    """"100-119" -> [100, ..., 119]; "1,5,9" -> [1, 5, 9]."""
+    try:
+        if "-" in text:
+            lo, hi = (int(t) for t in text.split("-"))
+            if hi < lo:
+                raise ValueError
+            return list(range(lo, hi + 1))
+        return [int(t) for t in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds must look like 100-119 or 1,5,9; got {text!r}") from None
+
+
+def main_train(argv: list[str] | None = None) -> int:
+    """``python -m platoon train --algo noisynet --density low --episodes 200 --seed 0 --out runs/x``"""
+    defaults = TrainConfig()
+    parser = argparse.ArgumentParser(prog="python -m platoon train", description="Train (NoisyNet-)MADQN; "
+                                     "run the same command again on the same --out folder to resume.")
+    parser.add_argument("--algo", choices=ALGOS, default=defaults.algo)
+    parser.add_argument("--density", choices=list(DENSITIES), default=defaults.density)
+    parser.add_argument("--episodes", type=int, default=defaults.episodes)
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--out", required=True, help="folder for episodes.csv, evals.csv, checkpoint.pt")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="any other TrainConfig field, e.g. --set lr=1e-3 target_period=200")
+    args = parser.parse_args(argv)
+    values = {"algo": args.algo, "density": args.density, "episodes": args.episodes, "seed": args.seed}
+    for item in args.set:
+        key, _, text = item.partition("=")
+        values[key] = json.loads(text) if text[:1] in "[{0123456789-.tfn" else text
+    try:
+        config = TrainConfig.from_dict(values)
+    except (KeyError, ValueError) as err:
+        parser.error(str(err))
+    result = train(config, args.out)
+    last = result["episodes"][-1]
+    print(f"done: {len(result['episodes'])} episodes, last return {last['return']:.1f}; logs in {args.out}")
+    return 0
+
+
+def main_evaluate(argv: list[str] | None = None) -> int:
+    """``python -m platoon evaluate --checkpoint runs/x/checkpoint.pt --density low --seeds 100-119 --json``"""
+    parser = argparse.ArgumentParser(prog="python -m platoon evaluate", description="Greedy evaluation on held-out "
+                                     "seeds of a checkpoint, the scripted platoon or a random policy.")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", type=Path)
+    source.add_argument("--policy", choices=["scripted", "random"])
+    parser.add_argument("--density", choices=list(DENSITIES), default="low")
+    parser.add_argument("--seeds", type=parse_seeds, default=parse_seeds("100-119"))
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    env_config = {}
+    if args.checkpoint:
+        try:
+            state = load_checkpoint(args.checkpoint)
+        except CheckpointError as err:
+            parser.error(str(err))
+        cfg = state["config"]
+        q_net = QNetwork(vehicles=(cfg["env_config"] or {}).get("vehicles_count", 5), noisy=cfg["algo"] == "noisynet",
+                         sigma0=cfg["sigma0"])
+        q_net.load_state_dict(state["q_net"])
+        policy, env_config = greedy_policy(q_net), cfg["env_config"]
+        name = f"{cfg['algo']} ({args.checkpoint})"
+    else:
+        policy = scripted_policy if args.policy == "scripted" else random_policy(0)
+        name = args.policy
+    metrics = evaluate(policy, args.density, args.seeds, env_config)
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        print(f"{name}, density {args.density}, {len(args.seeds)} episodes:")
+        for k, v in metrics.items():
+            print(f"  {k:15s} {v:.3f}" if isinstance(v, float) else f"  {k:15s} {v}")
+    return 0
+
+
+def bench(argv: list[str] | None = None) -> int:
+    """``python -m platoon bench train``: a training run's wall time vs the same env steps with random actions."""
+    parser = argparse.ArgumentParser(prog="python -m platoon bench train", description=bench.__doc__)
+    parser.add_argument("--algo", choices=ALGOS, default="noisynet")
+    parser.add_argument("--density", choices=list(DENSITIES), default="low")
+    parser.add_argument("--episodes", type=int, default=200)
+    args = parser.parse_args(argv)
+    config = TrainConfig(algo=args.algo, density=args.density, episodes=args.episodes, eval_every=0)
+    start = time.perf_counter()
+    result = train(config, out_dir=None, progress=False)
+    t_train = time.perf_counter() - start
+    steps = sum(row["steps"] for row in result["episodes"])
+    # the same number of env steps, same episode seeds, uniformly random actions, nothing learned
+    env, rng = make_env(config.density, **config.env_config), np.random.default_rng(0)
+    done_steps, start = 0, time.perf_counter()
+    for seed in range(10**9):
+        env.reset(seed=TRAIN_SEED_BASE + seed)
+        while done_steps < steps:
+            _, _, terminated, truncated, _ = env.step(rng.integers(0, len(ACTIONS), env.config["controlled_vehicles"]))
+            done_steps += 1
+            if terminated or truncated:
+                break
+        if done_steps >= steps:
+            break
+    t_env = time.perf_counter() - start
+    print(f"{args.algo}, density {args.density}, {args.episodes} episodes = {steps} env steps "
+          f"({result['episodes'][-1]['steps']} in the last episode), torch threads {config.torch_threads}")
+    print(f"  training run (act + replay + one gradient step per env step): {t_train:7.1f} s "
+          f"({steps / t_train:6.1f} steps/s)")
+    print(f"  the env alone, random actions, same number of steps:          {t_env:7.1f} s "
+          f"({steps / t_env:6.1f} steps/s)")
+    print(f"  ratio training / env alone: {t_train / t_env:.2f}x")
+    return 0
