@@ -117,9 +117,10 @@ class PlatoonRoad(Road):
     """highway-env's ``Road`` with its all-pairs collision check narrowed to pairs that can touch.
 
     ``Road.step`` calls ``handle_collisions`` for every pair of vehicles; for a pair farther apart than the
-    spherical pre-check of ``RoadObject._is_colliding`` (half diagonals plus the distance covered in dt) that call
-    does nothing. One numpy distance matrix finds the pairs within that reach (plus a 1 m margin), and only those
-    are handed to highway-env, in the same order, so the result is the same (tested against ``Road.step``).
+    spherical pre-check of ``RoadObject._is_colliding`` (half diagonals plus the distance the first one covers in
+    dt) that call does nothing. One numpy distance matrix finds the pairs within that reach (plus a 1 cm margin
+    for rounding), and only those are handed to highway-env, in the same order, so the result is the same
+    (tested against ``Road.step``).
     """
 
     def step(self, dt: float) -> None:
@@ -127,9 +128,10 @@ class PlatoonRoad(Road):
         for vehicle in vehicles:
             vehicle.step(dt)
         position = np.array([v.position for v in vehicles])  # (n, 2)
-        reach = np.array([v.diagonal / 2 + abs(v.speed) * dt for v in vehicles])  # (n,)
+        half_diagonal = np.array([v.diagonal / 2 for v in vehicles])  # (n,)
+        travel = np.array([abs(v.speed) * dt for v in vehicles])  # (n,) of the first vehicle of a pair
         dist = np.sqrt(((position[:, None, :] - position[None, :, :]) ** 2).sum(-1))  # (n, n)
-        near = np.triu(dist <= reach[:, None] + reach[None, :] + 1.0, k=1)
+        near = np.triu(dist <= half_diagonal[:, None] + half_diagonal[None, :] + travel[:, None] + 0.01, k=1)
         for i, j in zip(*np.nonzero(near)):
             vehicles[i].handle_collisions(vehicles[j], dt)
         for vehicle in vehicles:
@@ -512,25 +514,24 @@ def save_frame_strip(frames: list[np.ndarray], path) -> np.ndarray:
     return strip
 
 
-def bench_steps(fast_observation: bool, density: str = "high", episodes: int = 3, seed: int = 0) -> tuple[int, float]:
-    """(env steps, seconds) of ``episodes`` episodes with seeded random actions, crashes not terminating."""
+def bench_steps(fast_observation: bool, density: str = "high", steps: int = 300, seed: int = 0) -> tuple[int, float]:
+    """(env steps, seconds) of ``steps`` steps with seeded random actions; a crash starts the next seeded episode."""
     import time
 
-    env = make_env(density, fast_observation=fast_observation, terminate_on_crash=False)
+    env = make_env(density, fast_observation=fast_observation)
     rng = np.random.default_rng(seed)
-    actions = rng.integers(0, len(ACTIONS), size=(episodes, env.config["duration"], env.config["controlled_vehicles"]))
-    steps, start = 0, time.perf_counter()
-    for ep in range(episodes):
-        env.reset(seed=seed + ep)
-        for a in actions[ep]:
-            _, _, terminated, truncated, _ = env.step(a)
-            steps += 1
-            if terminated or truncated:
-                break
+    actions = rng.integers(0, len(ACTIONS), size=(steps, env.config["controlled_vehicles"]))
+    episode, start = seed, time.perf_counter()
+    env.reset(seed=episode)
+    for a in actions:
+        _, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            episode += 1
+            env.reset(seed=episode)
     return steps, time.perf_counter() - start
 
 
-def profile_step(density: str = "high", episodes: int = 3, seed: int = 0) -> dict[str, float]:
+def profile_step(density: str = "high", steps: int = 300, seed: int = 0) -> dict[str, float]:
     """Share of a fast-observation step spent in each part (cProfile cumulative times)."""
     import cProfile
     import pstats
@@ -539,7 +540,7 @@ def profile_step(density: str = "high", episodes: int = 3, seed: int = 0) -> dic
 
     profiler = cProfile.Profile()
     profiler.enable()
-    bench_steps(True, density, episodes, seed)
+    bench_steps(True, density, steps, seed)
     profiler.disable()
     stats = pstats.Stats(profiler).stats  # {(file, line, name): (calls, prim. calls, own time, cum. time, callers)}
 
@@ -565,21 +566,22 @@ def bench(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m platoon bench env", description=bench.__doc__)
     parser.add_argument("--density", default="high", choices=list(DENSITIES))
-    parser.add_argument("--episodes", type=int, default=3, help="episodes of 100 steps per measurement")
+    parser.add_argument("--steps", type=int, default=500, help="env steps per measurement")
     parser.add_argument("--repeats", type=int, default=3, help="alternating measurements of each; the best is kept")
     parser.add_argument("--no-profile", action="store_true", help="skip the breakdown of a step")
     args = parser.parse_args(argv)
     best = {True: 0.0, False: 0.0}
     for _ in range(args.repeats):  # alternate, so both see the same machine load
         for fast in (True, False):
-            steps, seconds = bench_steps(fast, args.density, args.episodes)
+            steps, seconds = bench_steps(fast, args.density, args.steps)
             best[fast] = max(best[fast], steps / seconds)
-    print(f"density={args.density}, {args.episodes} episodes x 100 steps, random actions, best of {args.repeats}")
+    print(f"density={args.density}, {args.steps} steps of seeded random actions (a crash starts the next "
+          f"episode), best of {args.repeats}")
     print(f"  numpy observation (fast_observation=True):        {best[True]:8.1f} steps/s")
     print(f"  highway-env KinematicObservation (False):          {best[False]:8.1f} steps/s")
     print(f"  speed-up: {best[True] / best[False]:.2f}x")
     if not args.no_profile:
         print("where the time of a fast step goes (cProfile, cumulative):")
-        for part, share in profile_step(args.density, args.episodes).items():
+        for part, share in profile_step(args.density, args.steps).items():
             print(f"  {share:6.1%}  {part}")
     return 0
