@@ -17,10 +17,12 @@ Eq. 1: each AV averages its reward with the AVs among its immediate front and re
 the adjacent lane (HDVs carry no reward; [chen2021]). The scalar reward is the mean of the agents' local rewards.
 
 Frequencies: the paper gives none. An episode is 100 decisions at ``policy_frequency`` = 1 Hz, i.e. 100 s of
-driving, simulated at 10 Hz. A platoon of 4 with 40-50 m gaps is about 140 m long; an HDV up to 150 m ahead
-driving at 22-25 m/s, passed at 30 m/s (5-8 m/s faster), needs (150 + 140 + 20) / 5 = 62 s at worst: possible
-within 100 s, impossible within the 40 s that 2.5 Hz would give. 10 Hz simulation keeps a 30 m/s vehicle moving
-3 m per frame, below the 5 m vehicle length, so collisions are not stepped over.
+driving, simulated at 5 Hz. A platoon of 4 with 40-50 m gaps is about 140 m long; an HDV up to 150 m ahead
+driving at 22-25 m/s, passed at 30 m/s (5-8 m/s faster), needs (150 + 140 + 20) / 5 = 62 s: possible within
+100 s, impossible within the 40 s that 2.5 Hz would give. (Several HDVs, or two side by side blocking both
+lanes, take longer: the scripted platoon needs up to 70 s at low density and up to 98 s at high density.)
+5 Hz is enough for the physics: vehicles that can collide drive the same way, closing at most 10 m/s (2 m per
+frame), and highway-env's collision test sweeps each polygon over v dt; lane changes stay stable (tested).
 
 Decisions and deviations (README, "Deviations"):
 - HDV target speeds are drawn below the AVs' top speed (``hdv_target_speed`` = 20-25 m/s) so overtaking pays.
@@ -174,7 +176,7 @@ class PlatoonOvertakingEnv(AbstractEnv):
                 "vehicles_count": 5,  # V: observed vehicles per agent, the ego included (§2.1.2's example: 5)
                 "fast_observation": True,  # numpy observation (True) or highway-env's KinematicObservation (False)
                 "terminate_on_crash": True,  # end the episode when any AV crashes
-                "reward": RewardConfig(),  # step-2 constants and weights (platoon.rewards.RewardConfig)
+                "reward": RewardConfig(),  # step-2 constants and weights: a RewardConfig or a dict of its fields
             }
         )
         config["action"] = {"type": "MultiAgentAction", "action_config": {"type": "DiscreteMetaAction"}}
@@ -188,6 +190,11 @@ class PlatoonOvertakingEnv(AbstractEnv):
         if unknown:
             raise KeyError(f"unknown config key(s) {unknown}; valid keys: {sorted(self.default_config())}")
         super().configure(config)
+        if isinstance(self.config["reward"], dict):  # e.g. {"penalty_only": True} from JSON or a checkpoint
+            self.config["reward"] = RewardConfig(**self.config["reward"])
+        if not isinstance(self.config["reward"], RewardConfig):
+            raise TypeError(f"config['reward'] must be a RewardConfig or a dict of its fields, "
+                            f"got {type(self.config['reward']).__name__}")
         if self.config["density"] not in DENSITIES:
             raise ValueError(f"invalid density {self.config['density']!r}; valid densities: {list(DENSITIES)}")
 

@@ -301,3 +301,13 @@ def test_rgb_render_is_not_blank(tmp_path):
     assert frames[0].std() > 10 and len(colours) >= 4  # road, lane marks, AVs, HDVs
     with pytest.raises(ValueError, match="rgb_array"):
         penv.record_frames(make_env("low"), steps=1)
+
+
+def test_reward_config_from_dict_changes_the_headway_term():
+    env = make_env("low", reward={"penalty_only": True})
+    assert env.config["reward"] == RewardConfig(penalty_only=True)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step([IDLE] * 4)
+    assert np.all(info["rewards"]["r_h"] <= 0.0)  # min(0, log(...)): a penalty only
+    with pytest.raises(TypeError, match="RewardConfig"):
+        make_env("low", reward=3)
