@@ -157,15 +157,21 @@ class QNetwork(nn.Module):
         self.hidden = linear(3 * 64, 128)
         self.out = linear(128, n_actions)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, noise_per_row: torch.Generator | None = None) -> torch.Tensor:
+        """obs (B, V, 5) -> Q (B, 5). ``noise_per_row``: give each row its own noise sample, drawn from this
+        generator (NoisyLinear.forward_per_row), instead of the layers' shared noise buffers."""
         if obs.dim() != 3 or obs.shape[1:] != (self.vehicles, 5):
             raise ValueError(f"QNetwork expects obs of shape (B, {self.vehicles}, 5), got {tuple(obs.shape)}")
+        if noise_per_row is not None and self.noisy:
+            layer = lambda module, x: module.forward_per_row(x, noise_per_row)  # noqa: E731
+        else:
+            layer = lambda module, x: module(x)  # noqa: E731
         b = obs.shape[0]
-        presence = F.relu(self.presence(obs[:, :, 0]))                   # (B, V) -> (B, 64)
-        position = F.relu(self.position(obs[:, :, 1:3].reshape(b, -1)))  # (B, 2V) -> (B, 64)
-        velocity = F.relu(self.velocity(obs[:, :, 3:5].reshape(b, -1)))  # (B, 2V) -> (B, 64)
-        h = F.relu(self.hidden(torch.cat([presence, position, velocity], dim=1)))  # (B, 192) -> (B, 128)
-        return self.out(h)                                                # (B, 5)
+        presence = F.relu(layer(self.presence, obs[:, :, 0]))                   # (B, V) -> (B, 64)
+        position = F.relu(layer(self.position, obs[:, :, 1:3].reshape(b, -1)))  # (B, 2V) -> (B, 64)
+        velocity = F.relu(layer(self.velocity, obs[:, :, 3:5].reshape(b, -1)))  # (B, 2V) -> (B, 64)
+        h = F.relu(layer(self.hidden, torch.cat([presence, position, velocity], dim=1)))  # (B, 192) -> (B, 128)
+        return layer(self.out, h)                                                # (B, 5)
 
 
 def epsilon(config: TrainConfig, episode: int) -> float:
@@ -183,11 +189,8 @@ def act(q_net: QNetwork, obs: np.ndarray, config: TrainConfig, episode: int, rng
     """Alg. 1 lines 6-7: one action per agent. obs (n_agents, V, 5) -> (n_agents,) int64."""
     x = torch.as_tensor(obs)
     if q_net.noisy:
-        actions = []
-        for i in range(len(obs)):  # ξ_i ~ ε: each agent acts on its own noise sample of the shared network
-            reset_noise(q_net, noise)
-            actions.append(int(q_net(x[i : i + 1]).argmax()))
-        return np.array(actions, dtype=np.int64)
+        # ξ_i ~ ε: each agent acts greedily on its own noise sample of the shared network, all in one pass
+        return q_net(x, noise_per_row=noise).argmax(dim=1).numpy()
     greedy = q_net(x).argmax(dim=1).numpy()
     explore = rng.random(len(obs)) < epsilon(config, episode)  # each agent draws its own ε-greedy choice
     return np.where(explore, rng.integers(0, len(ACTIONS), len(obs)), greedy).astype(np.int64)
@@ -335,8 +338,10 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
     q_net = QNetwork(vehicles, noisy=noisy, sigma0=config.sigma0)
     target_net = QNetwork(vehicles, noisy=noisy, sigma0=config.sigma0)
     target_net.load_state_dict(q_net.state_dict())
-    opt_cls = torch.optim.Adam if config.optimizer == "adam" else torch.optim.RMSprop
-    optimizer = opt_cls(q_net.parameters(), lr=config.lr)
+    if config.optimizer == "adam":  # fused: one kernel for all parameters, 2-3x faster on this CPU
+        optimizer = torch.optim.Adam(q_net.parameters(), lr=config.lr, fused=True)
+    else:
+        optimizer = torch.optim.RMSprop(q_net.parameters(), lr=config.lr, foreach=True)
     replay = ReplayBuffer(config.buffer_capacity, (vehicles, 5), seed=config.seed, n_actions=len(ACTIONS))
     rng = np.random.default_rng(config.seed)        # ε-greedy draws
     noise = torch.Generator().manual_seed(config.seed)  # every noise sample ξ
