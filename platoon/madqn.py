@@ -322,7 +322,8 @@ def append_row(path: Path, fields: list[str], row: dict) -> None:
 def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None = None, progress: bool = True) -> dict:
     """Run Alg. 1 for ``config.episodes`` episodes; resume from ``out_dir/checkpoint.pt`` if there is one.
 
-    Returns {"config", "episodes" (list of row dicts), "evals" (list of row dicts), "q_net", "out_dir"}.
+    Returns {"config", "episodes" (list of row dicts), "evals" (list of row dicts), "q_net", "out_dir",
+    "seconds" (wall time of this call in env.step, act, learn and evaluation)}.
     With ``out_dir`` None nothing is written (no checkpoint, no CSV).
     """
     from tqdm.auto import tqdm
@@ -376,6 +377,8 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
             })
 
     seeds = training_seeds(config)
+    seconds = dict.fromkeys(("env", "act", "learn", "evaluate"), 0.0)
+    clock = time.perf_counter
     wall0 = time.perf_counter() - (episodes_log[-1]["wall_s"] if episodes_log else 0.0)
     bar = tqdm(total=config.episodes, initial=counters["episode"], disable=not progress, desc=config.algo,
                unit="ep", file=sys.stderr)
@@ -383,8 +386,13 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
         obs, info = env.reset(seed=seeds[counters["episode"]])
         ret, local, losses, steps = 0.0, np.zeros(n_agents), [], 0
         while True:
+            t0 = clock()
             action = act(q_net, obs, config, counters["episode"], rng, noise)
+            t1 = clock()
             next_obs, reward, terminated, truncated, info = env.step(action)
+            t2 = clock()
+            seconds["act"] += t1 - t0
+            seconds["env"] += t2 - t1
             # line 9: the n agents' transitions; a crash ends the episode for all, truncation is not terminal
             replay.push(obs, action, np.asarray(info["agents_rewards"], dtype=np.float32), next_obs,
                         np.full(n_agents, terminated))
@@ -397,6 +405,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
                 batch = replay.sample(config.batch_size).as_tensors()
                 losses.append(learn(q_net, target_net, optimizer, batch, config, noise))
                 counters["gradient_steps"] += 1
+                seconds["learn"] += clock() - t2
             if counters["step"] % config.target_period == 0:  # lines 19-21: ζ⁻ <- ζ every N⁻ steps
                 target_net.load_state_dict(q_net.state_dict())
             if terminated or truncated:
@@ -413,7 +422,9 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
         if out:
             append_row(out / "episodes.csv", EPISODE_FIELDS, row)
         if config.eval_every and counters["episode"] % config.eval_every == 0:
+            t0 = clock()
             metrics = evaluate(greedy_policy(q_net), config.density, config.eval_seeds, config.env_config)
+            seconds["evaluate"] += clock() - t0
             eval_row = {"episode": counters["episode"], "step": counters["step"],
                         **{k: metrics[k] for k in EVAL_FIELDS[2:]}}
             evals_log.append(eval_row)
@@ -424,7 +435,8 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
         bar.update(1)
         bar.set_postfix(ret=f"{ret:.0f}", crashes=sum(r["crashed"] for r in episodes_log))
     bar.close()
-    return {"config": config, "episodes": episodes_log, "evals": evals_log, "q_net": q_net, "out_dir": out}
+    return {"config": config, "episodes": episodes_log, "evals": evals_log, "q_net": q_net, "out_dir": out,
+            "seconds": seconds}
 
 
 # ----- command line -------------------------------------------------------------------------------------------
@@ -536,4 +548,8 @@ def bench(argv: list[str] | None = None) -> int:
     print(f"  the env alone, random actions, same number of steps:          {t_env:7.1f} s "
           f"({steps / t_env:6.1f} steps/s)")
     print(f"  ratio training / env alone: {t_train / t_env:.2f}x")
+    sec = result["seconds"]
+    rest = t_train - sum(sec.values())
+    print(f"  inside the training run, per env step (learning from step {config.warmup_steps}): " + ", ".join(
+        f"{k} {v / steps * 1e3:.2f} ms" for k, v in (*sec.items(), ("the rest", rest)) if k != "evaluate"))
     return 0
