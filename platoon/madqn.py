@@ -468,8 +468,13 @@ def main_train(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     values = {"algo": args.algo, "density": args.density, "episodes": args.episodes, "seed": args.seed}
     for item in args.set:
-        key, _, text = item.partition("=")
-        values[key] = json.loads(text) if text[:1] in "[{0123456789-.tfn" else text
+        key, sep, text = item.partition("=")
+        if not sep:
+            parser.error(f"--set takes KEY=VALUE items, got {item!r}")
+        try:
+            values[key] = json.loads(text)  # numbers, true/false, lists, {"duration": 20}
+        except ValueError:
+            values[key] = text  # a bare string such as rmsprop
     try:
         config = TrainConfig.from_dict(values)
     except (KeyError, ValueError) as err:

@@ -207,3 +207,17 @@ def test_evaluate_random_policy_crashes_more_than_scripted():
     scripted = madqn.evaluate(madqn.scripted_policy, "low", range(100, 104))
     assert rand["collision_rate"] > scripted["collision_rate"]
     assert rand["mean_return"] < scripted["mean_return"]
+
+
+def test_cli_set_parses_values_and_rejects_bad_items(tmp_path, capsys):
+    from platoon.__main__ import main
+
+    with pytest.raises(SystemExit):
+        main(["train", "--out", str(tmp_path), "--set", "lr"])
+    assert "KEY=VALUE" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train", "--out", str(tmp_path), "--set", "learning_rate=0.1"])
+    assert "valid keys" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train", "--out", str(tmp_path), "--set", "optimizer=sgd"])
+    assert "'adam' or 'rmsprop'" in capsys.readouterr().err
