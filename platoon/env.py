@@ -12,7 +12,7 @@ highway-env's convention (absolute values, then normalised). All agents: an arra
 ``fast_observation=True`` (default) computes it in numpy (``FastKinematicObservation``); ``False`` uses
 highway-env's own pandas-based class with the same settings. The tests use highway-env as the oracle.
 
-Reward (§3.1, Eq. 1, Eq. 7-10): the step-2 terms per agent with the paper's weights, then the local reward of
+Reward (§3.1, Eq. 1, Eq. 9-13): the step-2 terms per agent with the paper's weights, then the local reward of
 Eq. 1: each AV averages its reward with the AVs among its immediate front and rear vehicles in its own lane and in
 the adjacent lane (HDVs carry no reward; [chen2021]). The scalar reward is the mean of the agents' local rewards.
 

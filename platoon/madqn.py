@@ -1,8 +1,8 @@
-"""Step 5: NoisyNet-MADQN and the plain MADQN baseline (paper §2.2, §3.3, Fig. 3, Alg. 1, Eq. 7).
+"""Step 5: NoisyNet-MADQN and the plain MADQN baseline (paper §2.2, §3.3, Fig. 3, Alg. 1, Eq. 8).
 
 One Q-network (Fig. 3) is shared by the four AVs. Each step, every agent acts greedily on its own noise sample
 of that network (Alg. 1 lines 6-7); the four transitions go to one replay buffer (line 9); after a warm-up, each
-environment step makes one gradient step on a minibatch (lines 10-18) with the loss of Eq. 7,
+environment step makes one gradient step on a minibatch (lines 10-18) with the loss of Eq. 8,
 
     L = E[(y - Q(s, a, ε; ζ))²],   y = r                              if s' is terminal,
                                    y = r + γ max_a' Q(s', a', ε'; ζ⁻)  otherwise,
@@ -205,7 +205,7 @@ def td_target(target_net: QNetwork, reward: torch.Tensor, next_obs: torch.Tensor
 
 def learn(q_net: QNetwork, target_net: QNetwork, optimizer: torch.optim.Optimizer, batch, config: TrainConfig,
           noise: torch.Generator) -> float:
-    """One gradient step on (y - Q(s, a, ε; ζ))² (Eq. 7, Alg. 1 lines 10-18); returns the loss."""
+    """One gradient step on (y - Q(s, a, ε; ζ))² (Eq. 8, Alg. 1 lines 10-18); returns the loss."""
     if q_net.noisy:
         reset_noise(q_net, noise)       # ξ ~ ε for the online network (line 11)
         reset_noise(target_net, noise)  # ξ' ~ ε for the target network (line 12), independently

@@ -1,13 +1,13 @@
-"""Step 1: the noisy linear layer of NoisyNet (paper §2.2, Eq. 2-6; Fortunato et al. 2018, §3).
+"""Step 1: the noisy linear layer of NoisyNet (paper §2.2, Eq. 2-7; Fortunato et al. 2018, §3).
 
 A linear layer y = w x + b (Eq. 2) with p inputs and q outputs becomes (Eq. 3)
 
     y = (μ_w + σ_w ⊙ ε_w) x + μ_b + σ_b ⊙ ε_b,
 
-where μ and σ are learned by gradient descent (Eq. 5-6: the gradient of the expected loss is estimated with
+where μ and σ are learned by gradient descent (Eq. 6-7: the gradient of the expected loss is estimated with
 one noise sample per step) and ε is noise with fixed statistics. Two kinds of noise:
 
-- factorised Gaussian (the paper's choice, Eq. 3-4): p + q unit Gaussians per draw,
+- factorised Gaussian (the paper's choice, Eq. 4-5): p + q unit Gaussians per draw,
   ε_w[k, j] = f(ε_out[k]) f(ε_in[j]), ε_b[k] = f(ε_out[k]), f(x) = sgn(x) √|x|;
 - independent Gaussian: one unit Gaussian per weight and per bias, p·q + q per draw.
 
@@ -59,7 +59,7 @@ def _check_size(name: str, value) -> int:
 
 
 def _sign_sqrt(x: torch.Tensor) -> torch.Tensor:
-    # f(x) = sgn(x) √|x|   (Eq. 4)
+    # f(x) = sgn(x) √|x|   (below Eq. 5)
     return x.sign() * x.abs().sqrt()
 
 
@@ -120,9 +120,9 @@ class NoisyLinear(nn.Module):
             eps_in = torch.randn(p, **like)   # (p,)  ε_j, drawn first
             eps_out = torch.randn(q, **like)  # (q,)  ε_k, drawn second
             f_in, f_out = _sign_sqrt(eps_in), _sign_sqrt(eps_out)
-            # ε_w[k, j] = f(ε_k) f(ε_j)   (Eq. 3)
+            # ε_w[k, j] = f(ε_k) f(ε_j)   (Eq. 4)
             self.weight_epsilon.copy_(torch.outer(f_out, f_in))
-            # ε_b[k] = f(ε_k)   (Eq. 4)
+            # ε_b[k] = f(ε_k)   (Eq. 5)
             self.bias_epsilon.copy_(f_out)
         else:
             # ε_w[k, j], ε_b[k] ~ N(0, 1), all independent
