@@ -1,14 +1,15 @@
 """Step 5: NoisyNet-MADQN and the plain MADQN baseline (paper §2.2, §3.3, Fig. 3, Alg. 1, Eq. 8).
 
+Line numbers of Alg. 1 are those of the compiled paper (25 lines: `else` and `end` lines are numbered too).
 One Q-network (Fig. 3) is shared by the four AVs. Each step, every agent acts greedily on its own noise sample
 of that network (Alg. 1 lines 6-7); the four transitions go to one replay buffer (line 9); after a warm-up, each
-environment step makes one gradient step on a minibatch (lines 10-18) with the loss of Eq. 8,
+environment step makes one gradient step on a minibatch (lines 10-20) with the loss of Eq. 8,
 
     L = E[(y - Q(s, a, ε; ζ))²],   y = r                              if s' is terminal,
                                    y = r + γ max_a' Q(s', a', ε'; ζ⁻)  otherwise,
 
 online noise ε and target noise ε' drawn independently before every gradient step (lines 11-12), and the target
-network ζ⁻ copied from ζ every N⁻ steps (lines 19-21). MADQN is the same loop with plain linear layers and
+network ζ⁻ copied from ζ every N⁻ steps (lines 21-23). MADQN is the same loop with plain linear layers and
 ε-greedy exploration.
 
 Decisions and deviations (README "Deviations"; PAPER_NOTES §2, §6):
@@ -157,21 +158,15 @@ class QNetwork(nn.Module):
         self.hidden = linear(3 * 64, 128)
         self.out = linear(128, n_actions)
 
-    def forward(self, obs: torch.Tensor, noise_per_row: torch.Generator | None = None) -> torch.Tensor:
-        """obs (B, V, 5) -> Q (B, 5). ``noise_per_row``: give each row its own noise sample, drawn from this
-        generator (NoisyLinear.forward_per_row), instead of the layers' shared noise buffers."""
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
         if obs.dim() != 3 or obs.shape[1:] != (self.vehicles, 5):
             raise ValueError(f"QNetwork expects obs of shape (B, {self.vehicles}, 5), got {tuple(obs.shape)}")
-        if noise_per_row is not None and self.noisy:
-            layer = lambda module, x: module.forward_per_row(x, noise_per_row)  # noqa: E731
-        else:
-            layer = lambda module, x: module(x)  # noqa: E731
         b = obs.shape[0]
-        presence = F.relu(layer(self.presence, obs[:, :, 0]))                   # (B, V) -> (B, 64)
-        position = F.relu(layer(self.position, obs[:, :, 1:3].reshape(b, -1)))  # (B, 2V) -> (B, 64)
-        velocity = F.relu(layer(self.velocity, obs[:, :, 3:5].reshape(b, -1)))  # (B, 2V) -> (B, 64)
-        h = F.relu(layer(self.hidden, torch.cat([presence, position, velocity], dim=1)))  # (B, 192) -> (B, 128)
-        return layer(self.out, h)                                                # (B, 5)
+        presence = F.relu(self.presence(obs[:, :, 0]))                   # (B, V) -> (B, 64)
+        position = F.relu(self.position(obs[:, :, 1:3].reshape(b, -1)))  # (B, 2V) -> (B, 64)
+        velocity = F.relu(self.velocity(obs[:, :, 3:5].reshape(b, -1)))  # (B, 2V) -> (B, 64)
+        h = F.relu(self.hidden(torch.cat([presence, position, velocity], dim=1)))  # (B, 192) -> (B, 128)
+        return self.out(h)                                                # (B, 5)
 
 
 def epsilon(config: TrainConfig, episode: int) -> float:
@@ -189,8 +184,11 @@ def act(q_net: QNetwork, obs: np.ndarray, config: TrainConfig, episode: int, rng
     """Alg. 1 lines 6-7: one action per agent. obs (n_agents, V, 5) -> (n_agents,) int64."""
     x = torch.as_tensor(obs)
     if q_net.noisy:
-        # ξ_i ~ ε: each agent acts greedily on its own noise sample of the shared network, all in one pass
-        return q_net(x, noise_per_row=noise).argmax(dim=1).numpy()
+        actions = []
+        for i in range(len(obs)):  # ξ_i ~ ε: each agent acts on its own noise sample of the shared network
+            reset_noise(q_net, noise)
+            actions.append(int(q_net(x[i : i + 1]).argmax()))
+        return np.array(actions, dtype=np.int64)
     greedy = q_net(x).argmax(dim=1).numpy()
     explore = rng.random(len(obs)) < epsilon(config, episode)  # each agent draws its own ε-greedy choice
     return np.where(explore, rng.integers(0, len(ACTIONS), len(obs)), greedy).astype(np.int64)
@@ -198,14 +196,14 @@ def act(q_net: QNetwork, obs: np.ndarray, config: TrainConfig, episode: int, rng
 
 def td_target(target_net: QNetwork, reward: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor,
               gamma: float) -> torch.Tensor:
-    """y = r at a terminal s', else r + γ max_a' Q(s', a', ε'; ζ⁻)  (Alg. 1 lines 13-17). -> (B,)"""
+    """y = r at a terminal s', else r + γ max_a' Q(s', a', ε'; ζ⁻)  (Alg. 1 lines 14-18). -> (B,)"""
     with torch.no_grad():
         return reward + gamma * (1.0 - terminated) * target_net(next_obs).max(dim=1).values
 
 
 def learn(q_net: QNetwork, target_net: QNetwork, optimizer: torch.optim.Optimizer, batch, config: TrainConfig,
           noise: torch.Generator) -> float:
-    """One gradient step on (y - Q(s, a, ε; ζ))² (Eq. 8, Alg. 1 lines 10-18); returns the loss."""
+    """One gradient step on (y - Q(s, a, ε; ζ))² (Eq. 8, Alg. 1 lines 10-20); returns the loss."""
     if q_net.noisy:
         reset_noise(q_net, noise)       # ξ ~ ε for the online network (line 11)
         reset_noise(target_net, noise)  # ξ' ~ ε for the target network (line 12), independently
@@ -326,7 +324,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
     "seconds" (wall time of this call in env.step, act, learn and evaluation)}.
     With ``out_dir`` None nothing is written (no checkpoint, no CSV).
     """
-    from tqdm.auto import tqdm
+    from tqdm import tqdm  # the progress bar (plain text, also in notebooks)
 
     config = config or TrainConfig()
     torch.set_num_threads(config.torch_threads)
@@ -406,7 +404,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
                 losses.append(learn(q_net, target_net, optimizer, batch, config, noise))
                 counters["gradient_steps"] += 1
                 seconds["learn"] += clock() - t2
-            if counters["step"] % config.target_period == 0:  # lines 19-21: ζ⁻ <- ζ every N⁻ steps
+            if counters["step"] % config.target_period == 0:  # lines 21-23: ζ⁻ <- ζ every N⁻ steps
                 target_net.load_state_dict(q_net.state_dict())
             if terminated or truncated:
                 break

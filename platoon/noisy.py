@@ -144,28 +144,6 @@ class NoisyLinear(nn.Module):
         bias = self.bias_mu + self.bias_sigma * self.bias_epsilon          # (q,)
         return F.linear(x, weight, bias)
 
-    def forward_per_row(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """x: (B, p) -> (B, q), each row with its own fresh factorised noise sample; the buffers are untouched.
-
-        Factorisation makes B samples cheap: with a = f(ε_in) (B, p) and b = f(ε_out) (B, q), row i is
-            (μ_w + σ_w ⊙ b_i a_iᵀ) x_i + μ_b + σ_b ⊙ b_i = μ_w x_i + μ_b + b_i ⊙ (σ_w (a_i ⊙ x_i) + σ_b),
-        two matrix products for the whole batch instead of B noisy weight matrices. Draws ε_in = randn(B, p)
-        then ε_out = randn(B, q). Evaluation mode returns the mean network, as ``forward`` does.
-        """
-        if x.dim() != 2 or x.shape[1] != self.in_features:
-            raise ValueError(f"forward_per_row expects input of shape (B, {self.in_features}), got {tuple(x.shape)}")
-        if not self.training:
-            return F.linear(x, self.weight_mu, self.bias_mu)
-        if not self.factorised:
-            raise ValueError("forward_per_row needs factorised noise; for independent noise call reset_noise() "
-                             "and forward() once per row")
-        like = dict(generator=generator, device=x.device, dtype=x.dtype)
-        f_in = _sign_sqrt(torch.randn(x.shape[0], self.in_features, **like))    # (B, p)  f(ε_in) per row
-        f_out = _sign_sqrt(torch.randn(x.shape[0], self.out_features, **like))  # (B, q)  f(ε_out) per row
-        # y_i = μ_w x_i + μ_b + f(ε_out,i) ⊙ (σ_w (f(ε_in,i) ⊙ x_i) + σ_b)
-        return F.linear(x, self.weight_mu, self.bias_mu) + f_out * F.linear(x * f_in, self.weight_sigma,
-                                                                             self.bias_sigma)
-
     def extra_repr(self) -> str:
         return (f"in_features={self.in_features}, out_features={self.out_features}, "
                 f"sigma0={self.sigma0}, factorised={self.factorised}")

@@ -47,26 +47,23 @@ def test_each_branch_reads_its_own_columns():
     assert seen["velocity"][0].tolist() == [3, 4, 8, 9, 13, 14, 18, 19, 23, 24]
 
 
-def test_noisynet_acting_gives_each_agent_its_own_noise_sample():
+def test_noisynet_acting_gives_each_agent_a_fresh_noise_sample(monkeypatch):
+    calls = []
+    real = madqn.reset_noise
+    monkeypatch.setattr(madqn, "reset_noise", lambda m, g=None: calls.append(real(m, g)))
     net = QNetwork(noisy=True)
+    before = net.out.weight_epsilon.clone()
     obs = np.zeros((4, 5, 5), dtype=np.float32)
-    obs[:, :, 0] = 1.0
     actions = madqn.act(net, obs, TrainConfig(), 0, None, torch.Generator().manual_seed(3))
-    # oracle: redraw the same noise (layer by layer, ε_in then ε_out for all 4 agents), write agent i's sample
-    # into the noise buffers, and run the plain forward for that agent alone
-    g = torch.Generator().manual_seed(3)
-    layers = [net.presence, net.position, net.velocity, net.hidden, net.out]
-    draws = [(torch.randn(4, m.in_features, generator=g), torch.randn(4, m.out_features, generator=g))
-             for m in layers]
-    f = lambda t: t.sign() * t.abs().sqrt()  # noqa: E731
-    expected = []
+    assert len(calls) == 4  # one sample ξ_i per agent (Alg. 1 line 6)
+    assert not torch.equal(before, net.out.weight_epsilon)
+    # oracle: the same generator, agent by agent: resample, then the greedy action of the noisy network
+    g, expected = torch.Generator().manual_seed(3), []
     for i in range(4):
-        for m, (e_in, e_out) in zip(layers, draws):
-            m.weight_epsilon.copy_(torch.outer(f(e_out[i]), f(e_in[i])))
-            m.bias_epsilon.copy_(f(e_out[i]))
+        real(net, g)
         expected.append(int(net(torch.as_tensor(obs[i : i + 1])).argmax()))
     assert actions.tolist() == expected
-    # identical observations, different greedy actions across draws: the noise drives exploration
+    # with noise, identical observations get different greedy actions across draws
     gen = torch.Generator().manual_seed(1)
     seen = {int(a) for _ in range(20) for a in madqn.act(net, obs, TrainConfig(), 0, None, gen)}
     assert len(seen) > 1

@@ -266,29 +266,3 @@ def test_time_noise_runs_and_restores_threads(capsys):
             bench(argv)
     assert "repeats must be a positive int" in capsys.readouterr().err
 
-
-# --- one noise sample per row (acting with several agents at once) -------------------------------------------
-
-def test_forward_per_row_gives_each_row_its_own_factorised_sample():
-    layer = NoisyLinear(P, Q)
-    x = torch.randn(4, P, generator=gen(1))
-    y = layer.forward_per_row(x, gen(9)).detach().numpy()
-    g = gen(9)
-    eps_in = torch.randn(4, P, generator=g).numpy().astype(np.float64)   # drawn first (documented order)
-    eps_out = torch.randn(4, Q, generator=g).numpy().astype(np.float64)  # drawn second
-    mu_w, sigma_w = as_np(layer.weight_mu), as_np(layer.weight_sigma)
-    mu_b, sigma_b = as_np(layer.bias_mu), as_np(layer.bias_sigma)
-    for i in range(4):  # row i: the full noisy weight matrix of its own sample, Eq. 3-4
-        w = mu_w + sigma_w * np.outer(sign_sqrt(eps_out[i]), sign_sqrt(eps_in[i]))
-        b = mu_b + sigma_b * sign_sqrt(eps_out[i])
-        np.testing.assert_allclose(y[i], w @ x[i].numpy() + b, rtol=1e-5, atol=1e-6)
-    assert not np.allclose(y[0], y[1])  # different samples
-    layer.eval()
-    torch.testing.assert_close(layer.forward_per_row(x), F.linear(x, layer.weight_mu, layer.bias_mu))
-
-
-def test_forward_per_row_rejects_independent_noise_and_bad_shapes():
-    with pytest.raises(ValueError, match="factorised"):
-        NoisyLinear(P, Q, factorised=False).forward_per_row(torch.zeros(2, P))
-    with pytest.raises(ValueError, match=rf"\(B, {P}\)"):
-        NoisyLinear(P, Q).forward_per_row(torch.zeros(2, P + 1))
