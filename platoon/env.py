@@ -341,7 +341,8 @@ class PlatoonOvertakingEnv(AbstractEnv):
         return neighbours
 
     def _reward(self, action) -> float:
-        self._last = self._agent_terms(self._snapshot())
+        self._state = self._snapshot()  # read once per step; _info reuses it
+        self._last = self._agent_terms(self._state)
         return float(np.mean(self._last["local"]))
 
     def _rewards(self, action) -> dict:
@@ -354,11 +355,12 @@ class PlatoonOvertakingEnv(AbstractEnv):
         return self._decisions >= self.config["duration"]
 
     def _info(self, obs, action=None) -> dict:
-        s = self._snapshot()
         if self._decisions == 0:  # reset: no reward computed yet
-            self._last = self._agent_terms(s)
+            self._state = self._snapshot()
+            self._last = self._agent_terms(self._state)
         else:
-            self._update_stats(s)
+            self._update_stats(self._state)
+        s = self._state
         st = self._stats
         passed_by = s["hdv_x"][None, :] < s["av_x"][:, None]  # (n_av, n_hdv): HDV j is now behind AV i
         started_ahead = self._hdv_start_x[None, :] > self._av_start_x[:, None]
