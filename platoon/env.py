@@ -276,10 +276,9 @@ class PlatoonOvertakingEnv(AbstractEnv):
             self.hdvs.append(hdv)
             self.road.vehicles.append(hdv)
         self._decisions = 0
-        rear_x = xs[-1]
-        self._hdv_start_ahead = np.array([h.position[0] > rear_x for h in self.hdvs], dtype=bool)
         self._av_start_x = np.array(xs)
         self._hdv_start_x = np.array([h.position[0] for h in self.hdvs])
+        self._hdv_start_ahead = self._hdv_start_x > self._av_start_x[-1]  # HDVs the platoon has to pass
         self._stats = {"steps": 0, "cohesive_steps": 0, "speed_sum": 0.0, "headway_violations": 0,
                        "collisions": 0, "cut_ins": 0, "beside_steps": 0}
         self._between = np.zeros(len(self.hdvs), dtype=bool)
