@@ -489,9 +489,12 @@ def make_env(density: str = "low", render_mode: str | None = None, **config) -> 
 
 
 def register() -> None:
-    """Register ``platoon-overtaking-v0`` with Gymnasium (done on ``import platoon``)."""
+    """Register ``platoon-overtaking-v0`` with Gymnasium (done on ``import platoon.env``)."""
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point="platoon.env:PlatoonOvertakingEnv")
+
+
+register()
 
 
 def record_frames(env: PlatoonOvertakingEnv, policy=scripted_actions, steps: int = 100, every: int = 10,
@@ -519,76 +522,3 @@ def save_frame_strip(frames: list[np.ndarray], path) -> np.ndarray:
     strip = np.concatenate(frames, axis=0)
     plt.imsave(path, strip)
     return strip
-
-
-def bench_steps(fast_observation: bool, density: str = "high", steps: int = 300, seed: int = 0) -> tuple[int, float]:
-    """(env steps, seconds) of ``steps`` steps with seeded random actions; a crash starts the next seeded episode."""
-    import time
-
-    env = make_env(density, fast_observation=fast_observation)
-    rng = np.random.default_rng(seed)
-    actions = rng.integers(0, len(ACTIONS), size=(steps, env.config["controlled_vehicles"]))
-    episode, start = seed, time.perf_counter()
-    env.reset(seed=episode)
-    for a in actions:
-        _, _, terminated, truncated, _ = env.step(a)
-        if terminated or truncated:
-            episode += 1
-            env.reset(seed=episode)
-    return steps, time.perf_counter() - start
-
-
-def profile_step(density: str = "high", steps: int = 300, seed: int = 0) -> dict[str, float]:
-    """Share of a fast-observation step spent in each part (cProfile cumulative times)."""
-    import cProfile
-    import pstats
-
-    from highway_env.vehicle.objects import RoadObject
-
-    profiler = cProfile.Profile()
-    profiler.enable()
-    bench_steps(True, density, steps, seed)
-    profiler.disable()
-    stats = pstats.Stats(profiler).stats  # {(file, line, name): (calls, prim. calls, own time, cum. time, callers)}
-
-    def cum(function) -> float:
-        code = function.__code__
-        return stats.get((code.co_filename, code.co_firstlineno, code.co_name), (0, 0, 0, 0.0))[3]
-
-    total = cum(PlatoonOvertakingEnv.step)
-    parts = {
-        "vehicle kinematics (Vehicle.step)": cum(Vehicle.step),
-        "driver models (Road.act: IDM/MOBIL, MDPVehicle)": cum(Road.act),
-        "collision checks (handle_collisions)": cum(RoadObject.handle_collisions),
-        "observation (FastKinematicObservation)": cum(FastKinematicObservation.observe),
-        "reward terms + info": cum(PlatoonOvertakingEnv._reward) + cum(PlatoonOvertakingEnv._info),
-    }
-    parts["the rest (step loop, action check, numpy glue)"] = total - sum(parts.values())
-    return {k: v / total for k, v in parts.items()}
-
-
-def bench(argv: list[str] | None = None) -> int:
-    """``python -m platoon bench env``: steps/s with the numpy and with highway-env's observation, and the ratio."""
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m platoon bench env", description=bench.__doc__)
-    parser.add_argument("--density", default="high", choices=list(DENSITIES))
-    parser.add_argument("--steps", type=int, default=500, help="env steps per measurement")
-    parser.add_argument("--repeats", type=int, default=3, help="alternating measurements of each; the best is kept")
-    parser.add_argument("--no-profile", action="store_true", help="skip the breakdown of a step")
-    args = parser.parse_args(argv)
-    best = {True: 0.0, False: 0.0}
-    for _ in range(args.repeats):  # alternate, so both see the same machine load
-        for fast in (True, False):
-            steps, seconds = bench_steps(fast, args.density, args.steps)
-            best[fast] = max(best[fast], steps / seconds)
-    print(f"density={args.density}, {args.steps} steps of seeded random actions (a crash starts the next "
-          f"episode), best of {args.repeats}")
-    print(f"  numpy observation (fast_observation=True):        {best[True]:8.1f} steps/s")
-    print(f"  highway-env KinematicObservation (False):          {best[False]:8.1f} steps/s")
-    print(f"  speed-up: {best[True] / best[False]:.2f}x")
-    if not args.no_profile:
-        print("where the time of a fast step goes (cProfile, cumulative):")
-        for part, share in profile_step(args.density, args.steps).items():
-            print(f"  {share:6.1%}  {part}")
-    return 0

@@ -26,7 +26,6 @@ Decisions and deviations (README "Deviations"; PAPER_NOTES §2, §6):
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import json
@@ -78,6 +77,8 @@ class TrainConfig:
     """N⁻: env steps between hard copies ζ⁻ <- ζ [ours]."""
     sigma0: float = 0.5
     """σ0 of the factorised noisy layers [fortunato2018]."""
+    per_agent_noise: str = "batched"
+    """NoisyNet acting, each agent on its own noise sample: "batched" (one pass) or "loop" (one per agent) [ours]."""
     eps_start: float = 1.0
     """MADQN: ε at step 0 [ours]."""
     eps_end: float = 0.05
@@ -114,6 +115,8 @@ class TrainConfig:
             (self.warmup_steps >= 0, f"warmup_steps must be >= 0, got {self.warmup_steps}"),
             (self.target_period > 0, f"target_period must be > 0, got {self.target_period}"),
             (self.sigma0 >= 0, f"sigma0 must be >= 0, got {self.sigma0}"),
+            (self.per_agent_noise in ("batched", "loop"),
+             f"per_agent_noise must be 'batched' or 'loop', got {self.per_agent_noise!r}"),
             (0 <= self.eps_end <= self.eps_start <= 1, f"need 0 <= eps_end <= eps_start <= 1, got "
                                                        f"{self.eps_end}, {self.eps_start}"),
             (self.eps_decay_episodes > 0, f"eps_decay_episodes must be > 0, got {self.eps_decay_episodes}"),
@@ -158,15 +161,21 @@ class QNetwork(nn.Module):
         self.hidden = linear(3 * 64, 128)
         self.out = linear(128, n_actions)
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def forward(self, obs: torch.Tensor, noise_per_row: torch.Generator | None = None) -> torch.Tensor:
+        """obs (B, V, 5) -> Q (B, 5). ``noise_per_row``: give each row its own fresh noise sample, drawn from this
+        generator (``NoisyLinear.forward_per_row``), instead of the layers' shared ε buffers."""
         if obs.dim() != 3 or obs.shape[1:] != (self.vehicles, 5):
             raise ValueError(f"QNetwork expects obs of shape (B, {self.vehicles}, 5), got {tuple(obs.shape)}")
+        if noise_per_row is not None and self.noisy:
+            layer = lambda module, x: module.forward_per_row(x, noise_per_row)  # noqa: E731
+        else:
+            layer = lambda module, x: module(x)  # noqa: E731
         b = obs.shape[0]
-        presence = F.relu(self.presence(obs[:, :, 0]))                   # (B, V) -> (B, 64)
-        position = F.relu(self.position(obs[:, :, 1:3].reshape(b, -1)))  # (B, 2V) -> (B, 64)
-        velocity = F.relu(self.velocity(obs[:, :, 3:5].reshape(b, -1)))  # (B, 2V) -> (B, 64)
-        h = F.relu(self.hidden(torch.cat([presence, position, velocity], dim=1)))  # (B, 192) -> (B, 128)
-        return self.out(h)                                                # (B, 5)
+        presence = F.relu(layer(self.presence, obs[:, :, 0]))                   # (B, V) -> (B, 64)
+        position = F.relu(layer(self.position, obs[:, :, 1:3].reshape(b, -1)))  # (B, 2V) -> (B, 64)
+        velocity = F.relu(layer(self.velocity, obs[:, :, 3:5].reshape(b, -1)))  # (B, 2V) -> (B, 64)
+        h = F.relu(layer(self.hidden, torch.cat([presence, position, velocity], dim=1)))  # (B, 192) -> (B, 128)
+        return layer(self.out, h)                                                # (B, 5)
 
 
 def epsilon(config: TrainConfig, episode: int) -> float:
@@ -183,9 +192,12 @@ def act(q_net: QNetwork, obs: np.ndarray, config: TrainConfig, episode: int, rng
         noise: torch.Generator) -> np.ndarray:
     """Alg. 1 lines 6-7: one action per agent. obs (n_agents, V, 5) -> (n_agents,) int64."""
     x = torch.as_tensor(obs)
+    if q_net.noisy and config.per_agent_noise == "batched":
+        # ξ_i ~ ε: each agent acts on its own noise sample of the shared network, all agents in one pass
+        return q_net(x, noise_per_row=noise).argmax(dim=1).numpy()
     if q_net.noisy:
         actions = []
-        for i in range(len(obs)):  # ξ_i ~ ε: each agent acts on its own noise sample of the shared network
+        for i in range(len(obs)):  # the same, agent by agent: resample the layers' ε, then one forward pass
             reset_noise(q_net, noise)
             actions.append(int(q_net(x[i : i + 1]).argmax()))
         return np.array(actions, dtype=np.int64)
@@ -199,6 +211,11 @@ def td_target(target_net: QNetwork, reward: torch.Tensor, next_obs: torch.Tensor
     """y = r at a terminal s', else r + γ max_a' Q(s', a', ε'; ζ⁻)  (Alg. 1 lines 14-18). -> (B,)"""
     with torch.no_grad():
         return reward + gamma * (1.0 - terminated) * target_net(next_obs).max(dim=1).values
+
+
+def update_target(q_net: QNetwork, target_net: QNetwork) -> None:
+    """ζ⁻ <- ζ: the target network becomes a copy of the online network (Alg. 1 lines 21-23)."""
+    target_net.load_state_dict(q_net.state_dict())
 
 
 def learn(q_net: QNetwork, target_net: QNetwork, optimizer: torch.optim.Optimizer, batch, config: TrainConfig,
@@ -261,8 +278,12 @@ def evaluate(policy, density: str, seeds, env_config: dict | None = None) -> dic
 
 
 # ----- checkpoints and logs -----------------------------------------------------------------------------------
-EPISODE_FIELDS = ["episode", "return", "r_av0", "r_av1", "r_av2", "r_av3", "crashed", "overtakes", "mean_speed",
-                  "cohesion", "steps", "mean_loss", "exploration", "wall_s"]
+def episode_fields(n_agents: int) -> list[str]:
+    """Columns of episodes.csv; r_av<i> is agent i's mean local reward per step."""
+    return ["episode", "return", *(f"r_av{i}" for i in range(n_agents)), "crashed", "overtakes", "mean_speed",
+            "cohesion", "steps", "mean_loss", "exploration", "wall_s"]
+
+
 EVAL_FIELDS = ["episode", "step", "mean_return", "collision_rate", "overtake_rate", "mean_overtakes", "cohesion",
                "mean_speed"]
 
@@ -279,7 +300,10 @@ def save_checkpoint(path: Path, state: dict) -> None:
 
 
 def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
-    """Read a checkpoint; raise CheckpointError if it is corrupt or (given config) from a different run."""
+    """Read a checkpoint; raise CheckpointError if it is missing, corrupt or (given config) from a different run."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no such file: {path}; give the checkpoint.pt of a training run's --out folder")
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as err:  # torch raises many kinds for a damaged file
@@ -336,7 +360,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
     vehicles = env.config["vehicles_count"]
     q_net = QNetwork(vehicles, noisy=noisy, sigma0=config.sigma0)
     target_net = QNetwork(vehicles, noisy=noisy, sigma0=config.sigma0)
-    target_net.load_state_dict(q_net.state_dict())
+    update_target(q_net, target_net)
     if config.optimizer == "adam":  # fused: one kernel for all parameters, 2-3x faster on this CPU
         optimizer = torch.optim.Adam(q_net.parameters(), lr=config.lr, fused=True)
     else:
@@ -348,10 +372,9 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
     episodes_log, evals_log = [], []
     ckpt = out / "checkpoint.pt" if out else None
 
+    fields = episode_fields(n_agents)
     if out:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(asdict(config), indent=2))
-        if ckpt.exists():
+        if ckpt.exists():  # resume; a checkpoint of other settings is refused before anything is written
             state = load_checkpoint(ckpt, config)
             q_net.load_state_dict(state["q_net"])
             target_net.load_state_dict(state["target_net"])
@@ -362,7 +385,9 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
             torch.set_rng_state(state["torch_rng"])
             counters = state["counters"]
             episodes_log, evals_log = state["episodes_log"], state["evals_log"]
-        truncate_csv(out / "episodes.csv", EPISODE_FIELDS, counters["episode"])
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(asdict(config), indent=2))
+        truncate_csv(out / "episodes.csv", fields, counters["episode"])
         truncate_csv(out / "evals.csv", EVAL_FIELDS, counters["episode"])
 
     def checkpoint():
@@ -405,7 +430,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
                 counters["gradient_steps"] += 1
                 seconds["learn"] += clock() - t2
             if counters["step"] % config.target_period == 0:  # lines 21-23: ζ⁻ <- ζ every N⁻ steps
-                target_net.load_state_dict(q_net.state_dict())
+                update_target(q_net, target_net)
             if terminated or truncated:
                 break
         counters["episode"] += 1
@@ -418,7 +443,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
                "wall_s": round(time.perf_counter() - wall0, 3)}
         episodes_log.append(row)
         if out:
-            append_row(out / "episodes.csv", EPISODE_FIELDS, row)
+            append_row(out / "episodes.csv", fields, row)
         if config.eval_every and counters["episode"] % config.eval_every == 0:
             t0 = clock()
             metrics = evaluate(greedy_policy(q_net), config.density, config.eval_seeds, config.env_config)
@@ -435,124 +460,3 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
     bar.close()
     return {"config": config, "episodes": episodes_log, "evals": evals_log, "q_net": q_net, "out_dir": out,
             "seconds": seconds}
-
-
-# ----- command line -------------------------------------------------------------------------------------------
-def parse_seeds(text: str) -> list[int]:
-    """"100-119" -> [100, ..., 119]; "1,5,9" -> [1, 5, 9]."""
-    try:
-        if "-" in text:
-            lo, hi = (int(t) for t in text.split("-"))
-            if hi < lo:
-                raise ValueError
-            return list(range(lo, hi + 1))
-        return [int(t) for t in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seeds must look like 100-119 or 1,5,9; got {text!r}") from None
-
-
-def main_train(argv: list[str] | None = None) -> int:
-    """``python -m platoon train --algo noisynet --density low --episodes 200 --seed 0 --out runs/x``"""
-    defaults = TrainConfig()
-    parser = argparse.ArgumentParser(prog="python -m platoon train", description="Train (NoisyNet-)MADQN; "
-                                     "run the same command again on the same --out folder to resume.")
-    parser.add_argument("--algo", choices=ALGOS, default=defaults.algo)
-    parser.add_argument("--density", choices=list(DENSITIES), default=defaults.density)
-    parser.add_argument("--episodes", type=int, default=defaults.episodes)
-    parser.add_argument("--seed", type=int, default=defaults.seed)
-    parser.add_argument("--out", required=True, help="folder for episodes.csv, evals.csv, checkpoint.pt")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="any other TrainConfig field, e.g. --set lr=1e-3 target_period=200")
-    args = parser.parse_args(argv)
-    values = {"algo": args.algo, "density": args.density, "episodes": args.episodes, "seed": args.seed}
-    for item in args.set:
-        key, sep, text = item.partition("=")
-        if not sep:
-            parser.error(f"--set takes KEY=VALUE items, got {item!r}")
-        try:
-            values[key] = json.loads(text)  # numbers, true/false, lists, {"duration": 20}
-        except ValueError:
-            values[key] = text  # a bare string such as rmsprop
-    try:
-        config = TrainConfig.from_dict(values)
-    except (KeyError, ValueError) as err:
-        parser.error(str(err))
-    result = train(config, args.out)
-    last = result["episodes"][-1]
-    print(f"done: {len(result['episodes'])} episodes, last return {last['return']:.1f}; logs in {args.out}")
-    return 0
-
-
-def main_evaluate(argv: list[str] | None = None) -> int:
-    """``python -m platoon evaluate --checkpoint runs/x/checkpoint.pt --density low --seeds 100-119 --json``"""
-    parser = argparse.ArgumentParser(prog="python -m platoon evaluate", description="Greedy evaluation on held-out "
-                                     "seeds of a checkpoint, the scripted platoon or a random policy.")
-    source = parser.add_mutually_exclusive_group(required=True)
-    source.add_argument("--checkpoint", type=Path)
-    source.add_argument("--policy", choices=["scripted", "random"])
-    parser.add_argument("--density", choices=list(DENSITIES), default="low")
-    parser.add_argument("--seeds", type=parse_seeds, default=parse_seeds("100-119"))
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    args = parser.parse_args(argv)
-    env_config = {}
-    if args.checkpoint:
-        try:
-            state = load_checkpoint(args.checkpoint)
-        except CheckpointError as err:
-            parser.error(str(err))
-        cfg = state["config"]
-        q_net = QNetwork(vehicles=(cfg["env_config"] or {}).get("vehicles_count", 5), noisy=cfg["algo"] == "noisynet",
-                         sigma0=cfg["sigma0"])
-        q_net.load_state_dict(state["q_net"])
-        policy, env_config = greedy_policy(q_net), cfg["env_config"]
-        name = f"{cfg['algo']} ({args.checkpoint})"
-    else:
-        policy = scripted_policy if args.policy == "scripted" else random_policy(0)
-        name = args.policy
-    metrics = evaluate(policy, args.density, args.seeds, env_config)
-    if args.json:
-        print(json.dumps(metrics))
-    else:
-        print(f"{name}, density {args.density}, {len(args.seeds)} episodes:")
-        for k, v in metrics.items():
-            print(f"  {k:15s} {v:.3f}" if isinstance(v, float) else f"  {k:15s} {v}")
-    return 0
-
-
-def bench(argv: list[str] | None = None) -> int:
-    """``python -m platoon bench train``: a training run's wall time vs the same env steps with random actions."""
-    parser = argparse.ArgumentParser(prog="python -m platoon bench train", description=bench.__doc__)
-    parser.add_argument("--algo", choices=ALGOS, default="noisynet")
-    parser.add_argument("--density", choices=list(DENSITIES), default="low")
-    parser.add_argument("--episodes", type=int, default=200)
-    args = parser.parse_args(argv)
-    config = TrainConfig(algo=args.algo, density=args.density, episodes=args.episodes, eval_every=0)
-    start = time.perf_counter()
-    result = train(config, out_dir=None, progress=False)
-    t_train = time.perf_counter() - start
-    steps = sum(row["steps"] for row in result["episodes"])
-    # the same number of env steps, same episode seeds, uniformly random actions, nothing learned
-    env, rng = make_env(config.density, **config.env_config), np.random.default_rng(0)
-    done_steps, start = 0, time.perf_counter()
-    for seed in range(10**9):
-        env.reset(seed=TRAIN_SEED_BASE + seed)
-        while done_steps < steps:
-            _, _, terminated, truncated, _ = env.step(rng.integers(0, len(ACTIONS), env.config["controlled_vehicles"]))
-            done_steps += 1
-            if terminated or truncated:
-                break
-        if done_steps >= steps:
-            break
-    t_env = time.perf_counter() - start
-    print(f"{args.algo}, density {args.density}, {args.episodes} episodes = {steps} env steps "
-          f"({result['episodes'][-1]['steps']} in the last episode), torch threads {config.torch_threads}")
-    print(f"  training run (act + replay + one gradient step per env step): {t_train:7.1f} s "
-          f"({steps / t_train:6.1f} steps/s)")
-    print(f"  the env alone, random actions, same number of steps:          {t_env:7.1f} s "
-          f"({steps / t_env:6.1f} steps/s)")
-    print(f"  ratio training / env alone: {t_train / t_env:.2f}x")
-    sec = result["seconds"]
-    rest = t_train - sum(sec.values())
-    print(f"  inside the training run, per env step (learning from step {config.warmup_steps}): " + ", ".join(
-        f"{k} {v / steps * 1e3:.2f} ms" for k, v in (*sec.items(), ("the rest", rest)) if k != "evaluate"))
-    return 0

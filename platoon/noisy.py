@@ -20,18 +20,19 @@ Decisions (PAPER_NOTES §1):
 - Noise is drawn only by `reset_noise()`, never inside `forward`: the caller resamples before every action and
   before every gradient step (Alg. 1 lines 6, 11-12). Training mode uses μ + σ ⊙ ε; evaluation mode
   (`module.eval()`) uses the mean network μ only.
+- `forward_per_row(x)` is the exception, for acting: it gives each row of a batch (each agent) its own fresh
+  factorised sample in one pass, by the identity (μ_w + σ_w ⊙ b aᵀ) x = μ_w x + b ⊙ (σ_w (a ⊙ x)), and leaves
+  the ε buffers alone.
 - Draw order, so that a caller can reproduce the noise from a seeded generator: factorised draws
   ε_in = randn(p) then ε_out = randn(q); independent draws ε_w = randn(q, p) then ε_b = randn(q).
 
-`python -m platoon bench noise` measures the paper's claim that factorised noise is cheaper to generate.
+`python -m platoon bench noise` (platoon/bench.py) measures the paper's claim that factorised noise is cheaper to
+generate.
 """
 from __future__ import annotations
 
-import argparse
-import functools
 import math
 import numbers
-import timeit
 from dataclasses import dataclass
 
 import torch
@@ -144,6 +145,27 @@ class NoisyLinear(nn.Module):
         bias = self.bias_mu + self.bias_sigma * self.bias_epsilon          # (q,)
         return F.linear(x, weight, bias)
 
+    def forward_per_row(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """x: (B, p) -> (B, q), each row with its own fresh factorised noise sample; the ε buffers are untouched.
+
+        Row i gets ε_w = b_i a_iᵀ, ε_b = b_i with a_i = f(ε_in,i), b_i = f(ε_out,i) (Eq. 4-5), and factorisation
+        turns B noisy weight matrices into two matrix products for the whole batch:
+            (μ_w + σ_w ⊙ b_i a_iᵀ) x_i + μ_b + σ_b ⊙ b_i = μ_w x_i + μ_b + b_i ⊙ (σ_w (a_i ⊙ x_i) + σ_b).
+        Draws ε_in = randn(B, p), then ε_out = randn(B, q). Evaluation mode returns the mean network.
+        """
+        if x.dim() != 2 or x.shape[1] != self.in_features:
+            raise ValueError(f"forward_per_row expects input of shape (B, {self.in_features}), got {tuple(x.shape)}")
+        if not self.training:
+            return F.linear(x, self.weight_mu, self.bias_mu)
+        if not self.factorised:
+            raise ValueError("forward_per_row needs factorised noise; with independent noise call reset_noise() "
+                             "and forward() once per row")
+        like = dict(generator=generator, device=x.device, dtype=x.dtype)
+        a = _sign_sqrt(torch.randn(x.shape[0], self.in_features, **like))   # (B, p)  f(ε_in) per row
+        b = _sign_sqrt(torch.randn(x.shape[0], self.out_features, **like))  # (B, q)  f(ε_out) per row
+        # y_i = μ_w x_i + μ_b + b_i ⊙ (σ_w (a_i ⊙ x_i) + σ_b)
+        return F.linear(x, self.weight_mu, self.bias_mu) + b * F.linear(a * x, self.weight_sigma, self.bias_sigma)
+
     def extra_repr(self) -> str:
         return (f"in_features={self.in_features}, out_features={self.out_features}, "
                 f"sigma0={self.sigma0}, factorised={self.factorised}")
@@ -173,118 +195,3 @@ def mean_abs_sigma(module: nn.Module) -> float:
     with torch.no_grad():
         sigmas = torch.cat([s.abs().flatten() for m in layers for s in (m.weight_sigma, m.bias_sigma)])
         return sigmas.mean().item()
-
-
-# ------------------------------------------------------------------------------------------------------------
-# Benchmark: is factorised noise cheaper to generate? (§2.2, the paper's reason for choosing it)
-# ------------------------------------------------------------------------------------------------------------
-
-# The Q-network of Fig. 3 (PAPER_NOTES §2) with V = 5 observed vehicles: presence, position and velocity
-# branches, the 128-unit layer and the 5 Q-values, as (in_features, out_features).
-QNET_LAYERS = ((5, 64), (10, 64), (10, 64), (192, 128), (128, 5))
-WIDE_LAYERS = ((512, 512),)
-BENCH_BATCHES = (1, 4, 128)  # acting with 1 agent, acting with 4 agents, a training minibatch
-
-
-@torch.no_grad()
-def _reset_and_forward(layers: list[NoisyLinear], inputs: list[torch.Tensor], forward: bool) -> None:
-    """One timed step: resample every layer, and run it on its input when `forward`."""
-    for layer, x in zip(layers, inputs):
-        layer.reset_noise()
-        if forward:
-            layer(x)
-
-
-def _seconds_per_call(fns: dict, repeats: int, target_s: float) -> dict:
-    """Min over `repeats` of the mean time of one call of each fn; one repeat runs about `target_s` seconds.
-
-    The functions take turns within every repeat, so a burst of load on a shared machine hits all of them.
-    """
-    timers = {key: timeit.Timer(fn) for key, fn in fns.items()}
-    numbers = {key: max(1, int(target_s / max(min(t.repeat(repeat=3, number=1)), 1e-9)))
-               for key, t in timers.items()}
-    best = {key: math.inf for key in fns}
-    for _ in range(repeats):
-        for key, timer in timers.items():
-            best[key] = min(best[key], timer.timeit(number=numbers[key]) / numbers[key])
-    return best
-
-
-def _time_layer_set(name: str, sizes, batches, repeats: int, target_s: float) -> list[dict]:
-    """The rows of time_noise() for one set of layers: reset_noise only, then reset + forward per batch."""
-    nets = {fact: [NoisyLinear(p, q, factorised=fact) for p, q in sizes] for fact in (True, False)}
-    rows = []
-    for batch in [None, *batches]:
-        inputs = [torch.randn(batch or 1, p) for p, _ in sizes]  # (batch, p) per layer
-        forward = batch is not None
-        steps = {fact: functools.partial(_reset_and_forward, layers, inputs, forward)
-                 for fact, layers in nets.items()}
-        seconds = _seconds_per_call(steps, repeats, target_s)
-        rows.append(dict(layers=name, batch=batch, factorised_s=seconds[True],
-                         independent_s=seconds[False], ratio=seconds[False] / seconds[True]))
-    return rows
-
-
-def time_noise(layer_sets: dict | None = None, batches=BENCH_BATCHES, repeats: int = 5,
-               target_s: float = 0.02, threads: int = 1, seed: int = 0) -> dict:
-    """Time reset_noise() alone and reset_noise() + forward, factorised vs independent noise.
-
-    layer_sets: name -> sequence of (in_features, out_features); every layer is reset and run on its own input
-    (batch, in_features), as the branches of the Q-network are. Timed in training mode under torch.no_grad(),
-    with torch.set_num_threads(threads) for the duration of the call (restored afterwards).
-    Returns {"threads", "repeats", "rows": [{"layers", "batch" (None: reset_noise only), "factorised_s",
-    "independent_s", "ratio" (independent / factorised)}]}.
-    """
-    if layer_sets is None:
-        layer_sets = {"Q-network (5 layers)": QNET_LAYERS, "512x512": WIDE_LAYERS}
-    for name, value in (("repeats", repeats), ("threads", threads)):
-        _check_size(name, value)
-    if not target_s > 0:
-        raise ValueError(f"target_s must be > 0 seconds, got {target_s!r}")
-    batches = [_check_size("batch", b) for b in batches]
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        with torch.random.fork_rng(devices=[]):  # seeds torch's global generator, restores it afterwards
-            torch.manual_seed(seed)
-            rows = [row for name, sizes in layer_sets.items()
-                    for row in _time_layer_set(name, sizes, batches, repeats, target_s)]
-    finally:
-        torch.set_num_threads(previous_threads)
-    return dict(threads=threads, repeats=repeats, rows=rows)
-
-
-def format_table(result: dict) -> str:
-    """The rows of time_noise() as an aligned text table, times in microseconds."""
-    header = ("layers", "batch", "timed", "factorised µs", "independent µs", "indep/fact")
-    lines = [(r["layers"], "-" if r["batch"] is None else str(r["batch"]),
-              "reset_noise" if r["batch"] is None else "reset+forward",
-              f"{r['factorised_s'] * 1e6:.1f}", f"{r['independent_s'] * 1e6:.1f}", f"{r['ratio']:.2f}")
-             for r in result["rows"]]
-    widths = [max(len(row[i]) for row in [header, *lines]) for i in range(len(header))]
-
-    def fmt(row):  # text columns left-aligned, numbers right-aligned
-        return "  ".join(c.ljust(w) if i < 3 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
-
-    return "\n".join([fmt(header), "  ".join("-" * w for w in widths), *map(fmt, lines)])
-
-
-def bench(argv: list[str]) -> int:
-    """`python -m platoon bench noise [--repeats R] [--target-ms T] [--threads N] [--seed S]`."""
-    parser = argparse.ArgumentParser(
-        prog="python -m platoon bench noise",
-        description="time reset_noise() + forward, factorised vs independent noise")
-    parser.add_argument("--repeats", type=int, default=7, help="repeats per measurement; the minimum is kept")
-    parser.add_argument("--target-ms", type=float, default=50.0, help="length of one repeat in milliseconds")
-    parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads during the benchmark")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the layers' parameters and inputs")
-    args = parser.parse_args(argv)
-    try:
-        result = time_noise(repeats=args.repeats, target_s=args.target_ms / 1000, threads=args.threads,
-                            seed=args.seed)
-    except ValueError as error:
-        parser.error(str(error))
-    print(f"torch {torch.__version__}, {result['threads']} thread(s), min of {result['repeats']} repeats, "
-          "time per call (every layer of the set)")
-    print(format_table(result))
-    return 0

@@ -1,4 +1,6 @@
 """Step 3: the scene, checked against highway-env itself and against hand computation."""
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -87,20 +89,36 @@ def test_hdv_count_per_density(density):
     assert counts == set(range(DENSITIES[density][0], DENSITIES[density][1] + 1))
 
 
-def test_platoon_starts_in_one_lane_within_safety_distance_and_hdvs_ahead_or_beside():
+def test_platoon_starts_in_the_right_lane_with_40_to_50_m_gaps_and_hdvs_ahead_or_beside():
+    """Hand check of the spawn rules on 40 high-density resets (README deviation 8)."""
     env = make_env("high")
-    for seed in range(20):
+    kinds, hdv_speed, hdv_target, gaps_seen = set(), [], [], []
+    for seed in range(40):
         env.reset(seed=seed)
         x = np.array([v.position[0] for v in env.controlled_vehicles])
-        lanes = {v.lane_index[2] for v in env.controlled_vehicles}
-        assert lanes == {env.config["platoon_lane"]}
-        gaps = x[:-1] - x[1:]
-        assert np.all((gaps >= 36.0) & (gaps <= 60.0))  # inside the 36-60 m safety distance
+        # lane 1 is the right lane of two: LANE_RIGHT raises the lane index in highway-env
+        assert {v.lane_index[2] for v in env.controlled_vehicles} == {1}
+        assert [v.speed for v in env.controlled_vehicles] == [25.0] * 4 and x[-1] == 100.0
+        gaps = x[:-1] - x[1:]  # leader first
+        assert np.all((gaps >= 40.0) & (gaps <= 50.0))  # inside the 36-60 m safety distance
+        gaps_seen.extend(gaps)
+        taken = {0: [], 1: list(x)}
         for h in env.hdvs:
-            assert h.position[0] > x[-1]  # ahead of the rear AV
-            if h.lane_index[2] == env.config["platoon_lane"]:
-                assert h.position[0] > x[0]  # never inside the platoon at spawn
-            assert 20.0 <= h.speed <= 30.0 and h.target_speed < env.config["target_speeds"][-1]
+            lane, hx = h.lane_index[2], h.position[0]
+            if 20.0 <= hx - x[0] <= 150.0:
+                kinds.add(("ahead", lane))
+            else:
+                assert lane == 0 and x[-1] <= hx <= x[0]  # beside the platoon, in the other lane
+                kinds.add(("beside", lane))
+            assert all(abs(hx - other) >= 20.0 for other in taken[lane])  # 20 m spawn gap within a lane
+            taken[lane].append(hx)
+            hdv_speed.append(h.speed)
+            hdv_target.append(h.target_speed)
+    assert kinds == {("ahead", 0), ("ahead", 1), ("beside", 0)}
+    # uniform draws over their whole ranges: HDV speed 20-30 m/s, target 20-25 m/s, gap 40-50 m
+    for values, lo, hi in ((hdv_speed, 20.0, 30.0), (hdv_target, 20.0, 25.0), (gaps_seen, 40.0, 50.0)):
+        span = hi - lo
+        assert lo <= min(values) < lo + 0.1 * span and hi - 0.1 * span < max(values) <= hi
 
 
 def test_truncated_after_100_steps():
@@ -161,7 +179,8 @@ def test_reward_terms_match_hand_computation():
             assert info["rewards"]["r_f"][i] == 0.0
         else:
             dx = avs[i - 1].position[0] - av.position[0]
-            assert info["rewards"]["r_f"][i] == pytest.approx(following_reward(dx, True))
+            same = avs[i - 1].lane_index[2] == av.lane_index[2]
+            assert info["rewards"]["r_f"][i] == pytest.approx(following_reward(dx, same))
         total = (rc.weights[0] * 0 + rc.weights[1] * info["rewards"]["r_os"][i]
                  + rc.weights[2] * info["rewards"]["r_h"][i] + rc.weights[3] * info["rewards"]["r_f"][i])
         assert info["rewards"]["total"][i] == pytest.approx(total)
@@ -311,3 +330,211 @@ def test_reward_config_from_dict_changes_the_headway_term():
     assert np.all(info["rewards"]["r_h"] <= 0.0)  # min(0, log(...)): a penalty only
     with pytest.raises(TypeError, match="RewardConfig"):
         make_env("low", reward=3)
+
+
+# ---- hand-built scenes: the oracle is hand computation (Eq. 1, Eq. 9-13) or highway-env itself ----
+
+def place(env, vehicle, x, lane, speed, heading=0.0):
+    """Put a vehicle on lane `lane` at longitudinal x, driving straight at `speed` (kept as its target)."""
+    index = ("0", "1", lane)
+    vehicle.lane_index = vehicle.target_lane_index = index
+    vehicle.lane = env.road.network.get_lane(index)
+    vehicle.position = vehicle.lane.position(x, 0.0)
+    vehicle.heading, vehicle.speed, vehicle.target_speed = heading, speed, speed
+    if isinstance(vehicle, penv.IDMVehicle):
+        vehicle.enable_lane_change = False
+
+
+def scene(env, avs, hdvs, seed=0):
+    """Reset, then place the 4 AVs and len(hdvs) HDVs at (x, lane, speed); HDVs left over park 5 km ahead."""
+    env.reset(seed=seed)
+    for av, spec in zip(env.controlled_vehicles, avs, strict=True):
+        place(env, av, *spec)
+    while len(env.hdvs) < len(hdvs):
+        extra = penv.IDMVehicle(env.road, [0.0, 0.0], speed=20.0)
+        env.hdvs.append(extra)
+        env.road.vehicles.append(extra)
+    for k, h in enumerate(env.hdvs):
+        place(env, h, *(hdvs[k] if k < len(hdvs) else (5000.0 + 100 * k, 0, 20.0)))
+    return env
+
+
+def hand_total(v, d, dx, same_lane, crashed=False):
+    """Eq. 13 with Eq. 9-12 written out (PAPER_NOTES §3 decisions), for one agent."""
+    r_os = min(max((v - 20.0) / 10.0, 0.0), 1.0)
+    r_h = math.log(min(max(d, 0.1), 150.0) / (1.2 * v)) if v > 0 else 0.0
+    r_f = (0.3 * 0.25 * abs(dx) / 36.0 if abs(dx) <= 60.0 else 0.0) + (0.21 if same_lane else 0.0)
+    return -200.0 * crashed + r_os + 4 * r_h + 5 * r_f
+
+
+# lane 1: AV3 180, AV2 220, HDV1 250, AV0 330, HDV2 490 (160 m ahead of AV0: out of range)
+# lane 0: HDV0 200, AV1 260
+SNAPSHOT = {
+    "av_x": np.array([330.0, 260.0, 220.0, 180.0]), "av_lane": np.array([1, 0, 1, 1]),
+    "av_speed": np.array([30.0, 25.0, 20.0, 22.0]), "av_crashed": np.zeros(4, bool),
+    "hdv_x": np.array([200.0, 250.0, 490.0]), "hdv_lane": np.array([0, 1, 1]),
+}
+# by hand: nearest vehicle ahead in the own lane within 150 m, centre to centre
+SNAPSHOT_D = [np.inf, np.inf, 250.0 - 220.0, 220.0 - 180.0]
+# by hand: immediate front/rear vehicle in the own and the adjacent lane, AVs only
+SNAPSHOT_NB = [[1], [0], [1, 3], [2]]
+
+
+def test_agent_terms_on_a_hand_made_snapshot():
+    """Hand computation: d_headway, r_f (predecessor's lane, 60 m window, leader 0), local reward (Eq. 1)."""
+    r = make_env("low")._agent_terms(SNAPSHOT)
+    np.testing.assert_array_equal(r["d_headway"], SNAPSHOT_D)
+    # r_f: AV1 70 m behind AV0 in the other lane -> 0; AV2 40 m behind AV1, other lane; AV3 40 m behind AV2, same lane
+    np.testing.assert_allclose(r["r_f"], [0.0, 0.0, 0.3 * 0.25 * 40 / 36, 0.3 * 0.25 * 40 / 36 + 0.21], rtol=1e-12)
+    same = [False, False, False, True]
+    dx = [np.inf, 70.0, 40.0, 40.0]
+    total = [hand_total(v, d, x, s) for v, d, x, s in zip(SNAPSHOT["av_speed"], SNAPSHOT_D, dx, same)]
+    np.testing.assert_allclose(r["total"], total, rtol=1e-12)
+    local = [np.mean([total[j] for j in [i, *SNAPSHOT_NB[i]]]) for i in range(4)]
+    np.testing.assert_allclose(r["local"], local, rtol=1e-12)
+
+
+def test_close_neighbours_include_the_adjacent_lane_only():
+    """Hand computation: the hand-made snapshot, and a 3-lane road where lanes 0 and 2 are not adjacent."""
+    x = np.concatenate([SNAPSHOT["av_x"], SNAPSHOT["hdv_x"]])
+    lane = np.concatenate([SNAPSHOT["av_lane"], SNAPSHOT["hdv_lane"]])
+    assert penv.PlatoonOvertakingEnv.close_neighbours(x, lane, 4) == SNAPSHOT_NB
+    # AV0 lane 0 at 100, AV1 lane 2 at 90, AV2 lane 1 at 50, AV3 lane 0 at 0
+    nb = penv.PlatoonOvertakingEnv.close_neighbours(np.array([100.0, 90.0, 50.0, 0.0]), np.array([0, 2, 1, 0]), 4)
+    assert nb == [[2, 3], [2], [0, 1, 3], [0, 2]]
+
+
+def test_step_rewards_follow_lanes_and_neighbours_of_a_placed_scene():
+    """Hand computation on a scene placed after reset and stepped with IDLE (Eq. 1, Eq. 12's same-lane case)."""
+    # AV0 lane 1 at 330, AV1 lane 0 at 260, AV2 lane 1 at 220, AV3 lane 1 at 180, HDV lane 0 at 200; all 25 m/s
+    env = scene(make_env("low"), [(330.0, 1, 25.0), (260.0, 0, 25.0), (220.0, 1, 25.0), (180.0, 1, 25.0)],
+                [(200.0, 0, 25.0)])
+    _, reward, terminated, _, info = env.step([IDLE] * 4)
+    avs, hdv = env.controlled_vehicles, env.hdvs[0]
+    assert not terminated and [v.lane_index[2] for v in avs] == [1, 0, 1, 1] and hdv.lane_index[2] == 0
+    x = [v.position[0] for v in avs]
+    np.testing.assert_allclose(x, [355.0, 285.0, 245.0, 205.0])  # 25 m/s for 1 s
+    assert x[3] < hdv.position[0] < x[1]
+    np.testing.assert_allclose(info["rewards"]["r_f"], [0.0, 0.0, 0.3 * 0.25 * 40 / 36, 0.3 * 0.25 * 40 / 36 + 0.21])
+    d = [np.inf, np.inf, x[0] - x[2], x[2] - x[3]]
+    same = [False, False, False, True]
+    dx = [np.inf, x[0] - x[1], x[1] - x[2], x[2] - x[3]]
+    total = [hand_total(v.speed, *args) for v, *args in zip(avs, d, dx, same)]
+    np.testing.assert_allclose(info["rewards"]["total"], total, rtol=1e-9)
+    # V_i by hand: AV0 {AV2 behind, AV1 behind in lane 0}; AV1 {AV0 ahead, AV2 behind in lane 1}
+    # AV2 {AV0 ahead, AV3 behind, AV1 ahead in lane 0}; AV3 {AV2 ahead; lane 0 ahead is the HDV}
+    groups = [[0, 1, 2], [1, 0, 2], [2, 0, 1, 3], [3, 2]]
+    local = [np.mean([total[j] for j in g]) for g in groups]
+    np.testing.assert_allclose(info["agents_rewards"], local, rtol=1e-9)
+    assert reward == pytest.approx(np.mean(local))
+
+
+def test_one_decision_per_second_simulated_at_5_hz(monkeypatch):
+    """Hand computation: 5 road steps of 0.2 s per env step; 25 m/s for 1 s moves an AV 25 m."""
+    env = scene(make_env("low"), [(400.0, 1, 25.0), (350.0, 1, 25.0), (300.0, 1, 25.0), (250.0, 1, 25.0)], [])
+    dts = []
+    road_step = penv.PlatoonRoad.step
+    monkeypatch.setattr(penv.PlatoonRoad, "step", lambda road, dt: (dts.append(dt), road_step(road, dt)))
+    env.step([IDLE] * 4)
+    assert dts == pytest.approx([0.2] * 5)
+    np.testing.assert_allclose([v.position[0] for v in env.controlled_vehicles], [425.0, 375.0, 325.0, 275.0])
+
+
+def test_100_step_limit_is_a_truncation_not_a_termination():
+    """Hand count: 100 crash-free IDLE decisions (HDVs parked far ahead) end truncated, never terminated."""
+    env = scene(make_env("low"), [(400.0, 1, 25.0), (350.0, 1, 25.0), (300.0, 1, 25.0), (250.0, 1, 25.0)], [])
+    for t in range(1, 101):
+        _, _, terminated, truncated, info = env.step([IDLE] * 4)
+        assert not terminated and not info["crashed"] and truncated == (t == 100)
+
+
+def test_crash_of_the_rear_av_alone_ends_the_episode_and_hdv_crashes_do_not():
+    """Hand-placed overlaps: any AV crash terminates; a crash between two HDVs does not."""
+    avs = [(400.0, 1, 25.0), (350.0, 1, 25.0), (300.0, 1, 25.0), (250.0, 1, 25.0)]
+    env = scene(make_env("low"), avs, [(251.0, 1, 25.0)])  # an HDV on top of the rear AV
+    _, _, terminated, truncated, info = env.step([IDLE] * 4)
+    assert terminated and not truncated and info["agents_terminated"] == (False, False, False, True)
+    env = scene(make_env("low"), avs, [(150.0, 0, 25.0), (151.0, 0, 25.0)])  # two HDVs on top of each other
+    _, _, terminated, _, info = env.step([IDLE] * 4)
+    assert all(h.crashed for h in env.hdvs) and not terminated and not info["crashed"]
+
+
+def test_faster_and_slower_step_through_20_25_30():
+    """highway-env's MDPVehicle is the oracle: from 25 m/s FASTER sets 30, SLOWER 20, and 30 is the top."""
+    avs = [(400.0, 1, 25.0), (350.0, 1, 25.0), (300.0, 1, 25.0), (250.0, 1, 25.0)]
+    env = scene(make_env("low"), avs, [])
+    for av in env.controlled_vehicles:
+        np.testing.assert_array_equal(av.target_speeds, [20.0, 25.0, 30.0])
+    env.step([penv.FASTER, penv.FASTER, penv.SLOWER, IDLE])
+    assert [av.target_speed for av in env.controlled_vehicles] == [30.0, 30.0, 20.0, 25.0]
+    for _ in range(3):
+        env.step([penv.FASTER] * 4)
+    assert [av.target_speed for av in env.controlled_vehicles] == [30.0] * 4
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_observation_by_hand(fast):
+    """Hand computation: nearest 4 by |dx| (behind too), relative, x/150 m, y/8 m, v/80 m/s; ego row absolute."""
+    # ego AV3 lane 1 at 100; AV2 140, AV1 200, AV0 245 (145 m ahead) in lane 1; HDVs at 120 (lane 0, heading
+    # 0.1 rad, 20 m/s) and 70 (lane 1, behind)
+    env = scene(make_env("low", fast_observation=fast), [(245.0, 1, 25.0), (200.0, 1, 24.0), (140.0, 1, 26.0),
+                                                         (100.0, 1, 25.0)], [(120.0, 0, 20.0, 0.1), (70.0, 1, 22.0)])
+    obs = env.observation_type.observe()[3]
+    vx, vy = 20 * math.cos(0.1), 20 * math.sin(0.1)
+    expected = [
+        [1, 100 / 150, 4 / 8, 25 / 80, 0],                   # ego: absolute
+        [1, 20 / 150, -4 / 8, (vx - 25) / 80, vy / 80],      # HDV 20 m ahead in the other lane
+        [1, -30 / 150, 0, (22 - 25) / 80, 0],                # HDV 30 m behind
+        [1, 40 / 150, 0, (26 - 25) / 80, 0],                 # AV2
+        [1, 100 / 150, 0, (24 - 25) / 80, 0],                # AV1; AV0 at 145 m is the 6th vehicle: left out
+    ]
+    np.testing.assert_allclose(obs, expected, atol=1e-6)
+    # the leader's ego row: x = 245 m is clipped to 1 (absolute, normalised by 150 m)
+    assert env.observation_type.observe()[0, 0, 1] == 1.0
+
+
+def test_swept_near_miss_is_still_checked_like_road_step():
+    """highway-env's Road.step is the oracle on a pair inside the swept pre-check only (10 m apart, closing 30 m/s)."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    impacts = []
+    for step in (penv.PlatoonRoad.step, Road.step):
+        road = penv.PlatoonRoad(network=penv.RoadNetwork.straight_road_network(2))
+        rear = Vehicle(road, [0.0, 0.0], speed=30.0)
+        front = Vehicle(road, [16.0, 0.0], speed=0.0)
+        road.vehicles = [rear, front]
+        step(road, 0.2)  # after the move 10 m apart: > half diagonals (5.4 m), < 5.4 m + 30 m/s * 0.2 s
+        impacts.append((rear.impact, front.impact))
+    assert impacts[1][0] is not None  # highway-env does see the coming impact
+    for ours, theirs in zip(*impacts):
+        np.testing.assert_array_equal(ours, theirs)
+
+
+def test_overtake_counts_hdvs_that_started_ahead_of_the_rear_av_and_are_behind_every_av():
+    """Hand counts: an HDV beside the platoon at spawn counts once behind every AV; one that started behind
+    or is passed by only some AVs does not."""
+    env = make_env("low")
+    seed = next(s for s in range(100) if env.reset(seed=s) and  # an HDV spawned beside the platoon
+                any(h.position[0] < env.controlled_vehicles[0].position[0] for h in env.hdvs))
+    _, info = env.reset(seed=seed)
+    assert info["hdvs_to_pass"] == info["n_hdv"]  # all ahead of the rear AV: beside or ahead of the leader
+    avs = env.controlled_vehicles
+    av_start = [v.position[0] for v in avs]
+    k = next(k for k, h in enumerate(env.hdvs) if h.position[0] < av_start[0])
+    started_ahead_of = [env.hdvs[k].position[0] > x for x in av_start]  # per AV, by hand
+    for j, h in enumerate(env.hdvs):  # the others far ahead, never passed
+        if j != k:
+            place(env, h, 3000.0 + 100 * j, 0, 25.0)
+    place(env, env.hdvs[k], (av_start[1] + av_start[2]) / 2, 0, 25.0)  # between AV1 and AV2, other lane
+    _, _, _, _, info = env.step([IDLE] * 4)
+    assert info["overtakes"] == 0
+    assert info["overtakes_per_av"].tolist() == [int(a) for a in started_ahead_of[:2]] + [0, 0]
+    place(env, env.hdvs[k], avs[-1].position[0] - 30.0, 0, 25.0)  # behind every AV
+    _, _, _, _, info = env.step([IDLE] * 4)
+    assert info["overtakes"] == 1 and info["overtakes_per_av"].tolist() == [int(a) for a in started_ahead_of]
+    # HDVs that start behind the platoon (150-200 m behind the leader): nothing to pass, no overtake
+    env = make_env("low", hdv_ahead=[-200.0, -150.0], hdv_beside_share=0.0)
+    _, info = env.reset(seed=0)
+    assert all(h.position[0] < env.controlled_vehicles[-1].position[0] for h in env.hdvs)
+    _, _, _, _, info = env.step([IDLE] * 4)
+    assert info["hdvs_to_pass"] == 0 and info["overtakes"] == 0 and info["overtakes_per_av"].tolist() == [0] * 4

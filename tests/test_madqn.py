@@ -9,7 +9,7 @@ from torch import nn
 
 from platoon import madqn
 from platoon.madqn import CheckpointError, QNetwork, TrainConfig, epsilon, td_target, train
-from platoon.noisy import NoisyLinear
+from platoon.noisy import NoisyLinear, reset_noise
 from platoon.replay import Batch
 
 TINY = dict(episodes=4, warmup_steps=20, batch_size=16, buffer_capacity=1_000, target_period=7, eval_every=2,
@@ -47,26 +47,80 @@ def test_each_branch_reads_its_own_columns():
     assert seen["velocity"][0].tolist() == [3, 4, 8, 9, 13, 14, 18, 19, 23, 24]
 
 
-def test_noisynet_acting_gives_each_agent_a_fresh_noise_sample(monkeypatch):
+def _np_noisy_forward(net, obs, noise):
+    """Oracle: the Fig. 3 network in numpy, with explicit noisy weights W = μ + σ ⊙ outer(f(ε_out), f(ε_in))."""
+    f = lambda e: np.sign(e) * np.sqrt(np.abs(e))  # noqa: E731
+    relu = lambda v: np.maximum(v, 0.0)  # noqa: E731
+
+    def layer(module, x, eps_in, eps_out):
+        w = module.weight_mu.detach().numpy() + module.weight_sigma.detach().numpy() * np.outer(f(eps_out), f(eps_in))
+        b = module.bias_mu.detach().numpy() + module.bias_sigma.detach().numpy() * f(eps_out)
+        return w @ x + b
+
+    x = np.asarray(obs, dtype=np.float64)
+    inputs = {"presence": x[:, 0], "position": x[:, 1:3].reshape(-1), "velocity": x[:, 3:5].reshape(-1)}
+    h = np.concatenate([relu(layer(getattr(net, k), v, *noise[k])) for k, v in inputs.items()])
+    h = relu(layer(net.hidden, h, *noise["hidden"]))
+    return layer(net.out, h, *noise["out"])
+
+
+def test_batched_acting_gives_each_agent_its_own_noisy_network():
+    """Oracle: each agent's Q-values from its own explicit noisy weight matrices, built in numpy."""
+    torch.manual_seed(0)
+    net = QNetwork(noisy=True)
+    obs = np.random.default_rng(0).random((4, 5, 5)).astype(np.float32)
+    buffers = [b.clone() for b in net.buffers()]
+    q = net(torch.as_tensor(obs), noise_per_row=torch.Generator().manual_seed(3)).detach().numpy()
+    assert all(torch.equal(a, b) for a, b in zip(buffers, net.buffers()))  # the ε buffers are left alone
+    # forward_per_row draws, layer by layer in forward order, ε_in = randn(B, p) then ε_out = randn(B, q)
+    g, draws = torch.Generator().manual_seed(3), {}
+    for name in ("presence", "position", "velocity", "hidden", "out"):
+        layer = getattr(net, name)
+        draws[name] = (torch.randn(4, layer.in_features, generator=g).numpy().astype(np.float64),
+                       torch.randn(4, layer.out_features, generator=g).numpy().astype(np.float64))
+    for i in range(4):
+        mine = {k: (e_in[i], e_out[i]) for k, (e_in, e_out) in draws.items()}
+        np.testing.assert_allclose(q[i], _np_noisy_forward(net, obs[i], mine), rtol=1e-4, atol=1e-5)
+    actions = madqn.act(net, obs, TrainConfig(), 0, None, torch.Generator().manual_seed(3))
+    assert actions.tolist() == q.argmax(axis=1).tolist()
+
+
+def test_each_agents_noise_is_independent_and_distributed_as_the_loop():
+    """Same observation for 4 agents: batched Q-values are uncorrelated across agents and distributed as the
+    loop's (one reset_noise + forward per agent), by a two-sample Kolmogorov-Smirnov test."""
+    from scipy.stats import ks_2samp
+
+    torch.manual_seed(1)
+    net = QNetwork(noisy=True)
+    obs = torch.as_tensor(np.random.default_rng(1).random((1, 5, 5)).astype(np.float32)).expand(4, 5, 5)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        batched = np.stack([net(obs, noise_per_row=g)[:, 0].numpy() for _ in range(800)])  # (800, 4 agents)
+        looped = []
+        for _ in range(800):
+            reset_noise(net, g)
+            looped.append(net(obs[:1])[0, 0].item())
+    corr = np.corrcoef(batched.T)[np.triu_indices(4, 1)]
+    assert np.abs(corr).max() < 0.15, corr  # independent draws: no correlation between agents
+    assert batched.std(axis=0).min() > 0.01  # and real noise
+    for agent in range(4):
+        assert ks_2samp(batched[:, agent], looped).pvalue > 1e-3
+
+
+def test_loop_acting_resamples_the_layers_once_per_agent(monkeypatch):
+    """Oracle: the same generator, agent by agent by hand: reset_noise, then the noisy network's argmax."""
     calls = []
     real = madqn.reset_noise
     monkeypatch.setattr(madqn, "reset_noise", lambda m, g=None: calls.append(real(m, g)))
     net = QNetwork(noisy=True)
-    before = net.out.weight_epsilon.clone()
-    obs = np.zeros((4, 5, 5), dtype=np.float32)
-    actions = madqn.act(net, obs, TrainConfig(), 0, None, torch.Generator().manual_seed(3))
+    obs = np.random.default_rng(2).random((4, 5, 5)).astype(np.float32)
+    actions = madqn.act(net, obs, TrainConfig(per_agent_noise="loop"), 0, None, torch.Generator().manual_seed(3))
     assert len(calls) == 4  # one sample ξ_i per agent (Alg. 1 line 6)
-    assert not torch.equal(before, net.out.weight_epsilon)
-    # oracle: the same generator, agent by agent: resample, then the greedy action of the noisy network
     g, expected = torch.Generator().manual_seed(3), []
     for i in range(4):
         real(net, g)
         expected.append(int(net(torch.as_tensor(obs[i : i + 1])).argmax()))
     assert actions.tolist() == expected
-    # with noise, identical observations get different greedy actions across draws
-    gen = torch.Generator().manual_seed(1)
-    seen = {int(a) for _ in range(20) for a in madqn.act(net, obs, TrainConfig(), 0, None, gen)}
-    assert len(seen) > 1
 
 
 def test_madqn_epsilon_reaches_its_floor_on_schedule():
@@ -113,13 +167,129 @@ def test_learn_minimises_the_squared_td_error():
     assert last < 0.1 * loss
 
 
-def test_target_copied_every_n_steps(monkeypatch):
+def test_learn_resamples_online_then_target_noise_and_scales_the_reward():
+    """Oracle: Eq. 8 by hand, with the online and then the target network resampled from the same generator
+    (Alg. 1 lines 11-12) and the reward multiplied by reward_scale."""
+    torch.manual_seed(0)
+    cfg = TrainConfig(gamma=0.9)  # NoisyNet, reward_scale 0.01
+    q_net, target = QNetwork(noisy=True), QNetwork(noisy=True)
+    madqn.update_target(q_net, target)
+    g = torch.Generator().manual_seed(0)
+    batch = Batch(torch.rand(8, 5, 5), torch.randint(0, 5, (8,)), 100 * torch.rand(8), torch.rand(8, 5, 5),
+                  torch.tensor([0.0, 1.0] * 4))
+    stale = [b.clone() for b in target.buffers()]
+    by_hand = torch.Generator().manual_seed(5)
+    reset_noise(q_net, by_hand)
+    reset_noise(target, by_hand)
+    with torch.no_grad():
+        y = batch.reward * 0.01 + 0.9 * (1 - batch.terminated) * target(batch.next_obs).max(1).values
+        expected = ((y - q_net(batch.obs)[torch.arange(8), batch.action]) ** 2).mean().item()
+        for b, old in zip(target.buffers(), stale):  # put the stale noise back
+            b.copy_(old)
+    opt = torch.optim.SGD(q_net.parameters(), lr=0.0)
+    g = torch.Generator().manual_seed(5)
+    assert madqn.learn(q_net, target, opt, batch, cfg, g) == pytest.approx(expected, rel=1e-5)
+
+
+def test_learn_clips_the_gradient_norm():
+    """Oracle: plain SGD with lr 1 moves the parameters by exactly the clipped gradient, of norm grad_clip."""
+    torch.manual_seed(0)
+    cfg = TrainConfig(algo="madqn", reward_scale=1.0, grad_clip=0.5)
+    q_net, target = QNetwork(noisy=False), QNetwork(noisy=False)
+    batch = Batch(torch.rand(8, 5, 5), torch.randint(0, 5, (8,)), 1e3 * torch.ones(8), torch.rand(8, 5, 5),
+                  torch.zeros(8))
+    before = torch.cat([p.detach().flatten().clone() for p in q_net.parameters()])
+    madqn.learn(q_net, target, torch.optim.SGD(q_net.parameters(), lr=1.0), batch, cfg, None)
+    step = torch.cat([p.detach().flatten() for p in q_net.parameters()]) - before
+    assert step.norm().item() == pytest.approx(0.5, rel=1e-4)  # the raw gradient norm is in the thousands
+
+
+def test_update_target_copies_online_into_target():
+    """ζ⁻ <- ζ: afterwards the target holds the online parameters, and the online network is unchanged."""
+    q_net, target = QNetwork(noisy=True), QNetwork(noisy=True)
+    online = {k: v.clone() for k, v in q_net.state_dict().items()}
+    assert not torch.equal(q_net.hidden.weight_mu, target.hidden.weight_mu)
+    madqn.update_target(q_net, target)
+    for name, value in target.named_parameters():
+        assert torch.equal(value, online[name]) and torch.equal(q_net.get_parameter(name), online[name])
+
+
+def test_target_copied_from_the_online_network_every_n_steps(monkeypatch):
+    """A spy on update_target: called once at the start and every N⁻ = 7 env steps, always online -> target."""
     copies = []
-    real = QNetwork.load_state_dict
-    monkeypatch.setattr(QNetwork, "load_state_dict", lambda self, sd, *a, **k: (copies.append(1), real(self, sd))[1])
+    real = madqn.update_target
+    monkeypatch.setattr(madqn, "update_target", lambda q, t: (copies.append((q, t)), real(q, t)))
     result = train(TrainConfig(**{**TINY, "eval_every": 0}), progress=False)
     steps = sum(r["steps"] for r in result["episodes"])
-    assert copies and len(copies) == 1 + steps // 7  # the initial copy, then one every N⁻ = 7 steps
+    assert len(copies) == 1 + steps // 7
+    assert all(q is result["q_net"] and t is not q for q, t in copies)
+
+
+def checkpoint_of(tmp_path, **overrides):
+    config = TrainConfig(**{**TINY, "eval_every": 0, **overrides})
+    result = train(config, tmp_path, progress=False)
+    return config, result, torch.load(tmp_path / "checkpoint.pt", weights_only=False), rows(tmp_path / "episodes.csv")
+
+
+def test_replay_holds_crashes_as_terminal_and_time_limits_as_not(tmp_path):
+    """Oracle: episodes.csv (steps, crashed): only the 4 transitions of a crash step are terminal; the stored
+    rewards are the env's unscaled local rewards, whose mean over agents sums to the logged return."""
+    config, _, state, log = checkpoint_of(tmp_path, algo="madqn", episodes=8, env_config={"duration": 12},
+                                          warmup_steps=10_000)
+    crashed = [int(r["crashed"]) for r in log]
+    assert 0 < sum(crashed) < len(log)  # both endings occur in this run
+    replay, start = state["replay"], 0
+    for r in log:
+        n = 4 * int(r["steps"])
+        terminal = replay["terminated"][start : start + n]
+        assert terminal[:-4].sum() == 0
+        assert terminal[-4:].tolist() == [bool(int(r["crashed"]))] * 4
+        rewards = replay["reward"][start : start + n].reshape(-1, 4)
+        assert rewards.mean(axis=1).sum() == pytest.approx(float(r["return"]), rel=1e-4, abs=1e-3)
+        start += n
+    assert start == replay["size"]
+
+
+def test_warm_up_then_one_gradient_step_per_env_step_with_the_configured_optimiser(tmp_path):
+    """Oracle: episodes.csv's step count minus warmup_steps; the optimiser's own state for lr and kind."""
+    for kind, cls in (("adam", torch.optim.Adam), ("rmsprop", torch.optim.RMSprop)):
+        config, _, state, log = checkpoint_of(tmp_path / kind, optimizer=kind, lr=3e-4)
+        steps = sum(int(r["steps"]) for r in log)
+        assert state["counters"]["gradient_steps"] == steps - config.warmup_steps > 0
+        assert state["optimizer"]["param_groups"][0]["lr"] == 3e-4
+        assert set(state["optimizer"]["param_groups"][0]) >= set(cls(QNetwork().parameters(), lr=1).defaults)
+        assert state["replay"]["capacity"] == config.buffer_capacity
+    assert "momentum" in cls(QNetwork().parameters(), lr=1).defaults  # rmsprop's groups differ from adam's
+
+
+def test_training_episodes_use_their_own_env_seeds(monkeypatch):
+    """Episode e of training seed s runs on env seed 1e6 + 1e4 s + e (by hand); the evaluations on eval_seeds."""
+    seen = []
+    cls = madqn.make_env("low").__class__
+    real = cls.reset
+    monkeypatch.setattr(cls, "reset", lambda self, seed=None, options=None: (seen.append(seed), real(self, seed=seed))[1])
+    train(TrainConfig(**{**TINY, "seed": 3, "eval_every": 2}), progress=False)
+    seen = [s for s in seen if s is not None]  # highway-env's constructor resets once without a seed
+    assert seen == [1_030_000, 1_030_001, 100, 1_030_002, 1_030_003, 100]
+
+
+def test_network_is_built_from_the_config_sigma0():
+    """σ_w = σ0/√p at initialisation (Fortunato §3.2), with the config's σ0, before any learning."""
+    result = train(TrainConfig(**{**TINY, "sigma0": 0.3, "warmup_steps": 10_000, "eval_every": 0}), progress=False)
+    net = result["q_net"]
+    assert torch.allclose(net.presence.weight_sigma, torch.full((64, 5), 0.3 / 5**0.5))
+    assert torch.allclose(net.hidden.bias_sigma, torch.full((128,), 0.3 / 192**0.5))
+
+
+def test_greedy_policy_uses_the_mean_network():
+    """Oracle: the numpy network with zero noise (W = μ); the net is left in training mode."""
+    torch.manual_seed(0)
+    net = QNetwork(noisy=True)
+    obs = np.random.default_rng(0).random((4, 5, 5)).astype(np.float32)
+    zero = {n: (np.zeros(getattr(net, n).in_features), np.zeros(getattr(net, n).out_features))
+            for n in ("presence", "position", "velocity", "hidden", "out")}
+    expected = [int(np.argmax(_np_noisy_forward(net, o, zero))) for o in obs]
+    assert madqn.greedy_policy(net)(None, obs).tolist() == expected and net.training
 
 
 def test_same_seed_same_log_other_seed_differs():
@@ -157,13 +327,94 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, alg
     assert len(rows(tmp_path / "whole" / "episodes.csv")) == 4 and len(rows(tmp_path / "whole" / "evals.csv")) == 2
 
 
-def test_corrupt_or_mismatching_checkpoint_is_refused(tmp_path):
+def snapshot(folder):
+    return {f.name: f.read_bytes() for f in sorted(folder.iterdir())}
+
+
+def test_corrupt_missing_or_mismatching_checkpoint_is_refused_and_changes_nothing(tmp_path):
+    """A refused resume leaves every file of the folder byte for byte as it was (config.json included)."""
     train(TrainConfig(**{**TINY, "episodes": 2}), tmp_path, progress=False)
+    before = snapshot(tmp_path)
     with pytest.raises(CheckpointError, match="different run.*lr"):
         train(TrainConfig(**{**TINY, "lr": 1e-2}), tmp_path, progress=False)
+    assert snapshot(tmp_path) == before
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    before = snapshot(tmp_path)
     with pytest.raises(CheckpointError, match="corrupt"):
         train(TrainConfig(**TINY), tmp_path, progress=False)
+    assert snapshot(tmp_path) == before
+    with pytest.raises(CheckpointError, match="no such file"):
+        madqn.load_checkpoint(tmp_path / "nothing.pt")
+
+
+def one_line_error(capsys, argv):
+    from platoon.__main__ import main
+
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_cli_errors_are_one_line_and_a_refused_resume_writes_nothing(tmp_path, capsys):
+    from platoon.__main__ import main
+
+    out = tmp_path / "run"
+    tiny = ["--episodes", "1", "--out", str(out), "--set", "warmup_steps=5", "batch_size=8", "eval_every=0",
+            'env_config={"duration": 3}']
+    assert main(["train", *tiny]) == 0
+    before = snapshot(out)
+    err = one_line_error(capsys, ["train", *tiny, "lr=0.1"])
+    assert "different run" in err and "lr" in err and "--out" in err
+    assert snapshot(out) == before
+    assert "no such file" in one_line_error(capsys, ["evaluate", "--checkpoint", str(tmp_path / "none.pt")])
+    (tmp_path / "bad.pt").write_bytes(b"junk")
+    assert "corrupt" in one_line_error(capsys, ["evaluate", "--checkpoint", str(tmp_path / "bad.pt")])
+    assert "valid keys" in one_line_error(capsys, ["train", "--out", str(tmp_path / "x"), "--set", "learning_rate=1"])
+    assert "invalid choice" in one_line_error(capsys, ["train", "--out", str(tmp_path / "x"), "--density", "rush"])
+    assert "valid keys" in one_line_error(capsys, ["train", "--out", str(tmp_path / "x"), "--set",
+                                                   'env_config={"densty": "low"}'])
+    assert "valid keys here" in one_line_error(capsys, ["evaluate", "--policy", "random", "--set", "lr=1"])
+    assert not (tmp_path / "x").exists()
+
+
+def test_evaluate_defaults_to_the_checkpoints_density_and_env_config(tmp_path, capsys):
+    """Oracle: madqn.evaluate called directly with the checkpoint's own density and env_config."""
+    from platoon.__main__ import main
+
+    out = tmp_path / "run"
+    cfg = TrainConfig(**{**TINY, "density": "high", "episodes": 1, "eval_every": 0, "env_config": {"duration": 4}})
+    result = train(cfg, out, progress=False)
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--seeds", "100-101", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got == madqn.evaluate(madqn.greedy_policy(result["q_net"]), "high", [100, 101], {"duration": 4})
+    assert main(["evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--seeds", "100", "--json", "--set",
+                 'env_config={"duration": 2}']) == 0
+    assert json.loads(capsys.readouterr().out) == madqn.evaluate(
+        madqn.greedy_policy(result["q_net"]), "high", [100], {"duration": 2})
+
+
+def test_evaluate_reference_policies_take_an_env_config(capsys):
+    """Oracle: the scripted platoon evaluated directly in the changed scene (3-step episodes, high density)."""
+    from platoon.__main__ import main
+
+    assert main(["evaluate", "--policy", "scripted", "--density", "high", "--seeds", "100", "--json", "--set",
+                 'env_config={"duration": 3}']) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got == madqn.evaluate(madqn.scripted_policy, "high", [100], {"duration": 3})
+    assert got != madqn.evaluate(madqn.scripted_policy, "high", [100])
+
+
+def test_episode_log_has_one_reward_column_per_agent(tmp_path):
+    """A 3-AV platoon logs r_av0..r_av2, each the agent's mean local reward per step."""
+    result = train(TrainConfig(**{**TINY, "episodes": 1, "eval_every": 0,
+                                  "env_config": {"duration": 4, "controlled_vehicles": 3}}), tmp_path, progress=False)
+    header = (tmp_path / "episodes.csv").read_text().splitlines()[0].split(",")
+    assert [h for h in header if h.startswith("r_av")] == ["r_av0", "r_av1", "r_av2"]
+    assert set(result["episodes"][0]) == set(header)
 
 
 @pytest.mark.parametrize("bad, match", [
@@ -187,7 +438,7 @@ def test_cli_train_then_evaluate(tmp_path, capsys):
     assert main(["train", "--algo", "madqn", "--episodes", "2", "--out", str(out), "--set", "warmup_steps=5",
                  "batch_size=8", 'env_config={"duration": 5}', "eval_every=1", "eval_seeds=[100]"]) == 0
     header = (out / "episodes.csv").read_text().splitlines()[0].split(",")
-    assert header == madqn.EPISODE_FIELDS and len(rows(out / "evals.csv")) == 2
+    assert header == madqn.episode_fields(4) and len(rows(out / "evals.csv")) == 2
     capsys.readouterr()
     assert main(["evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--density", "low", "--seeds", "100-101",
                  "--json"]) == 0

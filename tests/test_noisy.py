@@ -7,7 +7,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from platoon.noisy import DEFAULTS, NoisyLinear, bench, format_table, mean_abs_sigma, reset_noise, time_noise
+from platoon.bench import bench_noise as bench, format_table, time_noise
+from platoon.noisy import DEFAULTS, NoisyLinear, mean_abs_sigma, reset_noise
 
 P, Q = 7, 3  # in_features != out_features, so that a √q in place of √p shows
 

@@ -1,0 +1,129 @@
+"""Command line of step 5: `python -m platoon train` and `python -m platoon evaluate` (run bookkeeping, not Alg. 1).
+
+Every error is one line on stderr that says what is wrong and what to do, with exit status 2; nothing in an output
+folder changes unless the run goes ahead.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from platoon.env import DENSITIES
+from platoon.madqn import (ALGOS, CheckpointError, QNetwork, TrainConfig, evaluate, greedy_policy, load_checkpoint,
+                           random_policy, scripted_policy, train)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, with its errors on one line (no usage block): `prog: error: what is wrong`."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """"100-119" -> [100, ..., 119]; "1,5,9" -> [1, 5, 9]."""
+    try:
+        if "-" in text:
+            lo, hi = (int(t) for t in text.split("-"))
+            if hi < lo:
+                raise ValueError
+            return list(range(lo, hi + 1))
+        return [int(t) for t in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds must look like 100-119 or 1,5,9; got {text!r}") from None
+
+
+def parse_set(parser: Parser, items: list[str], valid: list[str] | None = None) -> dict:
+    """--set KEY=VALUE items -> dict; VALUE is JSON where it parses (numbers, true, {"duration": 20}), else text."""
+    values = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep:
+            parser.error(f"--set takes KEY=VALUE items, got {item!r}")
+        if valid is not None and key not in valid:
+            parser.error(f"--set {key}: unknown key; valid keys here: {valid}")
+        try:
+            values[key] = json.loads(text)
+        except ValueError:
+            values[key] = text  # a bare string such as rmsprop
+    return values
+
+
+def main_train(argv: list[str] | None = None) -> int:
+    """``python -m platoon train --algo noisynet --density low --episodes 200 --seed 0 --out runs/x``"""
+    defaults = TrainConfig()
+    parser = Parser(prog="python -m platoon train", description="Train (NoisyNet-)MADQN; run the same command "
+                    "again on the same --out folder to resume.")
+    parser.add_argument("--algo", choices=ALGOS, default=defaults.algo)
+    parser.add_argument("--density", choices=list(DENSITIES), default=defaults.density)
+    parser.add_argument("--episodes", type=int, default=defaults.episodes)
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--out", required=True, help="folder for episodes.csv, evals.csv, checkpoint.pt")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="any other TrainConfig field, e.g. --set lr=1e-3 target_period=200")
+    args = parser.parse_args(argv)
+    values = {"algo": args.algo, "density": args.density, "episodes": args.episodes, "seed": args.seed,
+              **parse_set(parser, args.set)}
+    try:
+        config = TrainConfig.from_dict(values)
+        result = train(config, args.out)
+    except (KeyError, ValueError, TypeError) as err:
+        parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
+    except CheckpointError as err:
+        parser.error(str(err))
+    last = result["episodes"][-1]
+    print(f"done: {len(result['episodes'])} episodes, last return {last['return']:.1f}; logs in {args.out}")
+    return 0
+
+
+def main_evaluate(argv: list[str] | None = None) -> int:
+    """``python -m platoon evaluate --checkpoint runs/x/checkpoint.pt --seeds 100-119 --json``"""
+    parser = Parser(prog="python -m platoon evaluate", description="Greedy evaluation on held-out seeds of a "
+                    "checkpoint, the scripted platoon or a random policy. With a checkpoint, its own density and "
+                    "env_config are the defaults.")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", type=Path)
+    source.add_argument("--policy", choices=["scripted", "random"])
+    parser.add_argument("--density", choices=list(DENSITIES), default=None,
+                        help="default: the checkpoint's, or low for a reference policy")
+    parser.add_argument("--seeds", type=parse_seeds, default=parse_seeds("100-119"))
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help='env_config={...}: platoon.env keys, merged into the checkpoint\'s env_config')
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    env_config = parse_set(parser, args.set, valid=["env_config"]).get("env_config", {})
+    if not isinstance(env_config, dict):
+        parser.error(f"env_config must be a JSON object such as {{\"duration\": 20}}, got {env_config!r}")
+    density = args.density
+    if args.checkpoint:
+        try:
+            state = load_checkpoint(args.checkpoint)
+        except CheckpointError as err:
+            parser.error(str(err))
+        cfg = state["config"]
+        env_config = {**(cfg["env_config"] or {}), **env_config}
+        density = density or cfg["density"]
+        q_net = QNetwork(vehicles=(cfg["env_config"] or {}).get("vehicles_count", 5),
+                         noisy=cfg["algo"] == "noisynet", sigma0=cfg["sigma0"])
+        q_net.load_state_dict(state["q_net"])
+        policy, name = greedy_policy(q_net), f"{cfg['algo']} ({args.checkpoint})"
+    else:
+        policy = scripted_policy if args.policy == "scripted" else random_policy(0)
+        density, name = density or "low", args.policy
+    try:
+        metrics = evaluate(policy, density, args.seeds, env_config)
+    except (KeyError, ValueError, TypeError) as err:
+        parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        print(f"{name}, density {density}, {len(args.seeds)} episodes:")
+        for k, v in metrics.items():
+            print(f"  {k:15s} {v:.3f}" if isinstance(v, float) else f"  {k:15s} {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main_train())
