@@ -348,6 +348,11 @@ def place(env, vehicle, x, lane, speed, heading=0.0):
 def scene(env, avs, hdvs, seed=0):
     """Reset, then place the 4 AVs and len(hdvs) HDVs at (x, lane, speed); HDVs left over park 5 km ahead."""
     env.reset(seed=seed)
+    return arrange(env, avs, hdvs)
+
+
+def arrange(env, avs, hdvs):
+    """Place the vehicles of an env that has been reset (see `scene`)."""
     for av, spec in zip(env.controlled_vehicles, avs, strict=True):
         place(env, av, *spec)
     while len(env.hdvs) < len(hdvs):
@@ -454,6 +459,7 @@ def test_crash_of_the_rear_av_alone_ends_the_episode_and_hdv_crashes_do_not():
     env = scene(make_env("low"), avs, [(251.0, 1, 25.0)])  # an HDV on top of the rear AV
     _, _, terminated, truncated, info = env.step([IDLE] * 4)
     assert terminated and not truncated and info["agents_terminated"] == (False, False, False, True)
+    assert info["collisions"] == 1 and info["rewards"]["r_c"].tolist() == [0, 0, 0, -1]
     env = scene(make_env("low"), avs, [(150.0, 0, 25.0), (151.0, 0, 25.0)])  # two HDVs on top of each other
     _, _, terminated, _, info = env.step([IDLE] * 4)
     assert all(h.crashed for h in env.hdvs) and not terminated and not info["crashed"]
@@ -538,3 +544,52 @@ def test_overtake_counts_hdvs_that_started_ahead_of_the_rear_av_and_are_behind_e
     assert all(h.position[0] < env.controlled_vehicles[-1].position[0] for h in env.hdvs)
     _, _, _, _, info = env.step([IDLE] * 4)
     assert info["hdvs_to_pass"] == 0 and info["overtakes"] == 0 and info["overtakes_per_av"].tolist() == [0] * 4
+
+
+def test_pettingzoo_crash_of_one_av_terminates_every_agent():
+    """Hand-placed overlap on the wrapped env: one AV crashes, all four agents are terminated, none truncated."""
+    from platoon.pettingzoo_env import parallel_env
+
+    env = parallel_env(density="low")
+    env.reset(seed=0)
+    arrange(env.env, [(400.0, 1, 25.0), (350.0, 1, 25.0), (300.0, 1, 25.0), (250.0, 1, 25.0)], [(351.0, 1, 25.0)])
+    _, _, terminations, truncations, infos = env.step({a: IDLE for a in env.agents})
+    assert all(terminations.values()) and not any(truncations.values()) and env.agents == []
+    assert [infos[f"av_{i}"]["crashed"] for i in range(4)] == [False, True, False, False]
+
+
+def test_snapshot_reads_the_current_lane_not_the_target_lane():
+    """Hand-placed: an AV still in lane 1 while changing to lane 0 counts as in lane 1."""
+    env = scene(make_env("low"), [(400.0, 1, 25.0), (350.0, 1, 25.0), (300.0, 1, 25.0), (250.0, 1, 25.0)], [])
+    env.controlled_vehicles[2].target_lane_index = ("0", "1", 0)
+    assert env._snapshot()["av_lane"].tolist() == [1, 1, 1, 1]
+
+
+def test_hdvs_are_randomised_idm_mobil_and_avs_are_mdp_vehicles():
+    """highway-env's classes and its IDMVehicle.DELTA_RANGE are the oracle for 'randomised behaviour'."""
+    env = make_env("high")
+    deltas = []
+    for seed in range(10):
+        env.reset(seed=seed)
+        assert all(type(v) is penv.MDPVehicle for v in env.controlled_vehicles)
+        assert all(type(h) is penv.IDMVehicle and h.enable_lane_change for h in env.hdvs)
+        deltas += [vars(h).get("DELTA", penv.IDMVehicle.DELTA) for h in env.hdvs]
+    lo, hi = penv.IDMVehicle.DELTA_RANGE
+    assert all(lo <= d <= hi for d in deltas) and len(set(deltas)) == len(deltas)  # one draw per HDV
+
+
+def test_step_metrics_of_a_placed_scene():
+    """Hand counts: a cut-in counted once on entry, steps with an HDV beside, headway violations (d < 1.2 v)."""
+    # AVs lane 1 at 400, 350, 300, 280; HDV A between AV0 and AV1 in lane 1, HDV B beside in lane 0
+    env = scene(make_env("low"), [(400.0, 1, 25.0), (350.0, 1, 25.0), (300.0, 1, 25.0), (280.0, 1, 25.0)],
+                [(375.0, 1, 25.0), (330.0, 0, 25.0)])
+    for _ in range(2):
+        _, _, terminated, _, info = env.step([IDLE] * 4)
+        x = [v.position[0] for v in env.controlled_vehicles]
+        assert not terminated and x[1] + 10 < env.hdvs[0].position[0] < x[0] - 10  # A stays between, no crash
+        assert x[3] < env.hdvs[1].position[0] < x[0] and env.hdvs[1].lane_index[2] == 0
+    # per step: AV1 (HDV A under 30 m ahead) and AV3 (AV2 20 m ahead at 25 m/s) are inside 1.2 s
+    assert (info["cut_ins"], info["beside_steps"], info["headway_violations"], info["collisions"]) == (1, 2, 4, 0)
+    place(env, env.hdvs[1], 5000.0, 0, 25.0)  # B gone: A, inside the platoon in its lane, is not beside it
+    _, _, terminated, _, info = env.step([IDLE] * 4)
+    assert not terminated and (info["cut_ins"], info["beside_steps"]) == (1, 2)

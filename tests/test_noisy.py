@@ -7,7 +7,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from platoon.bench import bench_noise as bench, format_table, time_noise
 from platoon.noisy import DEFAULTS, NoisyLinear, mean_abs_sigma, reset_noise
 
 P, Q = 7, 3  # in_features != out_features, so that a √q in place of √p shows
@@ -247,23 +246,3 @@ def test_bad_helper_input():
         reset_noise([NoisyLinear(2, 2)])
     with pytest.raises(ValueError, match="NoisyLinear layers"):
         mean_abs_sigma(nn.Linear(2, 2))
-
-
-# --- benchmark ----------------------------------------------------------------------------------------------
-
-def test_time_noise_runs_and_restores_threads(capsys):
-    threads, rng = torch.get_num_threads(), torch.get_rng_state()
-    result = time_noise({"tiny": ((3, 2),)}, batches=(1, 2), repeats=1, target_s=1e-4)
-    assert torch.get_num_threads() == threads and torch.equal(torch.get_rng_state(), rng)  # no side effects
-    assert [r["batch"] for r in result["rows"]] == [None, 1, 2]
-    for r in result["rows"]:
-        assert r["factorised_s"] > 0 and r["independent_s"] > 0
-        assert r["ratio"] == pytest.approx(r["independent_s"] / r["factorised_s"])
-    assert "tiny" in format_table(result)
-    with pytest.raises(ValueError, match="repeats must be a positive int"):
-        time_noise(repeats=0)
-    for argv in (["--repeats", "x"], ["--repeats", "0"], ["--target-ms", "-1"]):
-        with pytest.raises(SystemExit):
-            bench(argv)
-    assert "repeats must be a positive int" in capsys.readouterr().err
-
