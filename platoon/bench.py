@@ -307,7 +307,7 @@ def acting_study(seeds, out: Path, episodes: int = 200, eval_seeds=tuple(range(1
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
-    from scipy.stats import fisher_exact
+    from scipy.stats import bootstrap, fisher_exact
     from tqdm import tqdm
 
     jobs = [(v, int(s), str(out), episodes, tuple(eval_seeds)) for s in seeds for v in VARIANTS]
@@ -325,6 +325,18 @@ def acting_study(seeds, out: Path, episodes: int = 200, eval_seeds=tuple(range(1
             "collision_rate": float(np.mean([r["collision_rate"] for r in mine])),
             "mean_return": float(np.mean([r["mean_return"] for r in mine])),
         }
+    values = {v: {k: np.array([r[k] for r in runs if r["variant"] == v]) for k in ("collision_rate", "mean_return")}
+              for v in VARIANTS}
+    for v in VARIANTS:  # percentile bootstrap over runs of the mean
+        for k in ("collision_rate", "mean_return"):
+            ci = bootstrap((values[v][k],), np.mean, method="percentile", random_state=0).confidence_interval
+            summary[v][f"{k}_ci"] = (float(ci.low), float(ci.high))
+    diff = lambda a, b: np.mean(b) - np.mean(a)  # noqa: E731  (batched - loop)
+    ci = bootstrap((values["loop"]["collision_rate"], values["batched"]["collision_rate"]), diff,
+                   method="percentile", random_state=0).confidence_interval
+    summary["collision_rate_difference"] = {
+        "mean": float(diff(values["loop"]["collision_rate"], values["batched"]["collision_rate"])),
+        "ci": (float(ci.low), float(ci.high))}
     for key in ("survive_training", "survive_eval"):
         table = [[summary[v][key], summary[v]["runs"] - summary[v][key]] for v in VARIANTS]
         summary[f"fisher_p_{key}"] = float(fisher_exact(table).pvalue)
@@ -351,15 +363,19 @@ def bench_acting(argv: list[str] | None = None) -> int:
         return 0
     s = acting_study(args.learning, args.out, args.episodes, workers=args.workers)
     lines = [f"NoisyNet-MADQN, density low, {args.episodes} episodes, training seeds {args.learning[0]}-"
-             f"{args.learning[-1]}; greedy evaluation on held-out seeds 100-119",
-             "", "| acting | runs | survive training (<= 160 crashes) | survive evaluation (collision rate <= 0.2) "
-             "| mean collision rate | mean return |", "|---|---|---|---|---|---|"]
+             f"{args.learning[-1]}; greedy evaluation on held-out seeds 100-119", "",
+             "| acting | runs | survive training (<= 80% of episodes crash) | survive evaluation (collision rate "
+             "<= 0.2) | mean collision rate [95% CI] | mean return [95% CI] |", "|---|---|---|---|---|---|"]
     for v in VARIANTS:
         r = s[v]
         lines.append(f"| {v} | {r['runs']} | {r['survive_training']} | {r['survive_eval']} | "
-                     f"{r['collision_rate']:.2f} | {r['mean_return']:.0f} |")
+                     f"{r['collision_rate']:.2f} [{r['collision_rate_ci'][0]:.2f}, {r['collision_rate_ci'][1]:.2f}] | "
+                     f"{r['mean_return']:.0f} [{r['mean_return_ci'][0]:.0f}, {r['mean_return_ci'][1]:.0f}] |")
+    d = s["collision_rate_difference"]
     lines += ["", "Fisher's exact test (two-sided), loop vs batched: "
-              f"training p = {s['fisher_p_survive_training']:.3f}, evaluation p = {s['fisher_p_survive_eval']:.3f}"]
+              f"training p = {s['fisher_p_survive_training']:.3f}, evaluation p = {s['fisher_p_survive_eval']:.3f}; "
+              f"collision rate batched - loop: {d['mean']:+.2f}, "
+              f"95% bootstrap CI [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}]"]
     text = "\n".join(lines)
     print(text)
     (args.out / "summary.md").write_text(text + "\n")
