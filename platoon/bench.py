@@ -307,7 +307,7 @@ def acting_study(seeds, out: Path, episodes: int = 200, eval_seeds=tuple(range(1
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
-    from scipy.stats import bootstrap, fisher_exact
+    from scipy.stats import bootstrap, fisher_exact, mannwhitneyu
     from tqdm import tqdm
 
     jobs = [(v, int(s), str(out), episodes, tuple(eval_seeds)) for s in seeds for v in VARIANTS]
@@ -337,6 +337,9 @@ def acting_study(seeds, out: Path, episodes: int = 200, eval_seeds=tuple(range(1
     summary["collision_rate_difference"] = {
         "mean": float(diff(values["loop"]["collision_rate"], values["batched"]["collision_rate"])),
         "ci": (float(ci.low), float(ci.high))}
+    crashes = {v: [r["training_crashes"] for r in runs if r["variant"] == v] for v in VARIANTS}
+    summary["training_crashes"] = {"median": {v: float(np.median(c)) for v, c in crashes.items()},
+                                   "mannwhitney_p": float(mannwhitneyu(crashes["loop"], crashes["batched"]).pvalue)}
     for key in ("survive_training", "survive_eval"):
         table = [[summary[v][key], summary[v]["runs"] - summary[v][key]] for v in VARIANTS]
         summary[f"fisher_p_{key}"] = float(fisher_exact(table).pvalue)
@@ -375,7 +378,10 @@ def bench_acting(argv: list[str] | None = None) -> int:
     lines += ["", "Fisher's exact test (two-sided), loop vs batched: "
               f"training p = {s['fisher_p_survive_training']:.3f}, evaluation p = {s['fisher_p_survive_eval']:.3f}; "
               f"collision rate batched - loop: {d['mean']:+.2f}, "
-              f"95% bootstrap CI [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}]"]
+              f"95% bootstrap CI [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}]",
+              "training crashes per run, median: " + ", ".join(
+                  f"{v} {m:.1f}" for v, m in s["training_crashes"]["median"].items())
+              + f" (Mann-Whitney U, two-sided: p = {s['training_crashes']['mannwhitney_p']:.3f})"]
     text = "\n".join(lines)
     print(text)
     (args.out / "summary.md").write_text(text + "\n")
@@ -450,6 +456,27 @@ def time_learn(calls: int = 200, repeats: int = 5, compile_: bool = True, seed: 
     q_id, t_id, opt_id = nets(IdentityNoisyLinear)
     ms["variant: factorised identity, no q x p noise matrix"] = _min_ms(
         lambda: learn(q_id, t_id, opt_id, batch, config, noise), calls, repeats)
+    q_f, t_f, opt_f = nets()
+    params, buffers = dict(q_f.named_parameters()), dict(q_f.named_buffers())
+
+    def loss_of(params, y):  # Eq. 8 as a function of the parameters, for torch.func
+        q = torch.func.functional_call(q_f, (params, buffers), (batch.obs,))
+        return F.mse_loss(q.gather(1, batch.action[:, None]).squeeze(1), y)
+
+    grad_and_loss = torch.func.grad_and_value(loss_of)
+
+    def learn_func():
+        reset_noise(q_f, noise)
+        reset_noise(t_f, noise)
+        y = td_target(t_f, batch.reward * config.reward_scale, batch.next_obs, batch.terminated, config.gamma)
+        grads, loss = grad_and_loss(params, y)
+        for name, p in params.items():
+            p.grad = grads[name]
+        torch.nn.utils.clip_grad_norm_(q_f.parameters(), config.grad_clip)
+        opt_f.step()
+        return loss.item()
+
+    ms["variant: torch.func.grad_and_value instead of backward"] = _min_ms(learn_func, calls, repeats)
     compile_s = None
     if compile_:
         q_c, t_c, opt_c = nets()
