@@ -125,5 +125,54 @@ def main_evaluate(argv: list[str] | None = None) -> int:
     return 0
 
 
+def main_study(argv: list[str] | None = None) -> int:
+    """``python -m platoon study [--densities low] [--algos noisynet] [--cells ...] [--seeds 0-2] [--out DIR]``"""
+    from platoon import compare
+
+    parser = Parser(prog="python -m platoon study", description="Step 6: train every study cell for every seed "
+                    "(resumable: run it again to go on), then summarise the held-out evaluations.")
+    parser.add_argument("--densities", default="low", help="comma-separated, of " + ", ".join(DENSITIES))
+    parser.add_argument("--algos", default="noisynet", help="comma-separated, of " + ", ".join(ALGOS))
+    parser.add_argument("--cells", default=",".join(compare.STUDY_CELLS),
+                        help="comma-separated, of " + ", ".join(compare.STUDY_CELLS))
+    parser.add_argument("--seeds", type=parse_seeds, default=parse_seeds("0-2"))
+    parser.add_argument("--episodes", type=int, default=None, help="training episodes of every run")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="TrainConfig fields applied to every cell; an env_config merges into each cell's")
+    parser.add_argument("--workers", type=int, default=None, help="parallel runs (default: one per core)")
+    parser.add_argument("--backend", choices=compare.BACKENDS, default="process")
+    parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
+    parser.add_argument("--out", type=Path, default=Path("results/study"))
+    parser.add_argument("--report", action="store_true", help="only summarise the finished runs; train nothing")
+    args = parser.parse_args(argv)
+
+    def pick(text: str, valid, what: str) -> list[str]:
+        chosen = [t for t in text.split(",") if t]
+        bad = [t for t in chosen if t not in valid]
+        if bad or not chosen:
+            parser.error(f"unknown {what} {bad or text!r}; valid: {', '.join(valid)}")
+        return chosen
+
+    cells = {name: compare.STUDY_CELLS[name] for name in pick(args.cells, compare.STUDY_CELLS, "cell(s)")}
+    overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes else {})
+    try:
+        runs = compare.plan(compare.grid(cells, pick(args.densities, DENSITIES, "density"),
+                                         pick(args.algos, ALGOS, "algo")), args.seeds, args.out, overrides)
+    except (KeyError, ValueError, TypeError) as err:
+        parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
+    grid = compare.grid(cells, pick(args.densities, DENSITIES, "density"), pick(args.algos, ALGOS, "algo"))
+    if not args.report:
+        compare.sweep(runs, args.workers, args.backend, args.address)
+    refs = compare.references({name: compare.merge(values, overrides) for name, values in grid.items()}, args.out)
+    text = compare.format_summary(compare.summarise(runs)) + "\n\nReference policies in the same scenes:\n\n" + \
+        compare.format_references(refs)
+    print(text)
+    if not args.report or args.out.exists():
+        (args.out / "summary.md").write_text(f"Held-out evaluation on env seeds {compare.FINAL_EVAL_SEEDS[0]}-"
+                                             f"{compare.FINAL_EVAL_SEEDS[-1]}: median [95% bootstrap CI] over "
+                                             f"seeds.\n\n{text}\n")
+    return 0
+
+
 if __name__ == "__main__":
     sys.exit(main_train())

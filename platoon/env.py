@@ -114,6 +114,32 @@ class HighwayKinematicObservation(ObservationType):
         return np.stack(self.inner.observe()).astype(np.float32)
 
 
+class GapKeepingMDPVehicle(MDPVehicle):
+    """An AV whose speed controller never accelerates harder than IDM would toward the vehicle ahead.
+
+    highway-env's ``MDPVehicle`` tracks its target speed with a proportional controller and nothing else: a follower
+    whose predecessor brakes crashes unless its agent reacts within the 1 s decision period. This AV takes
+    a = min(K_P (v* - v), a_IDM(front)) for the vehicle ahead in its lane and, during a lane change, in its target
+    lane (as ``IDMVehicle.act`` does for the HDVs), with highway-env's IDM constants:
+        a_IDM = a_max [1 - (v / v*)^δ - (s*(v, Δv) / d)²],   s* = d_0 + v T + v Δv / (2 √(a_max b)).
+    With no vehicle ahead nothing changes. The meta-actions stay the agent's decisions: a longitudinal safety layer
+    (named deviation, config key ``av_gap_keeping``).
+    """
+
+    COMFORT_ACC_MAX, COMFORT_ACC_MIN = IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN
+    DISTANCE_WANTED, TIME_WANTED, DELTA = IDMVehicle.DISTANCE_WANTED, IDMVehicle.TIME_WANTED, IDMVehicle.DELTA
+    idm_acceleration = IDMVehicle.acceleration  # IDM with this vehicle's constants and target speed
+    desired_gap = IDMVehicle.desired_gap
+
+    def speed_control(self, target_speed: float) -> float:
+        acceleration = super().speed_control(target_speed)
+        for lane_index in dict.fromkeys((self.lane_index, self.target_lane_index)):
+            front, _ = self.road.neighbour_vehicles(self, lane_index)
+            if front is not None:
+                acceleration = min(acceleration, self.idm_acceleration(self, front))
+        return acceleration
+
+
 class PlatoonRoad(Road):
     """highway-env's ``Road`` with its all-pairs collision check narrowed to pairs that can touch.
 
@@ -175,6 +201,7 @@ class PlatoonOvertakingEnv(AbstractEnv):
                 "vehicles_count": 5,  # V: observed vehicles per agent, the ego included (§2.1.2's example: 5)
                 "fast_observation": True,  # numpy observation (True) or highway-env's KinematicObservation (False)
                 "terminate_on_crash": True,  # end the episode when any AV crashes
+                "av_gap_keeping": False,  # AVs cap their acceleration at IDM's toward the vehicle ahead (a deviation)
                 "reward": RewardConfig(),  # step-2 constants and weights: a RewardConfig or a dict of its fields
             }
         )
@@ -248,8 +275,9 @@ class PlatoonOvertakingEnv(AbstractEnv):
         gaps = rng.uniform(*cfg["platoon_gap"], size=n_av - 1)
         xs = cfg["platoon_start_x"] + np.concatenate([np.cumsum(gaps[::-1])[::-1], [0.0]])  # leader first
         self.controlled_vehicles = []
+        av_class = GapKeepingMDPVehicle if cfg["av_gap_keeping"] else MDPVehicle
         for x in xs:
-            av = MDPVehicle(self.road, self.road.network.get_lane(("0", "1", lane)).position(x, 0),
+            av = av_class(self.road, self.road.network.get_lane(("0", "1", lane)).position(x, 0),
                             speed=cfg["platoon_speed"], target_speeds=np.array(cfg["target_speeds"]))
             self.controlled_vehicles.append(av)
             self.road.vehicles.append(av)

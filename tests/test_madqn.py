@@ -267,7 +267,8 @@ def test_training_episodes_use_their_own_env_seeds(monkeypatch):
     seen = []
     cls = madqn.make_env("low").__class__
     real = cls.reset
-    monkeypatch.setattr(cls, "reset", lambda self, seed=None, options=None: (seen.append(seed), real(self, seed=seed))[1])
+    monkeypatch.setattr(cls, "reset",
+                        lambda self, seed=None, options=None: (seen.append(seed), real(self, seed=seed))[1])
     train(TrainConfig(**{**TINY, "seed": 3, "eval_every": 2}), progress=False)
     seen = [s for s in seen if s is not None]  # highway-env's constructor resets once without a seed
     assert seen == [1_030_000, 1_030_001, 100, 1_030_002, 1_030_003, 100]
