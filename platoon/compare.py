@@ -201,7 +201,9 @@ def summarise(runs: list[Run]) -> list[dict]:
     rows = []
     for cell in dict.fromkeys(r.cell for r in runs):
         finals = [json.loads((r.folder / "final_eval.json").read_text()) for r in runs if r.cell == cell and is_done(r)]
-        row = {"cell": cell, "seeds": len(finals)}
+        config = next(r.config for r in runs if r.cell == cell)
+        row = {"cell": cell, "seeds": len(finals), "episodes": config.episodes,
+               "deviations": len(config.env_config) + sum(1 for k, v in config.env_config.get("reward", {}).items())}
         for metric in METRICS:
             values = np.array([f[metric] for f in finals], dtype=float)
             row[metric] = float(np.median(values)) if len(values) else float("nan")
@@ -253,3 +255,25 @@ def format_references(refs: dict[str, dict]) -> str:
             lines.append(f"| {cell} | {policy} | " + " | ".join(f"{m[k]:.2f}" if k != "mean_return" else
                                                                  f"{m[k]:.0f}" for k in METRICS) + " |")
     return "\n".join(lines)
+
+
+# The target for the default setting (issue 8), and the rule that picks it, stated before the study's results:
+# the cheapest cell (fewest training episodes, then fewest departures from the paper's scene) whose medians over
+# seeds meet every target; if none does, the cell that meets the most targets, then the smallest total shortfall.
+TARGET = {"collision_rate": ("<=", 0.10), "overtake_rate": (">=", 0.6), "cohesion": (">=", 0.5)}
+
+
+def shortfalls(row: dict, target: dict = TARGET) -> dict[str, float]:
+    """How far each median misses its target (0 where it is met)."""
+    return {k: max(0.0, (row[k] - bound) if op == "<=" else (bound - row[k])) for k, (op, bound) in target.items()}
+
+
+def choose(rows: list[dict], target: dict = TARGET) -> tuple[dict, bool]:
+    """The chosen cell's summary row by the rule above, and whether it meets the target."""
+    if not rows:
+        raise ValueError("no finished cells to choose from")
+    met = [r for r in rows if not any(shortfalls(r, target).values())]
+    if met:
+        return min(met, key=lambda r: (r["episodes"], r["deviations"])), True
+    return min(rows, key=lambda r: (sum(v > 0 for v in shortfalls(r, target).values()),
+                                    sum(shortfalls(r, target).values()))), False
