@@ -20,8 +20,8 @@ work starts: an unknown key, density or algo, an empty seed list, or an output f
 settings is a one-line error and nothing is written.
 
 Backends: `process` (default) runs one worker process per core on this machine; `ray` sends each run as a task to
-a Ray cluster (`address=None` starts a local one) and writes the files each task returns where this driver reads
-them. Ray is optional (`requirements-ray.txt`).
+a Ray cluster (`address=None` starts a local one): each task trains in a scratch folder of its node and returns the
+run's small files, which this driver writes into its own `<out>`. Ray is optional (`requirements-ray.txt`).
 """
 from __future__ import annotations
 
@@ -111,9 +111,17 @@ def run_one(run: Run) -> dict:
 
 
 def _run_and_return_files(run: Run) -> dict[str, bytes]:
-    """A Ray task: run_one, then the run's small files as bytes, for the driver to write on its own disk."""
-    run_one(run)
-    return {name: (run.folder / name).read_bytes() for name in RUN_FILES if (run.folder / name).exists()}
+    """A Ray task: run_one in a scratch folder of the worker's node, then the run's small files as bytes, for the
+    driver to write on its own disk (the driver's folder need not exist on a worker). The scratch folder keeps the
+    checkpoint, so an interrupted run resumes when the same node runs it again; elsewhere it starts over."""
+    import hashlib
+    import tempfile
+    from dataclasses import replace
+
+    key = hashlib.sha256(str(run.folder.resolve()).encode()).hexdigest()[:16]
+    scratch = replace(run, folder=Path(tempfile.gettempdir()) / "platoon-ray" / key)
+    run_one(scratch)
+    return {name: (scratch.folder / name).read_bytes() for name in RUN_FILES if (scratch.folder / name).exists()}
 
 
 def sweep(runs: list[Run], workers: int | None = None, backend: str = "process", address: str | None = None,

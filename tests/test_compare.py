@@ -135,3 +135,20 @@ def test_ray_backend_gives_the_process_backends_results(tmp_path):
     assert [{k: f[k] for k in keys} for f in finals["ray"]] == [{k: f[k] for k in keys} for f in finals["process"]]
     assert sorted(files(runs["ray"][0].folder)) == sorted(compare.RUN_FILES)
     assert np.isfinite(finals["ray"][0]["mean_return"])
+
+
+def test_choice_rule_picks_the_cheapest_cell_meeting_the_target_else_the_nearest():
+    """By hand: the target is collision <= 0.10, overtake >= 0.6, cohesion >= 0.5 (medians)."""
+    def row(cell, episodes, deviations, collision, overtake, cohesion):
+        return dict(cell=cell, episodes=episodes, deviations=deviations, collision_rate=collision,
+                    overtake_rate=overtake, cohesion=cohesion)
+
+    rows = [row("long", 1000, 1, 0.0, 0.9, 0.9), row("short", 600, 2, 0.1, 0.6, 0.5),
+            row("shorter-but-crashes", 200, 0, 0.3, 0.9, 0.9), row("short-fewer-changes", 600, 1, 0.05, 0.7, 0.6)]
+    assert compare.choose(rows) == (rows[3], True)
+    assert compare.shortfalls(rows[2]) == {"collision_rate": pytest.approx(0.2), "overtake_rate": 0.0, "cohesion": 0.0}
+    misses = [row("two-misses", 200, 0, 0.3, 0.1, 0.9), row("one-big-miss", 600, 1, 0.05, 0.0, 0.9),
+              row("one-small-miss", 600, 2, 0.05, 0.5, 0.9)]
+    assert compare.choose(misses) == (misses[2], False)
+    with pytest.raises(ValueError, match="no finished cells"):
+        compare.choose([])

@@ -593,3 +593,42 @@ def test_step_metrics_of_a_placed_scene():
     place(env, env.hdvs[1], 5000.0, 0, 25.0)  # B gone: A, inside the platoon in its lane, is not beside it
     _, _, terminated, _, info = env.step([IDLE] * 4)
     assert not terminated and (info["cut_ins"], info["beside_steps"]) == (1, 2)
+
+
+def test_gap_keeping_av_accelerates_no_harder_than_idm_toward_the_vehicle_ahead():
+    """Oracle: IDM by hand, a = a_max [1 - (v/v*)^δ - (s*/d)²], s* = d0 + v T + v Δv / (2 √(a_max b)), with
+    highway-env's constants, against the AV's proportional controller K_P (v* - v); no vehicle ahead: K_P only."""
+    env = make_env("low", av_gap_keeping=True)
+    env.reset(seed=0)
+    av, hdv = env.controlled_vehicles[0], env.hdvs[0]
+    assert isinstance(av, penv.GapKeepingMDPVehicle) and not isinstance(make_env("low").controlled_vehicles[0],
+                                                                        penv.GapKeepingMDPVehicle)
+    env.road.vehicles = [av, hdv]
+    hdv.position = av.position + np.array([25.0, 0.0])
+    hdv.lane_index, hdv.lane, hdv.speed, hdv.heading = av.lane_index, av.lane, 18.0, 0.0
+    av.speed, av.heading, av.target_speed = 27.0, 0.0, 30.0  # speed_control is called with av.target_speed
+    a_max, b, d0, T, delta = 3.0, 5.0, 5.0 + 5.0, 1.5, 4.0  # IDMVehicle's COMFORT_ACC_MAX, -MIN, DISTANCE_WANTED...
+    v, v_star, dv = 27.0, 30.0, 27.0 - 18.0
+    d = 25.0  # lane_distance_to: centre to centre (d0 = 5 m + a car length covers the bodies)
+    s_star = d0 + v * T + v * dv / (2 * np.sqrt(a_max * b))
+    idm = a_max * (1 - (v / v_star) ** delta - (s_star / d) ** 2)
+    p_control = av.KP_A * (v_star - v)
+    assert av.speed_control(v_star) == pytest.approx(min(p_control, idm), rel=1e-6) and idm < p_control
+    env.road.vehicles = [av]
+    assert av.speed_control(v_star) == pytest.approx(p_control)
+
+
+def test_gap_keeping_stops_an_all_idle_platoon_from_crashing_into_slow_hdvs():
+    """The physical reason for the option: without it a following AV brakes only when its agent says so."""
+    crashes = {}
+    for keep in (False, True):
+        env = make_env("high", av_gap_keeping=keep, hdv_target_speed=[15.0, 20.0])
+        crashes[keep] = 0
+        for seed in range(6):
+            env.reset(seed=seed)
+            for _ in range(100):
+                _, _, terminated, truncated, info = env.step([IDLE] * 4)
+                if terminated or truncated:
+                    break
+            crashes[keep] += info["crashed"]
+    assert crashes[True] == 0 and crashes[False] >= 4, crashes
