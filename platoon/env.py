@@ -115,28 +115,33 @@ class HighwayKinematicObservation(ObservationType):
 
 
 class GapKeepingMDPVehicle(MDPVehicle):
-    """An AV whose speed controller never accelerates harder than IDM would toward the vehicle ahead.
+    """An AV whose speed controller brakes, as IDM's interaction term would, when the vehicle ahead is too close.
 
     highway-env's ``MDPVehicle`` tracks its target speed with a proportional controller and nothing else: a follower
     whose predecessor brakes crashes unless its agent reacts within the 1 s decision period. This AV takes
-    a = min(K_P (v* - v), a_IDM(front)) for the vehicle ahead in its lane and, during a lane change, in its target
-    lane (as ``IDMVehicle.act`` does for the HDVs), with highway-env's IDM constants:
-        a_IDM = a_max [1 - (v / v*)^δ - (s*(v, Δv) / d)²],   s* = d_0 + v T + v Δv / (2 √(a_max b)).
-    With no vehicle ahead nothing changes. The meta-actions stay the agent's decisions: a longitudinal safety layer
-    (named deviation, config key ``av_gap_keeping``).
+        a = min(K_P (v* - v), a_max [1 - (s*(v, Δv) / d)²]),   s* = d_0 + v t_h + v Δv / (2 √(a_max b)),
+    for the vehicle ahead in its lane and, during a lane change, in its target lane (as ``IDMVehicle.act`` looks
+    at both), with IDM's a_max, b and d_0 (``IDMVehicle``) but the paper's time headway t_h = 1.2 s (``RewardConfig``)
+    instead of IDM's 1.5 s, and without IDM's free-road term: the cap brakes inside the desired gap s*, and farther
+    out it only limits hard acceleration (it is at most a_max = 3 m/s²), so a platoon at its 40-50 m spacing keeps
+    its speed. (Full IDM cannot hold any gap behind a leader at the
+    follower's own target speed: its free-road term vanishes there, and the follower drops back.) With no vehicle
+    ahead nothing changes. The meta-actions stay the agent's decisions: a longitudinal safety layer (named
+    deviation, config key ``av_gap_keeping``).
     """
 
     COMFORT_ACC_MAX, COMFORT_ACC_MIN = IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN
-    DISTANCE_WANTED, TIME_WANTED, DELTA = IDMVehicle.DISTANCE_WANTED, IDMVehicle.TIME_WANTED, IDMVehicle.DELTA
-    idm_acceleration = IDMVehicle.acceleration  # IDM with this vehicle's constants and target speed
-    desired_gap = IDMVehicle.desired_gap
+    DISTANCE_WANTED, TIME_WANTED = IDMVehicle.DISTANCE_WANTED, RewardConfig.t_h
+    desired_gap = IDMVehicle.desired_gap  # s*, with the constants above
 
     def speed_control(self, target_speed: float) -> float:
         acceleration = super().speed_control(target_speed)
         for lane_index in dict.fromkeys((self.lane_index, self.target_lane_index)):
             front, _ = self.road.neighbour_vehicles(self, lane_index)
             if front is not None:
-                acceleration = min(acceleration, self.idm_acceleration(self, front))
+                d = max(self.lane_distance_to(front), 1e-3)
+                # a <= a_max [1 - (s* / d)²]   (IDM's interaction term)
+                acceleration = min(acceleration, self.COMFORT_ACC_MAX * (1 - (self.desired_gap(self, front) / d) ** 2))
         return acceleration
 
 

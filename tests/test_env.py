@@ -595,27 +595,30 @@ def test_step_metrics_of_a_placed_scene():
     assert not terminated and (info["cut_ins"], info["beside_steps"]) == (1, 2)
 
 
-def test_gap_keeping_av_accelerates_no_harder_than_idm_toward_the_vehicle_ahead():
-    """Oracle: IDM by hand, a = a_max [1 - (v/v*)^δ - (s*/d)²], s* = d0 + v T + v Δv / (2 √(a_max b)), with
-    highway-env's constants, against the AV's proportional controller K_P (v* - v); no vehicle ahead: K_P only."""
+def test_gap_keeping_av_brakes_as_idms_interaction_term_toward_the_vehicle_ahead():
+    """Oracle by hand: a = min(K_P (v* - v), a_max [1 - (s*/d)²]), s* = d0 + v t_h + v Δv / (2 √(a_max b)), with
+    IDM's a_max = 3, b = 5, d0 = 10 m (highway-env) and the paper's t_h = 1.2 s; no vehicle ahead: K_P only."""
     env = make_env("low", av_gap_keeping=True)
     env.reset(seed=0)
     av, hdv = env.controlled_vehicles[0], env.hdvs[0]
     assert isinstance(av, penv.GapKeepingMDPVehicle) and not isinstance(make_env("low").controlled_vehicles[0],
                                                                         penv.GapKeepingMDPVehicle)
     env.road.vehicles = [av, hdv]
-    hdv.position = av.position + np.array([25.0, 0.0])
-    hdv.lane_index, hdv.lane, hdv.speed, hdv.heading = av.lane_index, av.lane, 18.0, 0.0
+    hdv.lane_index, hdv.lane, hdv.heading = av.lane_index, av.lane, 0.0
     av.speed, av.heading, av.target_speed = 27.0, 0.0, 30.0  # speed_control is called with av.target_speed
-    a_max, b, d0, T, delta = 3.0, 5.0, 5.0 + 5.0, 1.5, 4.0  # IDMVehicle's COMFORT_ACC_MAX, -MIN, DISTANCE_WANTED...
-    v, v_star, dv = 27.0, 30.0, 27.0 - 18.0
-    d = 25.0  # lane_distance_to: centre to centre (d0 = 5 m + a car length covers the bodies)
-    s_star = d0 + v * T + v * dv / (2 * np.sqrt(a_max * b))
-    idm = a_max * (1 - (v / v_star) ** delta - (s_star / d) ** 2)
-    p_control = av.KP_A * (v_star - v)
-    assert av.speed_control(v_star) == pytest.approx(min(p_control, idm), rel=1e-6) and idm < p_control
+    a_max, b, d0, t_h = 3.0, 5.0, 5.0 + 5.0, 1.2
+    p_control = av.KP_A * (30.0 - 27.0)
+    for gap, hdv_speed in ((25.0, 18.0), (45.0, 27.0), (90.0, 27.0)):
+        hdv.position, hdv.speed = av.position + np.array([gap, 0.0]), hdv_speed
+        v, dv = 27.0, 27.0 - hdv_speed
+        s_star = d0 + v * t_h + v * dv / (2 * np.sqrt(a_max * b))
+        cap = a_max * (1 - (s_star / gap) ** 2)  # lane_distance_to is centre to centre
+        assert av.speed_control(30.0) == pytest.approx(min(p_control, cap), rel=1e-6)
+    av.target_speed = 28.0  # a gentler speed command, 1.67 m/s², is below the cap at 90 m: untouched
+    assert av.speed_control(28.0) == pytest.approx(av.KP_A * 1.0) and av.KP_A * 1.0 < cap
     env.road.vehicles = [av]
-    assert av.speed_control(v_star) == pytest.approx(p_control)
+    av.target_speed = 30.0
+    assert av.speed_control(30.0) == pytest.approx(p_control)
 
 
 def test_gap_keeping_stops_an_all_idle_platoon_from_crashing_into_slow_hdvs():
