@@ -11,8 +11,8 @@ import sys
 from pathlib import Path
 
 from platoon.env import DENSITIES
-from platoon.madqn import (ALGOS, CheckpointError, QNetwork, TrainConfig, evaluate, greedy_policy, load_checkpoint,
-                           random_policy, scripted_policy, train)
+from platoon.madqn import (ALGOS, PRESETS, CheckpointError, QNetwork, TrainConfig, evaluate, greedy_policy,
+                           load_checkpoint, random_policy, scripted_policy, train)
 
 
 class Parser(argparse.ArgumentParser):
@@ -51,21 +51,34 @@ def parse_set(parser: Parser, items: list[str], valid: list[str] | None = None) 
     return values
 
 
+def with_preset(name: str, values: dict) -> dict:
+    """The preset's TrainConfig fields updated by `values`; an env_config in `values` merges into the preset's."""
+    preset = PRESETS[name]
+    merged = {**preset, **values}
+    if "env_config" in values:
+        merged["env_config"] = {**preset.get("env_config", {}), **values["env_config"]}
+    return merged
+
+
 def main_train(argv: list[str] | None = None) -> int:
     """``python -m platoon train --algo noisynet --density low --episodes 200 --seed 0 --out runs/x``"""
     defaults = TrainConfig()
     parser = Parser(prog="python -m platoon train", description="Train (NoisyNet-)MADQN; run the same command "
                     "again on the same --out folder to resume.")
-    parser.add_argument("--algo", choices=ALGOS, default=defaults.algo)
-    parser.add_argument("--density", choices=list(DENSITIES), default=defaults.density)
-    parser.add_argument("--episodes", type=int, default=defaults.episodes)
-    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--preset", choices=list(PRESETS), default="default",
+                        help="named settings under the options below; paper: the paper-literal setting")
+    parser.add_argument("--algo", choices=ALGOS, default=None, help=f"default {defaults.algo}")
+    parser.add_argument("--density", choices=list(DENSITIES), default=None, help=f"default {defaults.density}")
+    parser.add_argument("--episodes", type=int, default=None, help="default: the preset's, else "
+                        f"{defaults.episodes}")
+    parser.add_argument("--seed", type=int, default=None, help=f"default {defaults.seed}")
     parser.add_argument("--out", required=True, help="folder for episodes.csv, evals.csv, checkpoint.pt")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="any other TrainConfig field, e.g. --set lr=1e-3 target_period=200")
     args = parser.parse_args(argv)
-    values = {"algo": args.algo, "density": args.density, "episodes": args.episodes, "seed": args.seed,
-              **parse_set(parser, args.set)}
+    given = {k: v for k, v in (("algo", args.algo), ("density", args.density), ("episodes", args.episodes),
+                               ("seed", args.seed)) if v is not None}
+    values = with_preset(args.preset, {**given, **parse_set(parser, args.set)})
     try:
         config = TrainConfig.from_dict(values)
         result = train(config, args.out)
@@ -91,9 +104,15 @@ def main_evaluate(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=parse_seeds, default=parse_seeds("100-119"))
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help='env_config={...}: platoon.env keys, merged into the checkpoint\'s env_config')
+    parser.add_argument("--preset", choices=list(PRESETS), default=None,
+                        help="with --policy: the scene of a named setting (paper: the paper-literal scene)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     env_config = parse_set(parser, args.set, valid=["env_config"]).get("env_config", {})
+    if args.preset and args.checkpoint:
+        parser.error("--preset is for --policy; a checkpoint brings its own settings")
+    if args.preset:
+        env_config = with_preset(args.preset, {"env_config": env_config}).get("env_config", {})
     if not isinstance(env_config, dict):
         parser.error(f"env_config must be a JSON object such as {{\"duration\": 20}}, got {env_config!r}")
     density = args.density
@@ -144,6 +163,8 @@ def main_study(argv: list[str] | None = None) -> int:
     parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
     parser.add_argument("--out", type=Path, default=Path("results/study"))
     parser.add_argument("--report", action="store_true", help="only summarise the finished runs; train nothing")
+    parser.add_argument("--preset", choices=list(PRESETS), default="default",
+                        help="named settings every cell starts from (paper: the paper-literal setting)")
     args = parser.parse_args(argv)
 
     def pick(text: str, valid, what: str) -> list[str]:
@@ -153,7 +174,8 @@ def main_study(argv: list[str] | None = None) -> int:
             parser.error(f"unknown {what} {bad or text!r}; valid: {', '.join(valid)}")
         return chosen
 
-    cells = {name: compare.STUDY_CELLS[name] for name in pick(args.cells, compare.STUDY_CELLS, "cell(s)")}
+    cells = {name: compare.merge(PRESETS[args.preset], compare.STUDY_CELLS[name])
+             for name in pick(args.cells, compare.STUDY_CELLS, "cell(s)")}
     overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes else {})
     try:
         runs = compare.plan(compare.grid(cells, pick(args.densities, DENSITIES, "density"),

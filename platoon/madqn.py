@@ -47,6 +47,13 @@ from platoon.replay import ReplayBuffer
 
 ALGOS = ("noisynet", "madqn")
 TRAIN_SEED_BASE = 1_000_000  # training episode e of seed s uses env seed 1e6 + 1e4 s + e: never an eval seed
+# Named settings, as TrainConfig fields on top of the defaults. "paper": the paper-literal setting (its scene, the
+# literal r_h, no AV safety layer, 200 episodes), spelled out so that it stays reproducible when defaults change.
+PRESETS = {
+    "default": {},
+    "paper": {"episodes": 200, "env_config": {"hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False,
+                                              "reward": {"penalty_only": False}}},
+}
 
 
 @dataclass

@@ -470,3 +470,25 @@ def test_cli_set_parses_values_and_rejects_bad_items(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["train", "--out", str(tmp_path), "--set", "optimizer=sgd"])
     assert "'adam' or 'rmsprop'" in capsys.readouterr().err
+
+
+def test_paper_preset_spells_out_the_paper_literal_setting(tmp_path, capsys):
+    """By hand: the paper's scene (HDV target speeds 20-25 m/s), the literal r_h, no AV safety layer, 200 episodes;
+    options and --set go on top, an env_config merging into the preset's."""
+    from platoon.__main__ import main
+
+    assert madqn.PRESETS["paper"] == {"episodes": 200, "env_config": {
+        "hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False, "reward": {"penalty_only": False}}}
+    out = tmp_path / "run"
+    assert main(["train", "--preset", "paper", "--episodes", "1", "--out", str(out), "--set", "eval_every=0",
+                 'env_config={"duration": 3}']) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["episodes"] == 1 and config["env_config"] == {
+        "hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False, "reward": {"penalty_only": False}, "duration": 3}
+    capsys.readouterr()
+    assert main(["evaluate", "--policy", "scripted", "--preset", "paper", "--seeds", "100", "--json", "--set",
+                 'env_config={"duration": 3}']) == 0
+    assert json.loads(capsys.readouterr().out) == madqn.evaluate(
+        madqn.scripted_policy, "low", [100], {**madqn.PRESETS["paper"]["env_config"], "duration": 3})
+    assert "--preset is for --policy" in one_line_error(capsys, ["evaluate", "--checkpoint",
+                                                                 str(out / "checkpoint.pt"), "--preset", "paper"])
