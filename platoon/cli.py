@@ -183,16 +183,17 @@ def main_study(argv: list[str] | None = None) -> int:
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
     grid = compare.grid(cells, pick(args.densities, DENSITIES, "density"), pick(args.algos, ALGOS, "algo"))
+    if args.report and not args.out.is_dir():
+        parser.error(f"no study at {args.out}; run it first (without --report) or give its --out")
     if not args.report:
         compare.sweep(runs, args.workers, args.backend, args.address)
     refs = compare.references({name: compare.merge(values, overrides) for name, values in grid.items()}, args.out)
     text = compare.format_summary(compare.summarise(runs)) + "\n\nReference policies in the same scenes:\n\n" + \
         compare.format_references(refs)
     print(text)
-    if not args.report or args.out.exists():
-        (args.out / "summary.md").write_text(f"Held-out evaluation on env seeds {compare.FINAL_EVAL_SEEDS[0]}-"
-                                             f"{compare.FINAL_EVAL_SEEDS[-1]}: median [95% bootstrap CI] over "
-                                             f"seeds.\n\n{text}\n")
+    (args.out / "summary.md").write_text(f"Held-out evaluation on env seeds {compare.FINAL_EVAL_SEEDS[0]}-"
+                                         f"{compare.FINAL_EVAL_SEEDS[-1]}: median [95% bootstrap CI] over "
+                                         f"seeds.\n\n{text}\n")
     return 0
 
 

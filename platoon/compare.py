@@ -230,6 +230,9 @@ def format_summary(rows: list[dict]) -> str:
     head = "| cell | seeds | " + " | ".join(METRICS) + " | wall s per run |"
     lines = [head, "|" + "---|" * (len(METRICS) + 3)]
     for r in rows:
+        if not r["seeds"]:
+            lines.append(f"| {r['cell']} | 0 | " + " | ".join("not run yet" for _ in METRICS) + " | |")
+            continue
         cells = [f"{r[m]:.2f} [{r[m + '_ci'][0]:.2f}, {r[m + '_ci'][1]:.2f}]" if m != "mean_return"
                  else f"{r[m]:.0f} [{r[m + '_ci'][0]:.0f}, {r[m + '_ci'][1]:.0f}]" for m in METRICS]
         lines.append(f"| {r['cell']} | {r['seeds']} | " + " | ".join(cells) + f" | {r['wall_s']:.0f} |")
