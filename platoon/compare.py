@@ -33,8 +33,8 @@ from pathlib import Path
 
 import torch
 
-from platoon.madqn import TrainConfig, evaluate, greedy_policy, load_checkpoint, train
 from platoon.env import make_env
+from platoon.madqn import TrainConfig, evaluate, greedy_policy, load_checkpoint, train
 
 FINAL_EVAL_SEEDS = tuple(range(200, 220))  # held out: not training seeds, not the default periodic eval_seeds
 RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt")
@@ -183,7 +183,7 @@ def load_network(path: str | os.PathLike):
 # ----- the study of step 6: what makes a platoon learn to overtake --------------------------------------------
 SLOW_HDVS = {"hdv_target_speed": [15.0, 20.0]}  # HDVs slower than the AVs' slowest speed (20 m/s)
 PENALTY_ONLY = {"reward": {"penalty_only": True}}  # [chen2021]'s r_h = min(0, log(d / (t_h v)))
-GAP_KEEPING = {"av_gap_keeping": True}  # AVs never accelerate harder than IDM toward the vehicle ahead
+GAP_KEEPING = {"av_gap_keeping": True}  # AVs brake as IDM's interaction term does for the vehicle ahead
 STUDY_CELLS = {
     "today": {},
     "slow-hdvs": {"env_config": SLOW_HDVS},
