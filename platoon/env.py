@@ -124,7 +124,8 @@ class GapKeepingMDPVehicle(MDPVehicle):
     at both), with IDM's a_max, b and d_0 (``IDMVehicle``) but the paper's time headway t_h = 1.2 s (``RewardConfig``)
     instead of IDM's 1.5 s, and without IDM's free-road term: the cap brakes inside the desired gap s*, and farther
     out it only limits hard acceleration (it is at most a_max = 3 m/s²), so a platoon at its 40-50 m spacing keeps
-    its speed. (Full IDM cannot hold any gap behind a leader at the
+    its speed. The result is clipped at IDM's hardest braking, -6 m/s² (``IDMVehicle.ACC_MAX``), and a standing AV
+    does not reverse. (Full IDM cannot hold any gap behind a leader at the
     follower's own target speed: its free-road term vanishes there, and the follower drops back.) With no vehicle
     ahead nothing changes. The meta-actions stay the agent's decisions: a longitudinal safety layer (named
     deviation, config key ``av_gap_keeping``).
@@ -142,7 +143,8 @@ class GapKeepingMDPVehicle(MDPVehicle):
                 d = max(self.lane_distance_to(front), 1e-3)
                 # a <= a_max [1 - (s* / d)²]   (IDM's interaction term)
                 acceleration = min(acceleration, self.COMFORT_ACC_MAX * (1 - (self.desired_gap(self, front) / d) ** 2))
-        return acceleration
+        # brake at most ACC_MAX = 6 m/s², as IDMVehicle does, and never into reverse
+        return max(acceleration, -IDMVehicle.ACC_MAX, 0.0 if self.speed <= 0 else -np.inf)
 
 
 class PlatoonRoad(Road):

@@ -596,8 +596,9 @@ def test_step_metrics_of_a_placed_scene():
 
 
 def test_gap_keeping_av_brakes_as_idms_interaction_term_toward_the_vehicle_ahead():
-    """Oracle by hand: a = min(K_P (v* - v), a_max [1 - (s*/d)²]), s* = d0 + v t_h + v Δv / (2 √(a_max b)), with
-    IDM's a_max = 3, b = 5, d0 = 10 m (highway-env) and the paper's t_h = 1.2 s; no vehicle ahead: K_P only."""
+    """Oracle by hand: a = max(min(K_P (v* - v), a_max [1 - (s*/d)²]), -6), s* = d0 + v t_h + v Δv / (2 √(a_max b)),
+    with IDM's a_max = 3, b = 5, d0 = 10 m, ACC_MAX = 6 (highway-env) and the paper's t_h = 1.2 s; no vehicle ahead:
+    K_P only."""
     env = make_env("low", av_gap_keeping=True)
     env.reset(seed=0)
     av, hdv = env.controlled_vehicles[0], env.hdvs[0]
@@ -613,7 +614,7 @@ def test_gap_keeping_av_brakes_as_idms_interaction_term_toward_the_vehicle_ahead
         v, dv = 27.0, 27.0 - hdv_speed
         s_star = d0 + v * t_h + v * dv / (2 * np.sqrt(a_max * b))
         cap = a_max * (1 - (s_star / gap) ** 2)  # lane_distance_to is centre to centre
-        assert av.speed_control(30.0) == pytest.approx(min(p_control, cap), rel=1e-6)
+        assert av.speed_control(30.0) == pytest.approx(max(min(p_control, cap), -6.0), rel=1e-6)  # ACC_MAX
     av.target_speed = 28.0  # a gentler speed command, 1.67 m/s², is below the cap at 90 m: untouched
     assert av.speed_control(28.0) == pytest.approx(av.KP_A * 1.0) and av.KP_A * 1.0 < cap
     env.road.vehicles = [av]
@@ -635,3 +636,28 @@ def test_gap_keeping_stops_an_all_idle_platoon_from_crashing_into_slow_hdvs():
                     break
             crashes[keep] += info["crashed"]
     assert crashes[True] == 0 and crashes[False] >= 4, crashes
+
+
+def test_gap_keeping_brakes_at_most_6_m_s2_and_never_into_reverse():
+    """IDMVehicle's own limit, ACC_MAX = 6 m/s²: an HDV 0.5 m ahead must not make the AV's speed explode (an
+    unclipped (s*/d)² once drove a speed to -86,000 m/s); a standing AV does not reverse."""
+    env = make_env("low", av_gap_keeping=True)
+    env.reset(seed=0)
+    av, hdv = env.controlled_vehicles[0], env.hdvs[0]
+    env.road.vehicles = [av, hdv]
+    hdv.lane_index, hdv.lane, hdv.heading, hdv.speed = av.lane_index, av.lane, 0.0, 20.0
+    hdv.position = av.position + np.array([0.5, 0.0])
+    av.speed, av.heading = 25.0, 0.0
+    assert av.speed_control(av.target_speed) == -6.0
+    av.speed = 0.0
+    assert av.speed_control(av.target_speed) == 0.0
+    rng, slowest = np.random.default_rng(0), np.inf
+    env = make_env("high", av_gap_keeping=True, hdv_target_speed=[15.0, 20.0])
+    for seed in range(8):
+        env.reset(seed=seed)
+        for _ in range(100):
+            _, _, terminated, truncated, info = env.step(rng.integers(0, 5, 4))
+            slowest = min(slowest, info["speeds"].min())
+            if terminated or truncated:
+                break
+    assert 0.0 <= slowest
