@@ -11,8 +11,8 @@ import sys
 from pathlib import Path
 
 from platoon.env import DENSITIES
-from platoon.madqn import (ALGOS, PRESETS, CheckpointError, QNetwork, TrainConfig, evaluate, greedy_policy,
-                           load_checkpoint, random_policy, scripted_policy, train)
+from platoon.madqn import (ALGOS, PRESETS, CheckpointError, TrainConfig, evaluate, greedy_policy, load_network,
+                           merge, random_policy, scripted_policy, train)
 
 
 class Parser(argparse.ArgumentParser):
@@ -51,15 +51,6 @@ def parse_set(parser: Parser, items: list[str], valid: list[str] | None = None) 
     return values
 
 
-def with_preset(name: str, values: dict) -> dict:
-    """The preset's TrainConfig fields updated by `values`; an env_config in `values` merges into the preset's."""
-    preset = PRESETS[name]
-    merged = {**preset, **values}
-    if "env_config" in values:
-        merged["env_config"] = {**preset.get("env_config", {}), **values["env_config"]}
-    return merged
-
-
 def main_train(argv: list[str] | None = None) -> int:
     """``python -m platoon train --algo noisynet --density low --episodes 200 --seed 0 --out runs/x``"""
     defaults = TrainConfig()
@@ -78,7 +69,7 @@ def main_train(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     given = {k: v for k, v in (("algo", args.algo), ("density", args.density), ("episodes", args.episodes),
                                ("seed", args.seed)) if v is not None}
-    values = with_preset(args.preset, {**given, **parse_set(parser, args.set)})
+    values = merge(PRESETS[args.preset], {**given, **parse_set(parser, args.set)})
     try:
         config = TrainConfig.from_dict(values)
         result = train(config, args.out)
@@ -109,25 +100,21 @@ def main_evaluate(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     env_config = parse_set(parser, args.set, valid=["env_config"]).get("env_config", {})
+    if not isinstance(env_config, dict):
+        parser.error(f"env_config must be a JSON object such as {{\"duration\": 20}}, got {env_config!r}")
     if args.preset and args.checkpoint:
         parser.error("--preset is for --policy; a checkpoint brings its own settings")
     if args.preset:
-        env_config = with_preset(args.preset, {"env_config": env_config}).get("env_config", {})
-    if not isinstance(env_config, dict):
-        parser.error(f"env_config must be a JSON object such as {{\"duration\": 20}}, got {env_config!r}")
+        env_config = merge(PRESETS[args.preset], {"env_config": env_config})["env_config"]
     density = args.density
     if args.checkpoint:
         try:
-            state = load_checkpoint(args.checkpoint)
+            q_net, cfg = load_network(args.checkpoint)
         except CheckpointError as err:
             parser.error(str(err))
-        cfg = state["config"]
-        env_config = {**(cfg["env_config"] or {}), **env_config}
-        density = density or cfg["density"]
-        q_net = QNetwork(vehicles=(cfg["env_config"] or {}).get("vehicles_count", 5),
-                         noisy=cfg["algo"] == "noisynet", sigma0=cfg["sigma0"])
-        q_net.load_state_dict(state["q_net"])
-        policy, name = greedy_policy(q_net), f"{cfg['algo']} ({args.checkpoint})"
+        env_config = {**cfg.env_config, **env_config}
+        density = density or cfg.density
+        policy, name = greedy_policy(q_net), f"{cfg.algo} ({args.checkpoint})"
     else:
         policy = scripted_policy if args.policy == "scripted" else random_policy(0)
         density, name = density or "low", args.policy
@@ -174,7 +161,7 @@ def main_study(argv: list[str] | None = None) -> int:
             parser.error(f"unknown {what} {bad or text!r}; valid: {', '.join(valid)}")
         return chosen
 
-    cells = {name: compare.merge(PRESETS[args.preset], compare.STUDY_CELLS[name])
+    cells = {name: merge(PRESETS[args.preset], compare.STUDY_CELLS[name])
              for name in pick(args.cells, compare.STUDY_CELLS, "cell(s)")}
     overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes else {})
     try:
@@ -187,7 +174,7 @@ def main_study(argv: list[str] | None = None) -> int:
         parser.error(f"no study at {args.out}; run it first (without --report) or give its --out")
     if not args.report:
         compare.sweep(runs, args.workers, args.backend, args.address)
-    refs = compare.references({name: compare.merge(values, overrides) for name, values in grid.items()}, args.out)
+    refs = compare.references({name: merge(values, overrides) for name, values in grid.items()}, args.out)
     text = compare.format_summary(compare.summarise(runs)) + "\n\nReference policies in the same scenes:\n\n" + \
         compare.format_references(refs)
     print(text)

@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 
 from platoon.env import make_env
-from platoon.madqn import TrainConfig, evaluate, greedy_policy, load_checkpoint, train
+from platoon.madqn import TrainConfig, evaluate, greedy_policy, load_network, merge, train  # noqa: F401
 
 FINAL_EVAL_SEEDS = tuple(range(200, 220))  # held out: not training seeds, not the default periodic eval_seeds
 RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt")
@@ -49,14 +49,6 @@ class Run:
     seed: int
     config: TrainConfig
     folder: Path
-
-
-def merge(values: dict, overrides: dict | None) -> dict:
-    """`values` updated by `overrides`; an `env_config` in `overrides` merges into the cell's env_config."""
-    merged = {**values, **(overrides or {})}
-    if overrides and "env_config" in overrides:
-        merged["env_config"] = {**values.get("env_config", {}), **overrides["env_config"]}
-    return merged
 
 
 def _comparable(config: dict) -> dict:
@@ -166,18 +158,6 @@ def sweep(runs: list[Run], workers: int | None = None, backend: str = "process",
     finally:
         bar.close()
     return [json.loads((r.folder / "final_eval.json").read_text()) for r in runs]
-
-
-def load_network(path: str | os.PathLike):
-    """The trained Q-network of a run's network.pt (or checkpoint.pt) -> (QNetwork in train mode, TrainConfig)."""
-    from platoon.madqn import QNetwork
-
-    state = load_checkpoint(Path(path))
-    config = TrainConfig.from_dict(state["config"])
-    q_net = QNetwork(config.env_config.get("vehicles_count", 5), noisy=config.algo == "noisynet",
-                     sigma0=config.sigma0)
-    q_net.load_state_dict(state["q_net"])
-    return q_net, config
 
 
 # ----- the study of step 6: what makes a platoon learn to overtake --------------------------------------------

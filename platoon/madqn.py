@@ -56,6 +56,14 @@ PRESETS = {
 }
 
 
+def merge(values: dict, overrides: dict | None) -> dict:
+    """`values` updated by `overrides`; an `env_config` in `overrides` merges into the base's env_config."""
+    merged = {**values, **(overrides or {})}
+    if overrides and "env_config" in overrides:
+        merged["env_config"] = {**values.get("env_config", {}), **overrides["env_config"]}
+    return merged
+
+
 @dataclass
 class TrainConfig:
     """Every hyperparameter of a run; source in brackets: paper, [chen2021], or ours."""
@@ -327,6 +335,16 @@ def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
             raise CheckpointError(f"checkpoint {path} belongs to a different run ({detail}); "
                                   "use another --out folder or the same settings")
     return state
+
+
+def load_network(path: str | os.PathLike):
+    """The trained Q-network of a network.pt or checkpoint.pt -> (QNetwork in train mode, TrainConfig)."""
+    state = load_checkpoint(Path(path))
+    config = TrainConfig.from_dict(state["config"])
+    q_net = QNetwork(config.env_config.get("vehicles_count", 5), noisy=config.algo == "noisynet",
+                     sigma0=config.sigma0)
+    q_net.load_state_dict(state["q_net"])
+    return q_net, config
 
 
 def truncate_csv(path: Path, fields: list[str], episodes_done: int) -> None:
