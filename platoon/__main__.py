@@ -8,7 +8,8 @@ Each command is the `main(argv)` of the module that owns it, so every module sta
     bench acting    each agent's noise sample agent by agent vs in one pass: time, and (--learning) who learns
     train           train NoisyNet-MADQN or MADQN; resumes from --out (platoon.cli)
     evaluate        greedy evaluation of a checkpoint, the scripted platoon or a random policy (platoon.cli)
-    study           step 6: train every study cell x seed in parallel (resumable), summarise (platoon.compare)
+    study           step 6: train every study cell x seed in parallel (resumable), summarise (platoon.study)
+    compare         step 7: NoisyNet-MADQN vs MADQN at three densities, then its report (platoon.compare)
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ COMMANDS = {
     "train": ("platoon.cli", "main_train"),
     "evaluate": ("platoon.cli", "main_evaluate"),
     "study": ("platoon.cli", "main_study"),
+    "compare": ("platoon.cli", "main_compare"),
 }
 
 

@@ -96,28 +96,26 @@ def main_evaluate(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help='env_config={...}: platoon.env keys, merged into the checkpoint\'s env_config')
     parser.add_argument("--preset", choices=list(PRESETS), default=None,
-                        help="with --policy: the scene of a named setting (paper: the paper-literal scene)")
+                        help="with --policy: the scene of a named setting (default: the project's; paper: the paper's)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
-    env_config = parse_set(parser, args.set, valid=["env_config"]).get("env_config", {})
-    if not isinstance(env_config, dict):
-        parser.error(f"env_config must be a JSON object such as {{\"duration\": 20}}, got {env_config!r}")
+    extra = parse_set(parser, args.set, valid=["env_config"]).get("env_config", {})
+    if not isinstance(extra, dict):
+        parser.error(f"env_config must be a JSON object such as {{\"duration\": 20}}, got {extra!r}")
     if args.preset and args.checkpoint:
         parser.error("--preset is for --policy; a checkpoint brings its own settings")
-    if args.preset:
-        env_config = merge(PRESETS[args.preset], {"env_config": env_config})["env_config"]
     density = args.density
     if args.checkpoint:
         try:
             q_net, cfg = load_network(args.checkpoint)
         except CheckpointError as err:
             parser.error(str(err))
-        env_config = {**cfg.env_config, **env_config}
-        density = density or cfg.density
+        base, density = {"env_config": cfg.env_config}, density or cfg.density
         policy, name = greedy_policy(q_net), f"{cfg.algo} ({args.checkpoint})"
     else:
-        policy = scripted_policy if args.policy == "scripted" else random_policy(0)
-        density, name = density or "low", args.policy
+        base, density = PRESETS[args.preset or "default"], density or "low"
+        policy, name = (scripted_policy if args.policy == "scripted" else random_policy(0)), args.policy
+    env_config = merge(base, {"env_config": extra})["env_config"]
     try:
         metrics = evaluate(policy, density, args.seeds, env_config)
     except (KeyError, ValueError, TypeError) as err:
@@ -131,56 +129,94 @@ def main_evaluate(argv: list[str] | None = None) -> int:
     return 0
 
 
-def main_study(argv: list[str] | None = None) -> int:
-    """``python -m platoon study [--densities low] [--algos noisynet] [--cells ...] [--seeds 0-2] [--out DIR]``"""
-    from platoon import compare
+def sweep_parser(prog: str, description: str, seeds: str, out: str) -> Parser:
+    """The options that `study` and `compare` share: which seeds, how long, where, and on what."""
+    from platoon.study import BACKENDS
 
-    parser = Parser(prog="python -m platoon study", description="Step 6: train every study cell for every seed "
-                    "(resumable: run it again to go on), then summarise the held-out evaluations.")
-    parser.add_argument("--densities", default="low", help="comma-separated, of " + ", ".join(DENSITIES))
-    parser.add_argument("--algos", default="noisynet", help="comma-separated, of " + ", ".join(ALGOS))
-    parser.add_argument("--cells", default=",".join(compare.STUDY_CELLS),
-                        help="comma-separated, of " + ", ".join(compare.STUDY_CELLS))
-    parser.add_argument("--seeds", type=parse_seeds, default=parse_seeds("0-2"))
+    parser = Parser(prog=prog, description=description)
+    parser.add_argument("--densities", default=None, help="comma-separated, of " + ", ".join(DENSITIES))
+    parser.add_argument("--algos", default=None, help="comma-separated, of " + ", ".join(ALGOS))
+    parser.add_argument("--seeds", type=parse_seeds, default=parse_seeds(seeds), help=f"training seeds (default {seeds})")
     parser.add_argument("--episodes", type=int, default=None, help="training episodes of every run")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="TrainConfig fields applied to every cell; an env_config merges into each cell's")
+                        help="TrainConfig fields applied to every run; an env_config merges into each run's")
     parser.add_argument("--workers", type=int, default=None, help="parallel runs (default: one per core)")
-    parser.add_argument("--backend", choices=compare.BACKENDS, default="process")
+    parser.add_argument("--backend", choices=BACKENDS, default="process")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
-    parser.add_argument("--out", type=Path, default=Path("results/study"))
-    parser.add_argument("--report", action="store_true", help="only summarise the finished runs; train nothing")
-    parser.add_argument("--preset", choices=list(PRESETS), default="default",
-                        help="named settings every cell starts from (paper: the paper-literal setting)")
+    parser.add_argument("--out", type=Path, default=None, help=f"results folder (default {out})")
+    parser.add_argument("--report", action="store_true", help="only report the finished runs; train nothing")
+    return parser
+
+
+def pick(parser: Parser, text: str | None, valid, what: str, default) -> list[str]:
+    """"a,b" -> ["a", "b"], each checked against `valid`; None -> `default`."""
+    if text is None:
+        return list(default)
+    chosen = [t for t in text.split(",") if t]
+    bad = [t for t in chosen if t not in valid]
+    if bad or not chosen:
+        parser.error(f"unknown {what} {bad or text!r}; valid: {', '.join(valid)}")
+    return chosen
+
+
+def main_study(argv: list[str] | None = None) -> int:
+    """``python -m platoon study [--densities low] [--algos noisynet] [--cells ...] [--seeds 0-2] [--out DIR]``"""
+    from platoon import study
+
+    parser = sweep_parser("python -m platoon study", "Step 6: train every study cell for every seed (resumable: "
+                          "run it again to go on), then summarise the held-out evaluations.", "0-2", "results/study")
+    parser.add_argument("--cells", default=None, help="comma-separated, of " + ", ".join(study.STUDY_CELLS))
     args = parser.parse_args(argv)
-
-    def pick(text: str, valid, what: str) -> list[str]:
-        chosen = [t for t in text.split(",") if t]
-        bad = [t for t in chosen if t not in valid]
-        if bad or not chosen:
-            parser.error(f"unknown {what} {bad or text!r}; valid: {', '.join(valid)}")
-        return chosen
-
-    cells = {name: merge(PRESETS[args.preset], compare.STUDY_CELLS[name])
-             for name in pick(args.cells, compare.STUDY_CELLS, "cell(s)")}
+    out = args.out or Path("results/study")
+    names = pick(parser, args.cells, study.STUDY_CELLS, "cell(s)", study.STUDY_CELLS)
+    grid = study.grid({name: study.STUDY_CELLS[name] for name in names},
+                      pick(parser, args.densities, DENSITIES, "density", ["low"]),
+                      pick(parser, args.algos, ALGOS, "algo", ["noisynet"]))
     overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes else {})
     try:
-        runs = compare.plan(compare.grid(cells, pick(args.densities, DENSITIES, "density"),
-                                         pick(args.algos, ALGOS, "algo")), args.seeds, args.out, overrides)
+        runs = study.plan(grid, args.seeds, out, overrides)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
-    grid = compare.grid(cells, pick(args.densities, DENSITIES, "density"), pick(args.algos, ALGOS, "algo"))
-    if args.report and not args.out.is_dir():
-        parser.error(f"no study at {args.out}; run it first (without --report) or give its --out")
+    if args.report and not out.is_dir():
+        parser.error(f"no study at {out}; run it first (without --report) or give its --out")
     if not args.report:
-        compare.sweep(runs, args.workers, args.backend, args.address)
-    refs = compare.references({name: merge(values, overrides) for name, values in grid.items()}, args.out)
-    text = compare.format_summary(compare.summarise(runs)) + "\n\nReference policies in the same scenes:\n\n" + \
-        compare.format_references(refs)
+        study.sweep(runs, args.workers, args.backend, args.address)
+    refs = study.references({name: merge(values, overrides) for name, values in grid.items()}, out)
+    text = study.format_summary(study.summarise(runs)) + "\n\nReference policies in the same scenes:\n\n" + \
+        study.format_references(refs)
     print(text)
-    (args.out / "summary.md").write_text(f"Held-out evaluation on env seeds {compare.FINAL_EVAL_SEEDS[0]}-"
-                                         f"{compare.FINAL_EVAL_SEEDS[-1]}: median [95% bootstrap CI] over "
-                                         f"seeds.\n\n{text}\n")
+    (out / "summary.md").write_text(f"Held-out evaluation on env seeds {study.FINAL_EVAL_SEEDS[0]}-"
+                                    f"{study.FINAL_EVAL_SEEDS[-1]}: median [95% bootstrap CI] over seeds.\n\n{text}\n")
+    return 0
+
+
+def main_compare(argv: list[str] | None = None) -> int:
+    """``python -m platoon compare [--preset default|paper] [--seeds 0-4] [--report] [--out DIR] [--figures DIR]``"""
+    from platoon import compare, study
+
+    parser = sweep_parser("python -m platoon compare", "Step 7: NoisyNet-MADQN vs MADQN at three densities "
+                          "(resumable: run it again to go on), then the report: Table 2, Fig. 4, the held-out "
+                          "metrics, the verdict, Fig. 5.", "0-4", "results/compare[-<preset>]")
+    parser.add_argument("--preset", choices=list(PRESETS), default="default",
+                        help="the setting compared (paper: the paper-literal one)")
+    parser.add_argument("--figures", type=Path, default=None,
+                        help="where the report goes (default figures/, or figures/<preset>/)")
+    parser.add_argument("--no-gif", action="store_true", help="skip the animated Fig. 5 (faster report)")
+    args = parser.parse_args(argv)
+    out = args.out or compare.default_out(args.preset)
+    figures = args.figures or (Path("figures") if args.preset == "default" else Path("figures") / args.preset)
+    overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes else {})
+    try:
+        runs = compare.comparison(args.preset, pick(parser, args.densities, DENSITIES, "density", DENSITIES),
+                                  pick(parser, args.algos, ALGOS, "algo", ALGOS), args.seeds, out, overrides)
+    except (KeyError, ValueError, TypeError) as err:
+        parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
+    if args.report and not any(study.is_done(r) for r in runs):
+        parser.error(f"no finished runs in {out}; run the comparison first (without --report) or give its --out")
+    if not args.report:
+        study.sweep(runs, args.workers, args.backend, args.address)
+    print(compare.report(runs, figures, gifs=not args.no_gif))
+    print(f"\nreport written to {figures}/")
     return 0
 
 

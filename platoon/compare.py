@@ -1,270 +1,374 @@
-"""Step 6: the sweep runner: a grid of training settings x seeds -> resumable runs on disk, in parallel.
+"""Step 7: the three-density comparison of NoisyNet-MADQN with plain MADQN (paper §4: Table 2, Fig. 4, Fig. 5).
 
-A *cell* is a named dict of `TrainConfig` fields (its `env_config` holds `platoon.env` keys); a sweep trains every
-cell for every seed, each run into `<out>/<cell>/seed<k>/`, then evaluates the trained network greedily on
-`FINAL_EVAL_SEEDS`, env seeds that neither training (10^6 + ...) nor the periodic evaluation (`eval_seeds`) use.
-A finished run folder holds
+The paper trains both algorithms at the low, middle and high density of its Table 1 for 200 episodes with 2 seeds,
+and reports the training reward averaged over five 40-episode intervals (Table 2), evaluation curves (Fig. 4) and
+snapshots of the platoon overtaking (Fig. 5). Here every (density, algo) is a cell of step 6's sweep runner, run
+for several seeds into `<out>/<density>/<algo>/seed<k>/`, and this module turns the runs on disk into the report:
 
-    config.json        the run's TrainConfig
-    episodes.csv       one row per training episode, written as it goes
-    evals.csv          the periodic greedy evaluations (the paper's Fig. 4)
-    final_eval.json    the held-out evaluation (the metrics of `evaluate`) and the wall time; written last
-    network.pt         the trained Q-network only (`python -m platoon evaluate --checkpoint .../network.pt`)
+    table2.md        Table 2: the return per interval, mean [95% CI] over seeds, beside the paper's own values; once
+                     for the training episodes and once for the greedy evaluations during training
+    metrics.md       the held-out evaluation of every run (collision, overtakes, cohesion, speed, headway) beside
+                     the scripted platoon and random actions in the same scene
+    verdict.md       per density: does NoisyNet-MADQN beat MADQN? The difference of means with its bootstrap CI,
+                     rliable's interquartile mean (IQM) with stratified-bootstrap CIs, and the probability of
+                     improvement P(NoisyNet-MADQN > MADQN) [Agarwal et al., NeurIPS 2021]
+    eval_curves.png  Fig. 4: the greedy evaluation return during training, mean and 95% CI band over seeds
+    metrics.png      the held-out metrics per density, learners beside the reference policies
+    overtaking_<density>.png / .gif   Fig. 5: the best NoisyNet-MADQN seed's greedy platoon on a held-out seed
 
-All are small enough to commit. While a run is unfinished its folder also holds `checkpoint.pt` (networks,
-optimiser, replay buffer, RNG states: about 21 MB, git-ignored); it is deleted once `final_eval.json` is written.
-
-Resuming: a second invocation skips finished runs and resumes unfinished ones from their last checkpoint (every
-`checkpoint_every` episodes), so Ctrl-C loses at most the episodes since then. Every input is checked before any
-work starts: an unknown key, density or algo, an empty seed list, or an output folder that holds a run of other
-settings is a one-line error and nothing is written.
-
-Backends: `process` (default) runs one worker process per core on this machine; `ray` sends each run as a task to
-a Ray cluster (`address=None` starts a local one): each task trains in a scratch folder of its node and returns the
-run's small files, which this driver writes into its own `<out>`. Ray is optional (`requirements-ray.txt`).
+Statistics. Every CI is over training seeds (each seed is one sample), a 95% percentile bootstrap. With 5 seeds a
+bootstrap CI is rough, and a probability of improvement near 0.5 means "no detectable difference", not "equal".
+Our reward scale is not the paper's (its simulator details differ), so only orderings and ratios compare.
 """
 from __future__ import annotations
 
+import csv
 import json
 import os
-import time
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import torch
+import numpy as np
 
-from platoon.env import make_env
-from platoon.madqn import TrainConfig, evaluate, greedy_policy, load_network, merge, train  # noqa: F401
+from platoon.env import DENSITIES
+from platoon.madqn import ALGOS, PRESETS, merge
+from platoon.study import FINAL_EVAL_SEEDS, Run, is_done, plan, references
 
-FINAL_EVAL_SEEDS = tuple(range(200, 220))  # held out: not training seeds, not the default periodic eval_seeds
-RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt")
-BACKENDS = ("process", "ray")
-
-
-@dataclass(frozen=True)
-class Run:
-    """One training run of a sweep: a cell's settings with one seed, and the folder it lives in."""
-
-    cell: str
-    seed: int
-    config: TrainConfig
-    folder: Path
-
-
-def _comparable(config: dict) -> dict:
-    return {k: v for k, v in json.loads(json.dumps(config)).items() if k != "episodes"}
-
-
-def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict | None = None) -> list[Run]:
-    """Every (cell, seed) run, every input checked first; raise ValueError/KeyError with a one-line message."""
-    seeds = [int(s) for s in seeds]
-    if not seeds:
-        raise ValueError("no seeds given; give at least one, e.g. --seeds 0-4")
-    if not cells:
-        raise ValueError("no cells given")
-    out, runs = Path(out), []
-    for name, values in cells.items():
-        for seed in seeds:
-            config = TrainConfig.from_dict({**merge(values, overrides), "seed": seed})
-            if set(config.eval_seeds) & set(FINAL_EVAL_SEEDS):
-                raise ValueError(f"cell {name!r}: eval_seeds overlap the held-out FINAL_EVAL_SEEDS "
-                                 f"{FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]}")
-            make_env(config.density, **config.env_config)  # unknown env keys or values raise here, not mid-sweep
-            run = Run(name, seed, config, out / name / f"seed{seed}")
-            saved = run.folder / "config.json"
-            if saved.exists() and _comparable(json.loads(saved.read_text())) != _comparable(asdict(config)):
-                raise ValueError(f"{run.folder} holds a run of other settings; use another --out folder, or "
-                                 "delete that run to start it over")
-            runs.append(run)
-    return runs
-
-
-def is_done(run: Run) -> bool:
-    return (run.folder / "final_eval.json").exists()
-
-
-def run_one(run: Run) -> dict:
-    """Train (or resume) one run, evaluate it on FINAL_EVAL_SEEDS, write its files; -> its final_eval dict."""
-    torch.set_num_threads(run.config.torch_threads)
-    start = time.perf_counter()
-    result = train(run.config, run.folder, progress=False)
-    metrics = evaluate(greedy_policy(result["q_net"]), run.config.density, FINAL_EVAL_SEEDS, run.config.env_config)
-    metrics |= {"cell": run.cell, "seed": run.seed, "eval_seeds": list(FINAL_EVAL_SEEDS),
-                "training_crashes": sum(row["crashed"] for row in result["episodes"]),
-                "train_wall_s": result["episodes"][-1]["wall_s"], "this_call_s": round(time.perf_counter() - start, 1)}
-    network = run.folder / "network.pt"
-    torch.save({"config": asdict(run.config), "q_net": result["q_net"].state_dict()}, network.with_suffix(".tmp"))
-    os.replace(network.with_suffix(".tmp"), network)
-    final = run.folder / "final_eval.json"
-    final.with_suffix(".tmp").write_text(json.dumps(metrics, indent=2))
-    os.replace(final.with_suffix(".tmp"), final)  # written last: its presence marks the run as finished
-    (run.folder / "checkpoint.pt").unlink(missing_ok=True)
-    return metrics
-
-
-def _run_and_return_files(run: Run) -> dict[str, bytes]:
-    """A Ray task: run_one in a scratch folder of the worker's node, then the run's small files as bytes, for the
-    driver to write on its own disk (the driver's folder need not exist on a worker). The scratch folder keeps the
-    checkpoint, so an interrupted run resumes when the same node runs it again; elsewhere it starts over."""
-    import hashlib
-    import tempfile
-    from dataclasses import replace
-
-    key = hashlib.sha256(str(run.folder.resolve()).encode()).hexdigest()[:16]
-    scratch = replace(run, folder=Path(tempfile.gettempdir()) / "platoon-ray" / key)
-    run_one(scratch)
-    return {name: (scratch.folder / name).read_bytes() for name in RUN_FILES if (scratch.folder / name).exists()}
-
-
-def sweep(runs: list[Run], workers: int | None = None, backend: str = "process", address: str | None = None,
-          progress: bool = True) -> list[dict]:
-    """Run every unfinished run (finished ones are skipped) -> the final_eval dicts of all runs, in order."""
-    from tqdm import tqdm
-
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    workers = workers or os.cpu_count() or 1
-    todo = [r for r in runs if not is_done(r)]
-    bar = tqdm(total=len(runs), initial=len(runs) - len(todo), desc="sweep", unit="run", disable=not progress)
-    try:
-        if backend == "process" and todo:
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-            from multiprocessing import get_context
-
-            pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=get_context("spawn"))
-            try:
-                for future in as_completed([pool.submit(run_one, r) for r in todo]):
-                    future.result()
-                    bar.update(1)
-            except BaseException:  # Ctrl-C or a failed run: start nothing new; runs resume from their checkpoints
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
-            pool.shutdown()
-        elif backend == "ray" and todo:
-            import ray
-
-            if not ray.is_initialized():
-                ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
-                         log_to_driver=False)
-            task = ray.remote(num_cpus=1)(_run_and_return_files)
-            pending = {task.remote(r): r for r in todo}
-            while pending:
-                ready, _ = ray.wait(list(pending), num_returns=1)
-                run = pending.pop(ready[0])
-                run.folder.mkdir(parents=True, exist_ok=True)
-                for name, data in ray.get(ready[0]).items():
-                    (run.folder / name).write_bytes(data)
-                bar.update(1)
-    finally:
-        bar.close()
-    return [json.loads((r.folder / "final_eval.json").read_text()) for r in runs]
-
-
-# ----- the study of step 6: what makes a platoon learn to overtake --------------------------------------------
-SLOW_HDVS = {"hdv_target_speed": [15.0, 20.0]}  # HDVs slower than the AVs' slowest speed (20 m/s)
-PENALTY_ONLY = {"reward": {"penalty_only": True}}  # [chen2021]'s r_h = min(0, log(d / (t_h v)))
-GAP_KEEPING = {"av_gap_keeping": True}  # AVs brake as IDM's interaction term does for the vehicle ahead
-STUDY_CELLS = {
-    "today": {},
-    "slow-hdvs": {"env_config": SLOW_HDVS},
-    "penalty-rh": {"env_config": PENALTY_ONLY},
-    "slow-hdvs+penalty-rh": {"env_config": {**SLOW_HDVS, **PENALTY_ONLY}},
-    "slow-hdvs+gap-keeping": {"env_config": {**SLOW_HDVS, **GAP_KEEPING}},
-    "slow-hdvs+penalty-rh+gap-keeping": {"env_config": {**SLOW_HDVS, **PENALTY_ONLY, **GAP_KEEPING}},
+ALGO_NAMES = {"noisynet": "NoisyNet-MADQN", "madqn": "MADQN"}
+# The paper's Table 2 (training reward per 40-episode interval; 2 seeds; its own reward scale).
+PAPER_TABLE2 = {
+    ("low", "noisynet"): (-14.31, 28.11, 36.03, 44.32, 52.51), ("low", "madqn"): (-5.02, 23.47, 28.02, 27.95, 33.48),
+    ("middle", "noisynet"): (-6.13, 12.33, 34.38, 45.61, 50.53),
+    ("middle", "madqn"): (-15.75, 28.51, 19.77, 17.48, 29.01),
+    ("high", "noisynet"): (-4.48, 19.28, 33.52, 51.58, 52.34), ("high", "madqn"): (-19.13, 28.62, 26.60, 31.72, 31.29),
 }
-METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "cohesion", "mean_speed", "mean_return")
+METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "cohesion", "mean_speed", "headway_violations")
+INTERVALS = 5
 
 
-def grid(cells: dict[str, dict], densities=("low",), algos=("noisynet",)) -> dict[str, dict]:
-    """Every cell at every density with every algorithm, named `<density>-<algo>-<cell>`."""
-    return {f"{d}-{a}-{name}": {**values, "density": d, "algo": a}
-            for name, values in cells.items() for d in densities for a in algos}
+def default_out(preset: str) -> Path:
+    """results/compare for the default setting, results/compare-<preset> for another preset."""
+    return Path("results") / ("compare" if preset == "default" else f"compare-{preset}")
 
 
-def summarise(runs: list[Run]) -> list[dict]:
-    """Per cell, over its finished seeds: median and 95% percentile-bootstrap CI of each metric, wall time."""
-    import numpy as np
+def comparison(preset: str = "default", densities=tuple(DENSITIES), algos=ALGOS, seeds=range(5),
+               out: str | os.PathLike | None = None, overrides: dict | None = None) -> list[Run]:
+    """The comparison's runs, every input checked first (step 6's `plan`): cell `<density>/<algo>`."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
+    for what, given, valid in (("density", densities, DENSITIES), ("algo", algos, ALGOS)):
+        bad = [g for g in given if g not in valid]
+        if bad or not given:
+            raise ValueError(f"unknown {what} {bad or list(given)}; valid: {', '.join(valid)}")
+    cells = {f"{d}/{a}": merge(PRESETS[preset], {"density": d, "algo": a}) for d in densities for a in algos}
+    return plan(cells, seeds, default_out(preset) if out is None else out, overrides)
+
+
+# ----- reading the runs ---------------------------------------------------------------------------------------
+def _csv(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def interval_edges(episodes: int, n: int = INTERVALS) -> list[tuple[int, int]]:
+    """Episodes 1..episodes in n equal intervals, (first, last) inclusive: 200 -> (1, 40), ..., (161, 200)."""
+    if episodes % n:
+        raise ValueError(f"episodes ({episodes}) must split into {n} equal intervals")
+    k = episodes // n
+    return [(i * k + 1, (i + 1) * k) for i in range(n)]
+
+
+def interval_returns(run: Run, source: str = "training") -> np.ndarray:
+    """(INTERVALS,) mean return per interval: of the training episodes (episodes.csv), or of the periodic greedy
+    evaluations (evals.csv) that fall in the interval."""
+    name, column = {"training": ("episodes.csv", "return"), "eval": ("evals.csv", "mean_return")}[source]
+    rows = _csv(run.folder / name)
+    out = []
+    for first, last in interval_edges(run.config.episodes):
+        values = [float(r[column]) for r in rows if first <= int(r["episode"]) <= last]
+        out.append(np.mean(values) if values else np.nan)
+    return np.array(out)
+
+
+def mean_ci(values, seed: int = 0) -> tuple[float, float, float]:
+    """Mean and 95% percentile-bootstrap CI of the mean over seeds (a single value: its own CI)."""
     from scipy.stats import bootstrap
 
-    rows = []
-    for cell in dict.fromkeys(r.cell for r in runs):
-        finals = [json.loads((r.folder / "final_eval.json").read_text()) for r in runs if r.cell == cell and is_done(r)]
-        config = next(r.config for r in runs if r.cell == cell)
-        row = {"cell": cell, "seeds": len(finals), "episodes": config.episodes,
-               "deviations": len(config.env_config) + sum(1 for k, v in config.env_config.get("reward", {}).items())}
-        for metric in METRICS:
-            values = np.array([f[metric] for f in finals], dtype=float)
-            row[metric] = float(np.median(values)) if len(values) else float("nan")
-            if len(values) > 1 and np.ptp(values) > 0:
-                ci = bootstrap((values,), np.median, method="percentile", random_state=0).confidence_interval
-                row[f"{metric}_ci"] = (float(ci.low), float(ci.high))
-            else:
-                row[f"{metric}_ci"] = (row[metric], row[metric])
-        row["wall_s"] = float(np.median([f["train_wall_s"] for f in finals])) if finals else float("nan")
-        rows.append(row)
+    values = np.asarray(values, dtype=float)
+    mean = float(values.mean())
+    if len(values) < 2 or np.ptp(values) == 0:
+        return mean, mean, mean
+    ci = bootstrap((values,), np.mean, method="percentile", random_state=seed).confidence_interval
+    return mean, float(ci.low), float(ci.high)
+
+
+def difference_ci(x, y, seed: int = 0) -> tuple[float, float, float]:
+    """mean(x) - mean(y) of two independent groups of seeds, with its 95% percentile-bootstrap CI."""
+    from scipy.stats import bootstrap
+
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    diff = float(x.mean() - y.mean())
+    if min(len(x), len(y)) < 2:
+        return diff, float("nan"), float("nan")
+    ci = bootstrap((x, y), lambda a, b, axis=-1: a.mean(axis=axis) - b.mean(axis=axis), method="percentile",
+                   vectorized=True, random_state=seed).confidence_interval
+    return diff, float(ci.low), float(ci.high)
+
+
+def rliable_scores(x, y, reps: int = 2000, seed: int = 0) -> dict:
+    """rliable: the IQM of each group with its stratified-bootstrap 95% CI, and P(x > y) with its CI."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    np.random.seed(seed)  # rliable draws its bootstrap from numpy's global generator
+    scores = {"x": np.asarray(x, dtype=float)[:, None], "y": np.asarray(y, dtype=float)[:, None]}  # (seeds, 1 task)
+    iqm, iqm_ci = rly.get_interval_estimates(scores, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps)
+    poi, poi_ci = rly.get_interval_estimates({"x,y": (scores["x"], scores["y"])}, metrics.probability_of_improvement,
+                                             reps=reps)
+    return {"iqm_x": float(iqm["x"][0]), "iqm_x_ci": tuple(float(v) for v in iqm_ci["x"][:, 0]),
+            "iqm_y": float(iqm["y"][0]), "iqm_y_ci": tuple(float(v) for v in iqm_ci["y"][:, 0]),
+            "poi": float(poi["x,y"]), "poi_ci": tuple(float(v) for v in np.ravel(poi_ci["x,y"]))}
+
+
+def finished(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
+    """The finished runs per (density, algo), in the runs' order."""
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for run in runs:
+        if is_done(run):
+            groups.setdefault((run.config.density, run.config.algo), []).append(run)
+    return groups
+
+
+def final_evals(group: list[Run]) -> list[dict]:
+    return [json.loads((r.folder / "final_eval.json").read_text()) for r in group]
+
+
+# ----- the tables ---------------------------------------------------------------------------------------------
+def format_table2(runs: list[Run], source: str = "training") -> str:
+    """Table 2 for our runs: mean [95% CI] per interval and the last-interval ratio, beside the paper's values."""
+    groups = finished(runs)
+    if not groups:
+        return "No finished runs yet."
+    episodes = next(iter(groups.values()))[0].config.episodes
+    edges = interval_edges(episodes)
+    head = "| density | method | seeds | " + " | ".join(f"{a}-{b}" for a, b in edges) + " | paper, last interval |"
+    lines = [head, "|" + "---|" * (len(edges) + 4)]
+    for density in DENSITIES:
+        for algo in ALGOS:
+            group = groups.get((density, algo), [])
+            if not group:
+                continue
+            per_seed = np.array([interval_returns(r, source) for r in group])  # (seeds, INTERVALS)
+            cells = []
+            for column in per_seed.T:
+                m, lo, hi = mean_ci(column)
+                cells.append(f"{m:.0f} [{lo:.0f}, {hi:.0f}]")
+            paper = PAPER_TABLE2[(density, algo)][-1]
+            lines.append(f"| {density} | {ALGO_NAMES[algo]} | {len(group)} | " + " | ".join(cells) + f" | {paper:.2f} |")
+    lines += ["", "Last-interval ratio NoisyNet-MADQN / MADQN (ours: means over seeds; paper: its Table 2):", "",
+              "| density | ours | paper |", "|---|---|---|"]
+    for density in DENSITIES:
+        pair = [groups.get((density, a), []) for a in ALGOS]
+        if all(pair):
+            ours = [np.mean([interval_returns(r, source)[-1] for r in g]) for g in pair]
+            paper = PAPER_TABLE2[(density, "noisynet")][-1] / PAPER_TABLE2[(density, "madqn")][-1]
+            lines.append(f"| {density} | {ours[0] / ours[1]:.2f} | {paper:.2f} |")
+    return "\n".join(lines)
+
+
+def format_metrics(runs: list[Run], refs: dict[str, dict]) -> str:
+    """The held-out evaluation per (density, algo): mean [95% CI] over seeds; the reference policies beside."""
+    groups = finished(runs)
+    lines = ["| density | policy | seeds | " + " | ".join(METRICS) + " |", "|" + "---|" * (len(METRICS) + 3)]
+    for density in DENSITIES:
+        for algo in ALGOS:
+            if (density, algo) in groups:
+                evals = final_evals(groups[(density, algo)])
+                cells = [f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in
+                         (mean_ci([e.get(k, np.nan) for e in evals]) for k in METRICS)]
+                lines.append(f"| {density} | {ALGO_NAMES[algo]} | {len(evals)} | " + " | ".join(cells) + " |")
+        for policy, m in refs.get(density, {}).items():
+            lines.append(f"| {density} | {policy} | | " + " | ".join(f"{m.get(k, np.nan):.2f}" for k in METRICS) + " |")
+    return "\n".join(lines)
+
+
+def verdicts(runs: list[Run], reps: int = 2000) -> list[dict]:
+    """Per density with both algorithms finished: NoisyNet-MADQN vs MADQN on the last-interval training return
+    and on the held-out evaluation return."""
+    groups, rows = finished(runs), []
+    for density in DENSITIES:
+        x, y = groups.get((density, "noisynet")), groups.get((density, "madqn"))
+        if not (x and y):
+            continue
+        for score, get in (("last-interval training return", lambda g: [interval_returns(r)[-1] for r in g]),
+                           ("held-out evaluation return", lambda g: [e["mean_return"] for e in final_evals(g)])):
+            sx, sy = get(x), get(y)
+            diff, lo, hi = difference_ci(sx, sy)
+            rows.append({"density": density, "score": score, "seeds": (len(sx), len(sy)), "noisynet": float(np.mean(sx)),
+                         "madqn": float(np.mean(sy)), "diff": diff, "diff_ci": (lo, hi)} | rliable_scores(sx, sy, reps))
     return rows
 
 
-def format_summary(rows: list[dict]) -> str:
-    """The summary as a markdown table: median [95% CI] per metric."""
-    head = "| cell | seeds | " + " | ".join(METRICS) + " | wall s per run |"
-    lines = [head, "|" + "---|" * (len(METRICS) + 3)]
+def format_verdicts(rows: list[dict]) -> str:
+    lines = ["| density | score | seeds | NoisyNet-MADQN mean (IQM [CI]) | MADQN mean (IQM [CI]) | difference [95% CI] "
+             "| P(NoisyNet > MADQN) [CI] | verdict |", "|" + "---|" * 8]
     for r in rows:
-        if not r["seeds"]:
-            lines.append(f"| {r['cell']} | 0 | " + " | ".join("not run yet" for _ in METRICS) + " | |")
-            continue
-        cells = [f"{r[m]:.2f} [{r[m + '_ci'][0]:.2f}, {r[m + '_ci'][1]:.2f}]" if m != "mean_return"
-                 else f"{r[m]:.0f} [{r[m + '_ci'][0]:.0f}, {r[m + '_ci'][1]:.0f}]" for m in METRICS]
-        lines.append(f"| {r['cell']} | {r['seeds']} | " + " | ".join(cells) + f" | {r['wall_s']:.0f} |")
+        lo, hi = r["diff_ci"]
+        verdict = ("NoisyNet-MADQN better" if lo > 0 else "MADQN better" if hi < 0 else "no clear difference")
+        lines.append(
+            f"| {r['density']} | {r['score']} | {r['seeds'][0]}+{r['seeds'][1]} | {r['noisynet']:.0f} "
+            f"({r['iqm_x']:.0f} [{r['iqm_x_ci'][0]:.0f}, {r['iqm_x_ci'][1]:.0f}]) | {r['madqn']:.0f} "
+            f"({r['iqm_y']:.0f} [{r['iqm_y_ci'][0]:.0f}, {r['iqm_y_ci'][1]:.0f}]) | {r['diff']:+.0f} [{lo:+.0f}, {hi:+.0f}] "
+            f"| {r['poi']:.2f} [{r['poi_ci'][0]:.2f}, {r['poi_ci'][1]:.2f}] | {verdict} |")
     return "\n".join(lines)
 
 
-def references(cells: dict[str, dict], out: str | os.PathLike, seeds=FINAL_EVAL_SEEDS) -> dict[str, dict]:
-    """The scripted platoon and uniform random actions in each cell's scene (density and env_config), on the same
-    held-out seeds as the learners -> {cell: {"scripted": metrics, "random": metrics}}; cached in
-    `<out>/references.json` (recomputed for cells it lacks)."""
-    from platoon.madqn import random_policy, scripted_policy
+# ----- the figures --------------------------------------------------------------------------------------------
+def plot_eval_curves(runs: list[Run], path: Path) -> None:
+    """Fig. 4: the greedy evaluation return during training, per density, mean and 95% CI band over seeds."""
+    import matplotlib.pyplot as plt
 
-    path = Path(out) / "references.json"
-    saved = json.loads(path.read_text()) if path.exists() else {}
-    for name, values in cells.items():
-        if name not in saved:
-            density = values.get("density", TrainConfig.density)
-            env_config = values.get("env_config", {})
-            saved[name] = {"scripted": evaluate(scripted_policy, density, seeds, env_config),
-                           "random": evaluate(random_policy(0), density, seeds, env_config)}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(saved, indent=2))
-    return {name: saved[name] for name in cells}
-
-
-def format_references(refs: dict[str, dict]) -> str:
-    """The reference policies' held-out metrics per cell, as a markdown table."""
-    lines = ["| cell | policy | " + " | ".join(METRICS) + " |", "|" + "---|" * (len(METRICS) + 2)]
-    for cell, policies in refs.items():
-        for policy, m in policies.items():
-            lines.append(f"| {cell} | {policy} | " + " | ".join(f"{m[k]:.2f}" if k != "mean_return" else
-                                                                 f"{m[k]:.0f}" for k in METRICS) + " |")
-    return "\n".join(lines)
-
-
-# The target for the default setting (issue 8), and the rule that picks it, stated before the study's results:
-# the cheapest cell (fewest training episodes, then fewest departures from the paper's scene) whose medians over
-# seeds meet every target; if none does, the cell that meets the most targets, then the smallest total shortfall.
-TARGET = {"collision_rate": ("<=", 0.10), "overtake_rate": (">=", 0.6), "cohesion": (">=", 0.5)}
+    groups = finished(runs)
+    fig, axes = plt.subplots(1, len(DENSITIES), figsize=(4.2 * len(DENSITIES), 3.4), sharey=True)
+    for ax, density in zip(axes, DENSITIES):
+        for algo, colour in zip(ALGOS, ("tab:green", "tab:grey")):
+            group = groups.get((density, algo), [])
+            if not group:
+                continue
+            tables = [_csv(r.folder / "evals.csv") for r in group]
+            n = min(len(t) for t in tables)
+            episodes = [int(row["episode"]) for row in tables[0][:n]]
+            values = np.array([[float(row["mean_return"]) for row in t[:n]] for t in tables])  # (seeds, evals)
+            stats = np.array([mean_ci(col) for col in values.T])  # (evals, 3)
+            ax.plot(episodes, stats[:, 0], color=colour, label=f"{ALGO_NAMES[algo]} ({len(group)} seeds)")
+            ax.fill_between(episodes, stats[:, 1], stats[:, 2], color=colour, alpha=0.25)
+        ax.set(title=f"{density} density", xlabel="training episode")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    axes[0].set_ylabel("greedy evaluation return")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
-def shortfalls(row: dict, target: dict = TARGET) -> dict[str, float]:
-    """How far each median misses its target (0 where it is met)."""
-    return {k: max(0.0, (row[k] - bound) if op == "<=" else (bound - row[k])) for k, (op, bound) in target.items()}
+def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
+    """The held-out metrics: one panel per metric, per density the learners (mean, CI bars, seeds as dots) and
+    the reference policies (crosses)."""
+    import matplotlib.pyplot as plt
+
+    groups = finished(runs)
+    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5))
+    x = np.arange(len(DENSITIES))
+    for ax, metric in zip(axes.flat, METRICS):
+        for k, (algo, colour) in enumerate(zip(ALGOS, ("tab:green", "tab:grey"))):
+            for i, density in enumerate(DENSITIES):
+                values = [e.get(metric, np.nan) for e in final_evals(groups.get((density, algo), []))]
+                if not values:
+                    continue
+                m, lo, hi = mean_ci(values)
+                ax.errorbar(i + 0.15 * (k - 0.5), m, yerr=[[m - lo], [hi - m]], fmt="o", color=colour, capsize=3,
+                            label=ALGO_NAMES[algo] if i == 0 else None)
+                ax.scatter(np.full(len(values), i + 0.15 * (k - 0.5) + 0.05), values, s=8, color=colour, alpha=0.5)
+        for policy, marker in (("scripted", "x"), ("random", "+")):
+            ys = [refs.get(d, {}).get(policy, {}).get(metric, np.nan) for d in DENSITIES]
+            ax.scatter(x + 0.3, ys, marker=marker, color="tab:blue", label=policy)
+        ax.set(title=metric, xticks=x, xticklabels=DENSITIES)
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle(f"Held-out greedy evaluation (env seeds {FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
-def choose(rows: list[dict], target: dict = TARGET) -> tuple[dict, bool]:
-    """The chosen cell's summary row by the rule above, and whether it meets the target."""
-    if not rows:
-        raise ValueError("no finished cells to choose from")
-    met = [r for r in rows if not any(shortfalls(r, target).values())]
-    if met:
-        return min(met, key=lambda r: (r["episodes"], r["deviations"])), True
-    return min(rows, key=lambda r: (sum(v > 0 for v in shortfalls(r, target).values()),
-                                    sum(shortfalls(r, target).values()))), False
+def best_run(group: list[Run]) -> Run:
+    """The seed whose held-out evaluation has the most full-platoon overtakes, then the fewest collisions, then
+    the highest return."""
+    scores = [(e["overtake_rate"], -e["collision_rate"], e["mean_return"]) for e in final_evals(group)]
+    return group[max(range(len(group)), key=lambda i: scores[i])]
+
+
+def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = None, frames: int = 6) -> int:
+    """Fig. 5: the run's greedy platoon on a held-out seed (the first on which all four pass every HDV, else the
+    first), as a strip of `frames` snapshots (png) and an animation (gif) -> the env seed shown."""
+    import matplotlib.pyplot as plt
+    from matplotlib import animation
+
+    from platoon.env import make_env
+    from platoon.madqn import greedy_policy, load_network
+
+    q_net, config = load_network(run.folder / "network.pt")
+    policy = greedy_policy(q_net)
+    env = make_env(config.density, render_mode="rgb_array", **config.env_config)
+
+    def episode(s):
+        obs, info = env.reset(seed=s)
+        images = [env.render()]
+        while True:
+            obs, _, terminated, truncated, info = env.step(policy(env, obs))
+            images.append(env.render())
+            if terminated or truncated:
+                return images, info
+
+    for s in ([seed] if seed is not None else FINAL_EVAL_SEEDS):
+        images, info = episode(int(s))
+        if info["overtakes"] == info["hdvs_to_pass"] and not info["crashed"]:
+            break
+    else:
+        s = FINAL_EVAL_SEEDS[0] if seed is None else seed
+        images, info = episode(int(s))
+    env.close()
+    picks = np.linspace(0, len(images) - 1, frames).astype(int)
+    fig, axes = plt.subplots(frames, 1, figsize=(9, 1.3 * frames))
+    for ax, i in zip(axes, picks):
+        ax.imshow(images[i])
+        ax.set_axis_off()
+        ax.set_title(f"decision {i}", fontsize=8, loc="left")
+    fig.suptitle(f"{ALGO_NAMES[config.algo]}, {config.density} density, training seed {config.seed}, env seed {s}: "
+                 f"{info['overtakes']}/{info['hdvs_to_pass']} HDVs passed, crashed: {info['crashed']}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+    if gif is not None:
+        fig = plt.figure(figsize=(images[0].shape[1] / 100, images[0].shape[0] / 100), dpi=100)
+        ax = fig.add_axes([0, 0, 1, 1])
+        ax.set_axis_off()
+        shown = ax.imshow(images[0])
+        anim = animation.FuncAnimation(fig, lambda i: [shown.set_data(images[i])], frames=len(images))
+        anim.save(gif, writer=animation.PillowWriter(fps=5))
+        plt.close(fig)
+    return int(s)
+
+
+def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps: int = 2000) -> str:
+    """Every table and figure of the comparison from the finished runs on disk -> the markdown of the tables
+    (also written to `<figures>/table2.md`, `metrics.md`, `verdict.md`)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    figures = Path(figures)
+    figures.mkdir(parents=True, exist_ok=True)
+    groups = finished(runs)
+    if not groups:
+        raise ValueError(f"no finished runs under {runs[0].folder.parents[2]}; run the comparison first (without --report)")
+    scenes = {}
+    for (density, _), group in groups.items():
+        scenes.setdefault(density, {"density": density, "env_config": group[0].config.env_config})
+    refs = references(scenes, runs[0].folder.parents[2])  # cached in <out>/references.json
+    sections = {
+        "table2.md": "Training return per interval (episodes.csv), mean [95% bootstrap CI] over seeds\n\n"
+                     + format_table2(runs, "training")
+                     + "\n\nGreedy evaluation return during training (evals.csv, the paper's Fig. 4 curves) per "
+                       "interval\n\n" + format_table2(runs, "eval"),
+        "metrics.md": f"Held-out greedy evaluation (env seeds {FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]}), mean "
+                      "[95% bootstrap CI] over seeds; reference policies on the same seeds\n\n" + format_metrics(runs, refs),
+        "verdict.md": "NoisyNet-MADQN vs MADQN per density; verdict from the CI of the difference of means\n\n"
+                      + format_verdicts(verdicts(runs, reps)),
+    }
+    for name, text in sections.items():
+        (figures / name).write_text(text + "\n")
+    plot_eval_curves(runs, figures / "eval_curves.png")
+    plot_metrics(runs, refs, figures / "metrics.png")
+    for density in DENSITIES:
+        if (density, "noisynet") in groups:
+            render_overtaking(best_run(groups[(density, "noisynet")]), figures / f"overtaking_{density}.png",
+                              figures / f"overtaking_{density}.gif" if gifs else None)
+    return "\n\n".join(sections.values())

@@ -47,6 +47,10 @@ from platoon.replay import ReplayBuffer
 
 ALGOS = ("noisynet", "madqn")
 TRAIN_SEED_BASE = 1_000_000  # training episode e of seed s uses env seed 1e6 + 1e4 s + e: never an eval seed
+# The project's scene and reward (issue 8's study, README deviations 19-21): HDVs slower than the AVs' slowest speed,
+# AVs that keep a gap to the vehicle ahead, and [chen2021]'s penalty-only r_h. make_env's own defaults stay the
+# paper's, so every run's config.json names each deviation.
+DEFAULT_ENV_CONFIG = {"hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True, "reward": {"penalty_only": True}}
 # Named settings, as TrainConfig fields on top of the defaults. "paper": the paper-literal setting (its scene, the
 # literal r_h, no AV safety layer, 200 episodes), spelled out so that it stays reproducible when defaults change.
 PRESETS = {
@@ -57,11 +61,16 @@ PRESETS = {
 
 
 def merge(values: dict, overrides: dict | None) -> dict:
-    """`values` updated by `overrides`; an `env_config` in `overrides` merges into the base's env_config."""
-    merged = {**values, **(overrides or {})}
+    """`values` updated by `overrides`; nested dicts (env_config, its reward) merge key by key. A missing
+    env_config in `values` stands for the default, DEFAULT_ENV_CONFIG."""
+    def deep(base: dict, new: dict) -> dict:
+        return {**base, **{k: deep(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+                           for k, v in new.items()}}
+
+    values = {**values}
     if overrides and "env_config" in overrides:
-        merged["env_config"] = {**values.get("env_config", {}), **overrides["env_config"]}
-    return merged
+        values.setdefault("env_config", DEFAULT_ENV_CONFIG)
+    return deep(values, overrides or {})
 
 
 @dataclass
@@ -110,8 +119,8 @@ class TrainConfig:
     """Env seeds of the evaluation episodes, never used for training [ours]."""
     checkpoint_every: int = 5
     """Episodes between checkpoints (and one at the end) [ours]."""
-    env_config: dict = field(default_factory=dict)
-    """Extra platoon.env config keys, e.g. {"duration": 20} for a tiny run [ours]."""
+    env_config: dict = field(default_factory=lambda: json.loads(json.dumps(DEFAULT_ENV_CONFIG)))
+    """platoon.env config keys on top of make_env's (the paper's); default: the study's scene [ours, issue 8]."""
     torch_threads: int = 1
     """torch threads: the networks are tiny, runs are parallelised across processes [ours]."""
 
@@ -274,21 +283,24 @@ def scripted_policy(env, obs):
 
 
 def evaluate(policy, density: str, seeds, env_config: dict | None = None) -> dict:
-    """Greedy episodes of ``policy(env, obs) -> actions`` on the given env seeds -> the summary metrics."""
-    env = make_env(density, **(env_config or {}))
+    """Greedy episodes of ``policy(env, obs) -> actions`` on the given env seeds -> the summary metrics.
+    env_config None: the default scene (DEFAULT_ENV_CONFIG); {}: make_env's own, the paper's."""
+    env = make_env(density, **(DEFAULT_ENV_CONFIG if env_config is None else env_config))
     rows = []
     for seed in seeds:
         obs, info = env.reset(seed=int(seed))
-        ret = 0.0
+        ret, steps = 0.0, 0
         while True:
             obs, reward, terminated, truncated, info = env.step(policy(env, obs))
-            ret += reward
+            ret, steps = ret + reward, steps + 1
             if terminated or truncated:
                 break
         rows.append((ret, info["crashed"], info["overtakes"] == info["hdvs_to_pass"], info["overtakes"],
-                     info["cohesion"], info["mean_speed"]))
+                     info["cohesion"], info["mean_speed"], info["headway_violations"] / (steps * len(obs))))
     r = np.array(rows, dtype=float)
-    names = ("mean_return", "collision_rate", "overtake_rate", "mean_overtakes", "cohesion", "mean_speed")
+    # headway_violations: the share of AV-steps with a time headway below t_h
+    names = ("mean_return", "collision_rate", "overtake_rate", "mean_overtakes", "cohesion", "mean_speed",
+             "headway_violations")
     return {k: float(v) for k, v in zip(names, r.mean(axis=0))} | {"episodes": len(rows)}
 
 

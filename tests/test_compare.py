@@ -1,4 +1,5 @@
-"""Step 6: the sweep runner: input checked before any work, runs resumable after Ctrl-C, backends agree."""
+"""Step 7: the comparison's cells, its statistics against hand computation, its report, its CLI."""
+import csv
 import json
 import os
 import signal
@@ -10,13 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from platoon import compare
-from platoon.madqn import evaluate, greedy_policy
+from platoon import compare, study
+from platoon.madqn import DEFAULT_ENV_CONFIG, PRESETS
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = dict(episodes=3, warmup_steps=5, batch_size=8, eval_every=0, checkpoint_every=1,
-            env_config={"duration": 4})
-TINY_ARGS = ["--episodes", "3", "--set", "warmup_steps=5", "batch_size=8", "eval_every=0", "checkpoint_every=1",
+TINY = dict(episodes=5, warmup_steps=5, batch_size=8, eval_every=1, checkpoint_every=1, env_config={"duration": 4})
+TINY_ARGS = ["--episodes", "5", "--set", "warmup_steps=5", "batch_size=8", "eval_every=1", "checkpoint_every=1",
              'env_config={"duration": 4}']
 
 
@@ -24,131 +24,145 @@ def files(folder: Path) -> dict:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-def test_cells_grid_and_env_config_merge():
-    cells = compare.grid({"a": {"env_config": {"duration": 4}}}, densities=("low", "high"), algos=("madqn",))
-    assert cells == {"low-madqn-a": {"env_config": {"duration": 4}, "density": "low", "algo": "madqn"},
-                     "high-madqn-a": {"env_config": {"duration": 4}, "density": "high", "algo": "madqn"}}
-    merged = compare.merge({"env_config": {"duration": 4, "density": "low"}}, {"env_config": {"duration": 9}, "lr": 1})
-    assert merged == {"env_config": {"duration": 9, "density": "low"}, "lr": 1}
+def test_cells_are_density_and_algo_on_the_preset(tmp_path):
+    runs = compare.comparison("default", ("low", "high"), ("noisynet", "madqn"), [0, 1], tmp_path)
+    assert [(r.cell, r.seed) for r in runs[:3]] == [("low/noisynet", 0), ("low/noisynet", 1), ("low/madqn", 0)]
+    assert runs[0].folder == tmp_path / "low" / "noisynet" / "seed0"
+    assert runs[0].config.env_config == DEFAULT_ENV_CONFIG and runs[0].config.episodes == 200
+    paper = compare.comparison("paper", ("middle",), ("madqn",), [3], tmp_path / "p")
+    assert paper[0].config.env_config == PRESETS["paper"]["env_config"] and paper[0].config.density == "middle"
+    assert compare.default_out("default") == Path("results/compare")
+    assert compare.default_out("paper") == Path("results/compare-paper")
 
 
-@pytest.mark.parametrize("cells, seeds, overrides, match", [
-    ({"a": {"learning_rate": 1}}, [0], None, "unknown TrainConfig key"),
-    ({"a": {"density": "rush"}}, [0], None, "density must be one of"),
-    ({"a": {"algo": "ppo"}}, [0], None, "algo must be one of"),
-    ({"a": {}}, [], None, "no seeds"),
-    ({"a": {}}, [0], {"env_config": {"densty": "low"}}, "unknown config key"),
-    ({"a": {}}, [0], {"eval_seeds": [200]}, "FINAL_EVAL_SEEDS"),
+@pytest.mark.parametrize("kwargs, match", [
+    ({"preset": "fast"}, "unknown preset"), ({"densities": ("rush",)}, "unknown density"),
+    ({"algos": ("ppo",)}, "unknown algo"), ({"algos": ()}, "unknown algo"), ({"seeds": []}, "no seeds"),
+    ({"overrides": {"gama": 0.9}}, "unknown TrainConfig key"),
 ])
-def test_plan_rejects_bad_input_and_writes_nothing(tmp_path, cells, seeds, overrides, match):
+def test_comparison_rejects_bad_input_and_writes_nothing(tmp_path, kwargs, match):
     with pytest.raises((KeyError, ValueError), match=match):
-        compare.plan(cells, seeds, tmp_path / "out", overrides)
+        compare.comparison(**{"out": tmp_path / "out", **kwargs})
     assert not (tmp_path / "out").exists()
 
 
-def test_sweep_writes_small_files_skips_finished_runs_and_refuses_other_settings(tmp_path):
-    """Oracle for final_eval.json: evaluate() on the held-out seeds with the network read back from network.pt."""
-    runs = compare.plan({"a": {}}, [0, 1], tmp_path, TINY)
-    finals = compare.sweep(runs, workers=2, progress=False)
-    for run, final in zip(runs, finals):
-        assert sorted(files(run.folder)) == sorted(compare.RUN_FILES)  # checkpoint.pt deleted once finished
-        q_net, config = compare.load_network(run.folder / "network.pt")
-        again = evaluate(greedy_policy(q_net), config.density, compare.FINAL_EVAL_SEEDS, config.env_config)
-        assert {k: final[k] for k in again} == again and final["eval_seeds"] == list(range(200, 220))
-    before = files(tmp_path)
-    assert compare.sweep(compare.plan({"a": {}}, [0, 1], tmp_path, TINY), progress=False) == finals
-    assert files(tmp_path) == before  # nothing retrained, nothing rewritten
-    with pytest.raises(ValueError, match="other settings"):
-        compare.plan({"a": {}}, [0], tmp_path, {**TINY, "lr": 0.1})
-    assert files(tmp_path) == before
+def test_interval_edges_are_the_papers_40_episode_intervals():
+    assert compare.interval_edges(200) == [(1, 40), (41, 80), (81, 120), (121, 160), (161, 200)]
+    assert compare.interval_edges(10) == [(1, 2), (3, 4), (5, 6), (7, 8), (9, 10)]
+    with pytest.raises(ValueError, match="equal intervals"):
+        compare.interval_edges(12)
 
 
-def study(out: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "platoon", "study", "--cells", "today", "--seeds", "0-1",
-                             "--workers", "1", "--out", str(out), *TINY_ARGS, *extra],
+def test_interval_returns_by_hand(tmp_path):
+    """Hand-made logs: training returns 1..10 over 10 episodes -> interval means 1.5, 3.5, ...; evaluations at
+    episodes 2, 4, 6, 8, 10 with returns 10, 20, ... -> one per interval."""
+    run = compare.comparison("default", ("low",), ("madqn",), [0], tmp_path, {"episodes": 10})[0]
+    run.folder.mkdir(parents=True)
+    with open(run.folder / "episodes.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, ["episode", "return"])
+        w.writeheader()
+        w.writerows({"episode": e, "return": float(e)} for e in range(1, 11))
+    with open(run.folder / "evals.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, ["episode", "mean_return"])
+        w.writeheader()
+        w.writerows({"episode": e, "mean_return": 5.0 * e} for e in range(2, 11, 2))
+    assert compare.interval_returns(run).tolist() == [1.5, 3.5, 5.5, 7.5, 9.5]
+    assert compare.interval_returns(run, "eval").tolist() == [10.0, 20.0, 30.0, 40.0, 50.0]
+
+
+def test_statistics_by_hand():
+    m, lo, hi = compare.mean_ci([1.0, 2.0, 3.0, 10.0])
+    assert m == 4.0 and 1.0 <= lo < m < hi <= 10.0
+    assert compare.mean_ci([7.0]) == (7.0, 7.0, 7.0)
+    d, lo, hi = compare.difference_ci([1.0, 2.0, 3.0], [0.0, 0.0, 6.0])
+    assert d == pytest.approx(0.0) and lo < 0 < hi
+    d, lo, hi = compare.difference_ci([10.0, 11.0, 12.0], [0.0, 1.0, 2.0])
+    assert d == pytest.approx(10.0) and 8.0 <= lo <= 10.0 <= hi <= 12.0
+    s = compare.rliable_scores([1.0, 2.0, 3.0, 10.0], [0.0, 0.0, 5.0, 5.0], reps=200)
+    assert s["iqm_x"] == pytest.approx(2.5)  # the middle half of 1, 2, 3, 10
+    assert s["iqm_y"] == pytest.approx(2.5)  # the middle half of 0, 0, 5, 5
+    # P(X > Y) + P(X = Y) / 2 over the 16 pairs: 1 beats 2 of y, 2 and 3 beat 2 each, 10 beats all 4 -> 10/16
+    assert s["poi"] == pytest.approx(10 / 16)
+    assert s["poi_ci"][0] <= s["poi"] <= s["poi_ci"][1]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A real tiny comparison: low density, both algorithms, 2 seeds, 5 episodes of 4 decisions."""
+    out = tmp_path_factory.mktemp("compare")
+    runs = compare.comparison("default", ("low",), ("noisynet", "madqn"), [0, 1], out / "results", TINY)
+    study.sweep(runs, workers=2, progress=False)
+    return runs, out
+
+
+def test_report_writes_every_table_and_figure_from_the_runs(tiny):
+    """Oracle for Table 2: the interval means computed here from each run's episodes.csv."""
+    from PIL import Image
+
+    runs, out = tiny
+    text = compare.report(runs, out / "figures", reps=200)
+    names = {p.name for p in (out / "figures").iterdir()}
+    assert {"table2.md", "metrics.md", "verdict.md", "eval_curves.png", "metrics.png", "overtaking_low.png",
+            "overtaking_low.gif"} <= names
+    for name in ("eval_curves.png", "metrics.png", "overtaking_low.png"):
+        assert np.asarray(Image.open(out / "figures" / name).convert("L")).std() > 5, name  # not blank
+    gif = Image.open(out / "figures" / "overtaking_low.gif")
+    assert 2 <= gif.n_frames <= 5  # the reset frame and up to 4 decisions
+    for algo in ("noisynet", "madqn"):
+        first = []
+        for run in (r for r in runs if r.config.algo == algo):
+            with open(run.folder / "episodes.csv", newline="") as f:
+                first.append(float(next(csv.DictReader(f))["return"]))  # interval 1 = episode 1
+        mean = np.mean(first)
+        assert f"| low | {compare.ALGO_NAMES[algo]} | 2 | {mean:.0f} [" in text
+    assert "| low | last-interval training return | 2+2 |" in (out / "figures" / "verdict.md").read_text()
+    assert "| low | scripted |" in (out / "figures" / "metrics.md").read_text()
+
+
+def test_report_refuses_without_finished_runs(tmp_path):
+    runs = compare.comparison("default", ("low",), ("madqn",), [0], tmp_path / "r", TINY)
+    with pytest.raises(ValueError, match="no finished runs"):
+        compare.report(runs, tmp_path / "f")
+
+
+def compare_cli(out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "platoon", "compare", "--densities", "low", "--algos", "madqn",
+                             "--seeds", "0-1", "--workers", "1", "--out", str(out / "results"), "--figures",
+                             str(out / "figures"), "--no-gif", *TINY_ARGS, *extra],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)  # its own process group, as a terminal's foreground job
+                            start_new_session=True)
 
 
-def test_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_path):
-    """Oracle: an uninterrupted sweep of the same settings; Ctrl-C (SIGINT to the process group) while the second
-    run trains; the same command again skips the finished run and resumes the other from its checkpoint."""
-    whole = study(tmp_path / "whole")
+def test_compare_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_path):
+    """Oracle: an uninterrupted comparison; Ctrl-C (SIGINT to the process group) while the second run trains; the
+    same command again finishes it, with the same held-out results and the same Table 2."""
+    whole = compare_cli(tmp_path / "whole")
     assert whole.wait(timeout=300) == 0, whole.stderr.read()
-    cut = study(tmp_path / "cut")
-    first = tmp_path / "cut" / "low-noisynet-today" / "seed0" / "final_eval.json"
-    second = first.parent.parent / "seed1" / "episodes.csv"
+    cut = compare_cli(tmp_path / "cut")
+    second = tmp_path / "cut" / "results" / "low" / "madqn" / "seed1" / "episodes.csv"
     deadline = time.time() + 240
-    while not (first.exists() and second.exists() and len(second.read_text().splitlines()) >= 2):
-        assert time.time() < deadline and cut.poll() is None, "the sweep ended before it could be interrupted"
+    while time.time() < deadline and not (second.exists() and len(second.read_text().splitlines()) >= 3):
         time.sleep(0.05)
-    os.killpg(cut.pid, signal.SIGINT)  # Ctrl-C: the driver and its worker processes all get SIGINT
-    cut.wait(timeout=120)
-    assert cut.returncode != 0
-    finished = first.read_bytes()
-    resumed = study(tmp_path / "cut")
+    os.killpg(cut.pid, signal.SIGINT)
+    assert cut.wait(timeout=60) != 0
+    assert not (second.parent / "final_eval.json").exists()
+    resumed = compare_cli(tmp_path / "cut")
     assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
-    assert first.read_bytes() == finished  # the finished run was skipped
     for seed in (0, 1):
-        a = tmp_path / "whole" / "low-noisynet-today" / f"seed{seed}"
-        b = tmp_path / "cut" / "low-noisynet-today" / f"seed{seed}"
-        strip = lambda p: [line.rsplit(",", 1)[0] for line in p.read_text().splitlines()]  # noqa: E731 (wall_s)
-        assert strip(a / "episodes.csv") == strip(b / "episodes.csv")
-        ours, theirs = json.loads((a / "final_eval.json").read_text()), json.loads((b / "final_eval.json").read_text())
-        assert {k: ours[k] for k in compare.METRICS} == {k: theirs[k] for k in compare.METRICS}
+        a, b = (json.loads((tmp_path / w / "results" / "low" / "madqn" / f"seed{seed}" / "final_eval.json").read_text())
+                for w in ("whole", "cut"))
+        assert {k: a[k] for k in compare.METRICS} == {k: b[k] for k in compare.METRICS}
+    assert (tmp_path / "whole" / "figures" / "table2.md").read_text() == \
+        (tmp_path / "cut" / "figures" / "table2.md").read_text()
 
 
-def test_study_cli_errors_are_one_line_before_any_work(tmp_path):
-    for extra, message in ((["--densities", "rush"], "unknown density"), (["--cells", "nope"], "unknown cell"),
-                           (["--set", "lr=-1"], "lr must be > 0"), (["--seeds", "5-1"], "seeds must look like")):
-        proc = subprocess.run([sys.executable, "-m", "platoon", "study", "--out", str(tmp_path / "o"), *extra],
+def test_compare_cli_errors_are_one_line_and_write_nothing(tmp_path):
+    for extra, message in ((["--densities", "rush"], "unknown density"), (["--preset", "fast"], "invalid choice"),
+                           (["--set", "lr=-1"], "lr must be > 0"), (["--report"], "no finished runs"),
+                           (["--algos", "ppo"], "unknown algo")):
+        proc = subprocess.run([sys.executable, "-m", "platoon", "compare", "--out", str(tmp_path / "o"),
+                               "--figures", str(tmp_path / "f"), *extra],
                               cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, \
             proc.stderr
-    assert not (tmp_path / "o").exists()
-
-
-def test_summary_medians_and_bootstrap_intervals_by_hand(tmp_path):
-    """Hand-made final_eval.json files: the median over seeds, and a CI that contains it."""
-    runs = compare.plan({"a": {}}, [0, 1, 2], tmp_path, TINY)
-    rates = [0.1, 0.5, 0.2]
-    for run, rate in zip(runs, rates):
-        run.folder.mkdir(parents=True)
-        values = {m: rate for m in compare.METRICS} | {"train_wall_s": 10.0 * (1 + rates.index(rate))}
-        (run.folder / "final_eval.json").write_text(json.dumps(values))
-    (row,) = compare.summarise(runs)
-    assert row["seeds"] == 3 and row["collision_rate"] == pytest.approx(0.2) and row["wall_s"] == 20.0
-    low, high = row["collision_rate_ci"]
-    assert 0.1 <= low <= 0.2 <= high <= 0.5
-    assert "| a | 3 | 0.20 [" in compare.format_summary([row])
-
-
-def test_ray_backend_gives_the_process_backends_results(tmp_path):
-    """A real local Ray cluster; oracle: the same sweep on the process backend (runs are deterministic)."""
-    ray = pytest.importorskip("ray", reason="Ray is optional: pip install -r requirements-ray.txt")
-    runs = {b: compare.plan({"a": {}}, [0], tmp_path / b, TINY) for b in ("process", "ray")}
-    try:
-        finals = {b: compare.sweep(r, workers=1, backend=b, progress=False) for b, r in runs.items()}
-    finally:
-        ray.shutdown()
-    keys = compare.METRICS + ("training_crashes",)
-    assert [{k: f[k] for k in keys} for f in finals["ray"]] == [{k: f[k] for k in keys} for f in finals["process"]]
-    assert sorted(files(runs["ray"][0].folder)) == sorted(compare.RUN_FILES)
-    assert np.isfinite(finals["ray"][0]["mean_return"])
-
-
-def test_choice_rule_picks_the_cheapest_cell_meeting_the_target_else_the_nearest():
-    """By hand: the target is collision <= 0.10, overtake >= 0.6, cohesion >= 0.5 (medians)."""
-    def row(cell, episodes, deviations, collision, overtake, cohesion):
-        return dict(cell=cell, episodes=episodes, deviations=deviations, collision_rate=collision,
-                    overtake_rate=overtake, cohesion=cohesion)
-
-    rows = [row("long", 1000, 1, 0.0, 0.9, 0.9), row("short", 600, 2, 0.1, 0.6, 0.5),
-            row("shorter-but-crashes", 200, 0, 0.3, 0.9, 0.9), row("short-fewer-changes", 600, 1, 0.05, 0.7, 0.6)]
-    assert compare.choose(rows) == (rows[3], True)
-    assert compare.shortfalls(rows[2]) == {"collision_rate": pytest.approx(0.2), "overtake_rate": 0.0, "cohesion": 0.0}
-    misses = [row("two-misses", 200, 0, 0.3, 0.1, 0.9), row("one-big-miss", 600, 1, 0.05, 0.0, 0.9),
-              row("one-small-miss", 600, 2, 0.05, 0.5, 0.9)]
-    assert compare.choose(misses) == (misses[2], False)
-    with pytest.raises(ValueError, match="no finished cells"):
-        compare.choose([])
+    assert not (tmp_path / "o").exists() and not (tmp_path / "f").exists()

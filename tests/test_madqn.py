@@ -399,13 +399,15 @@ def test_evaluate_defaults_to_the_checkpoints_density_and_env_config(tmp_path, c
 
 
 def test_evaluate_reference_policies_take_an_env_config(capsys):
-    """Oracle: the scripted platoon evaluated directly in the changed scene (3-step episodes, high density)."""
+    """Oracle: the scripted platoon evaluated directly in the changed scene (3-step episodes, high density), on
+    top of the default scene (DEFAULT_ENV_CONFIG), not make_env's paper scene."""
     from platoon.__main__ import main
 
     assert main(["evaluate", "--policy", "scripted", "--density", "high", "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 3}']) == 0
     got = json.loads(capsys.readouterr().out)
-    assert got == madqn.evaluate(madqn.scripted_policy, "high", [100], {"duration": 3})
+    assert got == madqn.evaluate(madqn.scripted_policy, "high", [100], {**madqn.DEFAULT_ENV_CONFIG, "duration": 3})
+    assert got != madqn.evaluate(madqn.scripted_policy, "high", [100], {"duration": 3})
     assert got != madqn.evaluate(madqn.scripted_policy, "high", [100])
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-STEPS = {"01": "noisy", "02": "rewards", "03": "env", "04": "replay", "05": "madqn", "06": "compare", "07": "compare"}
+STEPS = {"01": "noisy", "02": "rewards", "03": "env", "04": "replay", "05": "madqn", "06": "study", "07": "compare"}
 REQUIRED = ("01", "02", "03", "04", "05")  # the steps that have landed: each must have its notebook
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 MIN_NODES = 8  # smallest normalised expression that counts as a re-implementation (TD target 9, clipped r_os 10)

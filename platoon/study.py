@@ -1,0 +1,275 @@
+"""Step 6: the sweep runner: a grid of training settings x seeds -> resumable runs on disk, in parallel.
+
+A *cell* is a named dict of `TrainConfig` fields (its `env_config` holds `platoon.env` keys); a sweep trains every
+cell for every seed, each run into `<out>/<cell>/seed<k>/`, then evaluates the trained network greedily on
+`FINAL_EVAL_SEEDS`, env seeds that neither training (10^6 + ...) nor the periodic evaluation (`eval_seeds`) use.
+A finished run folder holds
+
+    config.json        the run's TrainConfig
+    episodes.csv       one row per training episode, written as it goes
+    evals.csv          the periodic greedy evaluations (the paper's Fig. 4)
+    final_eval.json    the held-out evaluation (the metrics of `evaluate`) and the wall time; written last
+    network.pt         the trained Q-network only (`python -m platoon evaluate --checkpoint .../network.pt`)
+
+All are small enough to commit. While a run is unfinished its folder also holds `checkpoint.pt` (networks,
+optimiser, replay buffer, RNG states: about 21 MB, git-ignored); it is deleted once `final_eval.json` is written.
+
+Resuming: a second invocation skips finished runs and resumes unfinished ones from their last checkpoint (every
+`checkpoint_every` episodes), so Ctrl-C loses at most the episodes since then. Every input is checked before any
+work starts: an unknown key, density or algo, an empty seed list, or an output folder that holds a run of other
+settings is a one-line error and nothing is written.
+
+Backends: `process` (default) runs one worker process per core on this machine; `ray` sends each run as a task to
+a Ray cluster (`address=None` starts a local one): each task trains in a scratch folder of its node and returns the
+run's small files, which this driver writes into its own `<out>`. Ray is optional (`requirements-ray.txt`).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from platoon.env import make_env
+from platoon.madqn import DEFAULT_ENV_CONFIG, TrainConfig, evaluate, greedy_policy, load_network, merge, train  # noqa: F401
+
+FINAL_EVAL_SEEDS = tuple(range(200, 220))  # held out: not training seeds, not the default periodic eval_seeds
+RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt")
+BACKENDS = ("process", "ray")
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run of a sweep: a cell's settings with one seed, and the folder it lives in."""
+
+    cell: str
+    seed: int
+    config: TrainConfig
+    folder: Path
+
+
+def _comparable(config: dict) -> dict:
+    return {k: v for k, v in json.loads(json.dumps(config)).items() if k != "episodes"}
+
+
+def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict | None = None) -> list[Run]:
+    """Every (cell, seed) run, every input checked first; raise ValueError/KeyError with a one-line message."""
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("no seeds given; give at least one, e.g. --seeds 0-4")
+    if not cells:
+        raise ValueError("no cells given")
+    out, runs = Path(out), []
+    for name, values in cells.items():
+        for seed in seeds:
+            config = TrainConfig.from_dict({**merge(values, overrides), "seed": seed})
+            if set(config.eval_seeds) & set(FINAL_EVAL_SEEDS):
+                raise ValueError(f"cell {name!r}: eval_seeds overlap the held-out FINAL_EVAL_SEEDS "
+                                 f"{FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]}")
+            make_env(config.density, **config.env_config)  # unknown env keys or values raise here, not mid-sweep
+            run = Run(name, seed, config, out / name / f"seed{seed}")
+            saved = run.folder / "config.json"
+            if saved.exists() and _comparable(json.loads(saved.read_text())) != _comparable(asdict(config)):
+                raise ValueError(f"{run.folder} holds a run of other settings; use another --out folder, or "
+                                 "delete that run to start it over")
+            runs.append(run)
+    return runs
+
+
+def is_done(run: Run) -> bool:
+    return (run.folder / "final_eval.json").exists()
+
+
+def run_one(run: Run) -> dict:
+    """Train (or resume) one run, evaluate it on FINAL_EVAL_SEEDS, write its files; -> its final_eval dict."""
+    torch.set_num_threads(run.config.torch_threads)
+    start = time.perf_counter()
+    result = train(run.config, run.folder, progress=False)
+    metrics = evaluate(greedy_policy(result["q_net"]), run.config.density, FINAL_EVAL_SEEDS, run.config.env_config)
+    metrics |= {"cell": run.cell, "seed": run.seed, "eval_seeds": list(FINAL_EVAL_SEEDS),
+                "training_crashes": sum(row["crashed"] for row in result["episodes"]),
+                "train_wall_s": result["episodes"][-1]["wall_s"], "this_call_s": round(time.perf_counter() - start, 1)}
+    network = run.folder / "network.pt"
+    torch.save({"config": asdict(run.config), "q_net": result["q_net"].state_dict()}, network.with_suffix(".tmp"))
+    os.replace(network.with_suffix(".tmp"), network)
+    final = run.folder / "final_eval.json"
+    final.with_suffix(".tmp").write_text(json.dumps(metrics, indent=2))
+    os.replace(final.with_suffix(".tmp"), final)  # written last: its presence marks the run as finished
+    (run.folder / "checkpoint.pt").unlink(missing_ok=True)
+    return metrics
+
+
+def _run_and_return_files(run: Run) -> dict[str, bytes]:
+    """A Ray task: run_one in a scratch folder of the worker's node, then the run's small files as bytes, for the
+    driver to write on its own disk (the driver's folder need not exist on a worker). The scratch folder keeps the
+    checkpoint, so an interrupted run resumes when the same node runs it again; elsewhere it starts over."""
+    import hashlib
+    import tempfile
+    from dataclasses import replace
+
+    key = hashlib.sha256(str(run.folder.resolve()).encode()).hexdigest()[:16]
+    scratch = replace(run, folder=Path(tempfile.gettempdir()) / "platoon-ray" / key)
+    run_one(scratch)
+    return {name: (scratch.folder / name).read_bytes() for name in RUN_FILES if (scratch.folder / name).exists()}
+
+
+def sweep(runs: list[Run], workers: int | None = None, backend: str = "process", address: str | None = None,
+          progress: bool = True) -> list[dict]:
+    """Run every unfinished run (finished ones are skipped) -> the final_eval dicts of all runs, in order."""
+    from tqdm import tqdm
+
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    workers = workers or os.cpu_count() or 1
+    todo = [r for r in runs if not is_done(r)]
+    bar = tqdm(total=len(runs), initial=len(runs) - len(todo), desc="sweep", unit="run", disable=not progress)
+    try:
+        if backend == "process" and todo:
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+            from multiprocessing import get_context
+
+            pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=get_context("spawn"))
+            try:
+                for future in as_completed([pool.submit(run_one, r) for r in todo]):
+                    future.result()
+                    bar.update(1)
+            except BaseException:  # Ctrl-C or a failed run: start nothing new; runs resume from their checkpoints
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+            pool.shutdown()
+        elif backend == "ray" and todo:
+            import ray
+
+            if not ray.is_initialized():
+                ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
+                         log_to_driver=False)
+            task = ray.remote(num_cpus=1)(_run_and_return_files)
+            pending = {task.remote(r): r for r in todo}
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                run = pending.pop(ready[0])
+                run.folder.mkdir(parents=True, exist_ok=True)
+                for name, data in ray.get(ready[0]).items():
+                    (run.folder / name).write_bytes(data)
+                bar.update(1)
+    finally:
+        bar.close()
+    return [json.loads((r.folder / "final_eval.json").read_text()) for r in runs]
+
+
+# ----- the study of step 6: what makes a platoon learn to overtake --------------------------------------------
+SLOW_HDVS = {"hdv_target_speed": [15.0, 20.0]}  # HDVs slower than the AVs' slowest speed (20 m/s)
+PENALTY_ONLY = {"reward": {"penalty_only": True}}  # [chen2021]'s r_h = min(0, log(d / (t_h v)))
+GAP_KEEPING = {"av_gap_keeping": True}  # AVs brake as IDM's interaction term does for the vehicle ahead
+# The screening cells: deviations from the paper-literal scene (make_env's defaults, env_config {}), 600 episodes.
+STUDY_CELLS = {name: {"episodes": 600, "env_config": env_config} for name, env_config in {
+    "today": {},
+    "slow-hdvs": SLOW_HDVS,
+    "penalty-rh": PENALTY_ONLY,
+    "slow-hdvs+penalty-rh": {**SLOW_HDVS, **PENALTY_ONLY},
+    "slow-hdvs+gap-keeping": {**SLOW_HDVS, **GAP_KEEPING},
+    "slow-hdvs+penalty-rh+gap-keeping": {**SLOW_HDVS, **PENALTY_ONLY, **GAP_KEEPING},
+    # r_f's weight w_f raised from 5 to 20 and to 50: does paying more for following hold the platoon together?
+    **{f"slow-hdvs+penalty-rh+gap-keeping+rf-x{k}": {
+        **SLOW_HDVS, **GAP_KEEPING, "reward": {"penalty_only": True, "weights": [200.0, 1.0, 4.0, 5.0 * k]}}
+       for k in (4, 10)},
+}.items()}
+METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "cohesion", "mean_speed", "mean_return")
+
+
+def grid(cells: dict[str, dict], densities=("low",), algos=("noisynet",)) -> dict[str, dict]:
+    """Every cell at every density with every algorithm, named `<density>-<algo>-<cell>`."""
+    return {f"{d}-{a}-{name}": {**values, "density": d, "algo": a}
+            for name, values in cells.items() for d in densities for a in algos}
+
+
+def summarise(runs: list[Run]) -> list[dict]:
+    """Per cell, over its finished seeds: median and 95% percentile-bootstrap CI of each metric, wall time."""
+    import numpy as np
+    from scipy.stats import bootstrap
+
+    rows = []
+    for cell in dict.fromkeys(r.cell for r in runs):
+        finals = [json.loads((r.folder / "final_eval.json").read_text()) for r in runs if r.cell == cell and is_done(r)]
+        config = next(r.config for r in runs if r.cell == cell)
+        row = {"cell": cell, "seeds": len(finals), "episodes": config.episodes,
+               "deviations": len(config.env_config) + sum(1 for k, v in config.env_config.get("reward", {}).items())}
+        for metric in METRICS:
+            values = np.array([f[metric] for f in finals], dtype=float)
+            row[metric] = float(np.median(values)) if len(values) else float("nan")
+            if len(values) > 1 and np.ptp(values) > 0:
+                ci = bootstrap((values,), np.median, method="percentile", random_state=0).confidence_interval
+                row[f"{metric}_ci"] = (float(ci.low), float(ci.high))
+            else:
+                row[f"{metric}_ci"] = (row[metric], row[metric])
+        row["wall_s"] = float(np.median([f["train_wall_s"] for f in finals])) if finals else float("nan")
+        rows.append(row)
+    return rows
+
+
+def format_summary(rows: list[dict]) -> str:
+    """The summary as a markdown table: median [95% CI] per metric."""
+    head = "| cell | seeds | " + " | ".join(METRICS) + " | wall s per run |"
+    lines = [head, "|" + "---|" * (len(METRICS) + 3)]
+    for r in rows:
+        if not r["seeds"]:
+            lines.append(f"| {r['cell']} | 0 | " + " | ".join("not run yet" for _ in METRICS) + " | |")
+            continue
+        cells = [f"{r[m]:.2f} [{r[m + '_ci'][0]:.2f}, {r[m + '_ci'][1]:.2f}]" if m != "mean_return"
+                 else f"{r[m]:.0f} [{r[m + '_ci'][0]:.0f}, {r[m + '_ci'][1]:.0f}]" for m in METRICS]
+        lines.append(f"| {r['cell']} | {r['seeds']} | " + " | ".join(cells) + f" | {r['wall_s']:.0f} |")
+    return "\n".join(lines)
+
+
+def references(cells: dict[str, dict], out: str | os.PathLike, seeds=FINAL_EVAL_SEEDS) -> dict[str, dict]:
+    """The scripted platoon and uniform random actions in each cell's scene (density and env_config), on the same
+    held-out seeds as the learners -> {cell: {"scripted": metrics, "random": metrics}}; cached in
+    `<out>/references.json` (recomputed for cells it lacks)."""
+    from platoon.madqn import random_policy, scripted_policy
+
+    path = Path(out) / "references.json"
+    saved = json.loads(path.read_text()) if path.exists() else {}
+    for name, values in cells.items():
+        if name not in saved:
+            density = values.get("density", TrainConfig.density)
+            env_config = values.get("env_config", DEFAULT_ENV_CONFIG)
+            saved[name] = {"scripted": evaluate(scripted_policy, density, seeds, env_config),
+                           "random": evaluate(random_policy(0), density, seeds, env_config)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(saved, indent=2))
+    return {name: saved[name] for name in cells}
+
+
+def format_references(refs: dict[str, dict]) -> str:
+    """The reference policies' held-out metrics per cell, as a markdown table."""
+    lines = ["| cell | policy | " + " | ".join(METRICS) + " |", "|" + "---|" * (len(METRICS) + 2)]
+    for cell, policies in refs.items():
+        for policy, m in policies.items():
+            lines.append(f"| {cell} | {policy} | " + " | ".join(f"{m[k]:.2f}" if k != "mean_return" else
+                                                                 f"{m[k]:.0f}" for k in METRICS) + " |")
+    return "\n".join(lines)
+
+
+# The target for the default setting (issue 8), and the rule that picks it, stated before the study's results:
+# the cheapest cell (fewest training episodes, then fewest departures from the paper's scene) whose medians over
+# seeds meet every target; if none does, the cell that meets the most targets, then the smallest total shortfall.
+TARGET = {"collision_rate": ("<=", 0.10), "overtake_rate": (">=", 0.6), "cohesion": (">=", 0.5)}
+
+
+def shortfalls(row: dict, target: dict = TARGET) -> dict[str, float]:
+    """How far each median misses its target (0 where it is met)."""
+    return {k: max(0.0, (row[k] - bound) if op == "<=" else (bound - row[k])) for k, (op, bound) in target.items()}
+
+
+def choose(rows: list[dict], target: dict = TARGET) -> tuple[dict, bool]:
+    """The chosen cell's summary row by the rule above, and whether it meets the target."""
+    if not rows:
+        raise ValueError("no finished cells to choose from")
+    met = [r for r in rows if not any(shortfalls(r, target).values())]
+    if met:
+        return min(met, key=lambda r: (r["episodes"], r["deviations"])), True
+    return min(rows, key=lambda r: (sum(v > 0 for v in shortfalls(r, target).values()),
+                                    sum(shortfalls(r, target).values()))), False

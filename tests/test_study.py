@@ -1,0 +1,167 @@
+"""Step 6: the sweep runner: input checked before any work, runs resumable after Ctrl-C, backends agree."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from platoon import study
+from platoon.madqn import DEFAULT_ENV_CONFIG, evaluate, greedy_policy
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = dict(episodes=3, warmup_steps=5, batch_size=8, eval_every=0, checkpoint_every=1,
+            env_config={"duration": 4})
+TINY_ARGS = ["--episodes", "3", "--set", "warmup_steps=5", "batch_size=8", "eval_every=0", "checkpoint_every=1",
+             'env_config={"duration": 4}']
+
+
+def files(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_cells_grid_and_env_config_merge():
+    cells = study.grid({"a": {"env_config": {"duration": 4}}}, densities=("low", "high"), algos=("madqn",))
+    assert cells == {"low-madqn-a": {"env_config": {"duration": 4}, "density": "low", "algo": "madqn"},
+                     "high-madqn-a": {"env_config": {"duration": 4}, "density": "high", "algo": "madqn"}}
+    merged = study.merge({"env_config": {"duration": 4, "density": "low"}}, {"env_config": {"duration": 9}, "lr": 1})
+    assert merged == {"env_config": {"duration": 9, "density": "low"}, "lr": 1}
+    # no env_config in the base: the override goes on top of the default scene; nested dicts merge key by key
+    assert study.merge({}, {"env_config": {"duration": 9}}) == {"env_config": {**DEFAULT_ENV_CONFIG, "duration": 9}}
+    assert study.merge({"env_config": {"reward": {"penalty_only": True}}},
+                       {"env_config": {"reward": {"k1": 0.5}}}) == {"env_config": {"reward": {"penalty_only": True,
+                                                                                             "k1": 0.5}}}
+    assert study.merge({"lr": 1}, {"seed": 2}) == {"lr": 1, "seed": 2}  # no env_config given: none added
+
+
+def test_study_cells_are_explicit_deviations_from_the_paper_scene():
+    """Every screening cell names its whole env_config (so a change of the defaults cannot change a cell); the
+    paper-literal cell is make_env's own scene."""
+    assert all("env_config" in values and values["episodes"] == 600 for values in study.STUDY_CELLS.values())
+    assert study.STUDY_CELLS["today"]["env_config"] == {}
+
+
+@pytest.mark.parametrize("cells, seeds, overrides, match", [
+    ({"a": {"learning_rate": 1}}, [0], None, "unknown TrainConfig key"),
+    ({"a": {"density": "rush"}}, [0], None, "density must be one of"),
+    ({"a": {"algo": "ppo"}}, [0], None, "algo must be one of"),
+    ({"a": {}}, [], None, "no seeds"),
+    ({"a": {}}, [0], {"env_config": {"densty": "low"}}, "unknown config key"),
+    ({"a": {}}, [0], {"eval_seeds": [200]}, "FINAL_EVAL_SEEDS"),
+])
+def test_plan_rejects_bad_input_and_writes_nothing(tmp_path, cells, seeds, overrides, match):
+    with pytest.raises((KeyError, ValueError), match=match):
+        study.plan(cells, seeds, tmp_path / "out", overrides)
+    assert not (tmp_path / "out").exists()
+
+
+def test_sweep_writes_small_files_skips_finished_runs_and_refuses_other_settings(tmp_path):
+    """Oracle for final_eval.json: evaluate() on the held-out seeds with the network read back from network.pt."""
+    runs = study.plan({"a": {}}, [0, 1], tmp_path, TINY)
+    finals = study.sweep(runs, workers=2, progress=False)
+    for run, final in zip(runs, finals):
+        assert sorted(files(run.folder)) == sorted(study.RUN_FILES)  # checkpoint.pt deleted once finished
+        q_net, config = study.load_network(run.folder / "network.pt")
+        again = evaluate(greedy_policy(q_net), config.density, study.FINAL_EVAL_SEEDS, config.env_config)
+        assert {k: final[k] for k in again} == again and final["eval_seeds"] == list(range(200, 220))
+    before = files(tmp_path)
+    assert study.sweep(study.plan({"a": {}}, [0, 1], tmp_path, TINY), progress=False) == finals
+    assert files(tmp_path) == before  # nothing retrained, nothing rewritten
+    with pytest.raises(ValueError, match="other settings"):
+        study.plan({"a": {}}, [0], tmp_path, {**TINY, "lr": 0.1})
+    assert files(tmp_path) == before
+
+
+def run_study(out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "platoon", "study", "--cells", "today", "--seeds", "0-1",
+                             "--workers", "1", "--out", str(out), *TINY_ARGS, *extra],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # its own process group, as a terminal's foreground job
+
+
+def test_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_path):
+    """Oracle: an uninterrupted sweep of the same settings; Ctrl-C (SIGINT to the process group) while the second
+    run trains; the same command again skips the finished run and resumes the other from its checkpoint."""
+    whole = run_study(tmp_path / "whole")
+    assert whole.wait(timeout=300) == 0, whole.stderr.read()
+    cut = run_study(tmp_path / "cut")
+    first = tmp_path / "cut" / "low-noisynet-today" / "seed0" / "final_eval.json"
+    second = first.parent.parent / "seed1" / "episodes.csv"
+    deadline = time.time() + 240
+    while not (first.exists() and second.exists() and len(second.read_text().splitlines()) >= 2):
+        assert time.time() < deadline and cut.poll() is None, "the sweep ended before it could be interrupted"
+        time.sleep(0.05)
+    os.killpg(cut.pid, signal.SIGINT)  # Ctrl-C: the driver and its worker processes all get SIGINT
+    cut.wait(timeout=120)
+    assert cut.returncode != 0
+    finished = first.read_bytes()
+    resumed = run_study(tmp_path / "cut")
+    assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
+    assert first.read_bytes() == finished  # the finished run was skipped
+    for seed in (0, 1):
+        a = tmp_path / "whole" / "low-noisynet-today" / f"seed{seed}"
+        b = tmp_path / "cut" / "low-noisynet-today" / f"seed{seed}"
+        strip = lambda p: [line.rsplit(",", 1)[0] for line in p.read_text().splitlines()]  # noqa: E731 (wall_s)
+        assert strip(a / "episodes.csv") == strip(b / "episodes.csv")
+        ours, theirs = json.loads((a / "final_eval.json").read_text()), json.loads((b / "final_eval.json").read_text())
+        assert {k: ours[k] for k in study.METRICS} == {k: theirs[k] for k in study.METRICS}
+
+
+def test_study_cli_errors_are_one_line_before_any_work(tmp_path):
+    for extra, message in ((["--densities", "rush"], "unknown density"), (["--cells", "nope"], "unknown cell"),
+                           (["--set", "lr=-1"], "lr must be > 0"), (["--seeds", "5-1"], "seeds must look like")):
+        proc = subprocess.run([sys.executable, "-m", "platoon", "study", "--out", str(tmp_path / "o"), *extra],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, \
+            proc.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_summary_medians_and_bootstrap_intervals_by_hand(tmp_path):
+    """Hand-made final_eval.json files: the median over seeds, and a CI that contains it."""
+    runs = study.plan({"a": {}}, [0, 1, 2], tmp_path, TINY)
+    rates = [0.1, 0.5, 0.2]
+    for run, rate in zip(runs, rates):
+        run.folder.mkdir(parents=True)
+        values = {m: rate for m in study.METRICS} | {"train_wall_s": 10.0 * (1 + rates.index(rate))}
+        (run.folder / "final_eval.json").write_text(json.dumps(values))
+    (row,) = study.summarise(runs)
+    assert row["seeds"] == 3 and row["collision_rate"] == pytest.approx(0.2) and row["wall_s"] == 20.0
+    low, high = row["collision_rate_ci"]
+    assert 0.1 <= low <= 0.2 <= high <= 0.5
+    assert "| a | 3 | 0.20 [" in study.format_summary([row])
+
+
+def test_ray_backend_gives_the_process_backends_results(tmp_path):
+    """A real local Ray cluster; oracle: the same sweep on the process backend (runs are deterministic)."""
+    ray = pytest.importorskip("ray", reason="Ray is optional: pip install -r requirements-ray.txt")
+    runs = {b: study.plan({"a": {}}, [0], tmp_path / b, TINY) for b in ("process", "ray")}
+    try:
+        finals = {b: study.sweep(r, workers=1, backend=b, progress=False) for b, r in runs.items()}
+    finally:
+        ray.shutdown()
+    keys = study.METRICS + ("training_crashes",)
+    assert [{k: f[k] for k in keys} for f in finals["ray"]] == [{k: f[k] for k in keys} for f in finals["process"]]
+    assert sorted(files(runs["ray"][0].folder)) == sorted(study.RUN_FILES)
+    assert np.isfinite(finals["ray"][0]["mean_return"])
+
+
+def test_choice_rule_picks_the_cheapest_cell_meeting_the_target_else_the_nearest():
+    """By hand: the target is collision <= 0.10, overtake >= 0.6, cohesion >= 0.5 (medians)."""
+    def row(cell, episodes, deviations, collision, overtake, cohesion):
+        return dict(cell=cell, episodes=episodes, deviations=deviations, collision_rate=collision,
+                    overtake_rate=overtake, cohesion=cohesion)
+
+    rows = [row("long", 1000, 1, 0.0, 0.9, 0.9), row("short", 600, 2, 0.1, 0.6, 0.5),
+            row("shorter-but-crashes", 200, 0, 0.3, 0.9, 0.9), row("short-fewer-changes", 600, 1, 0.05, 0.7, 0.6)]
+    assert study.choose(rows) == (rows[3], True)
+    assert study.shortfalls(rows[2]) == {"collision_rate": pytest.approx(0.2), "overtake_rate": 0.0, "cohesion": 0.0}
+    misses = [row("two-misses", 200, 0, 0.3, 0.1, 0.9), row("one-big-miss", 600, 1, 0.05, 0.0, 0.9),
+              row("one-small-miss", 600, 2, 0.05, 0.5, 0.9)]
+    assert study.choose(misses) == (misses[2], False)
+    with pytest.raises(ValueError, match="no finished cells"):
+        study.choose([])
