@@ -183,7 +183,9 @@ def main_study(argv: list[str] | None = None) -> int:
         study.sweep(runs, args.workers, args.backend, args.address)
     refs = study.references({name: merge(values, overrides) for name, values in grid.items()}, out)
     text = study.format_summary(study.summarise(runs)) + "\n\nReference policies in the same scenes:\n\n" + \
-        study.format_references(refs)
+        study.format_references(refs) + "\n\nShorter budgets, from the periodic greedy evaluations (evals.csv, " \
+        "eval_seeds; mean over the evaluations of the last 40 episodes before each budget; median over seeds):\n\n" \
+        + study.format_budget(study.budget(runs))
     print(text)
     (out / "summary.md").write_text(f"Held-out evaluation on env seeds {study.FINAL_EVAL_SEEDS[0]}-"
                                     f"{study.FINAL_EVAL_SEEDS[-1]}: median [95% bootstrap CI] over seeds.\n\n{text}\n")

@@ -177,6 +177,14 @@ STUDY_CELLS = {name: {"episodes": 600, "env_config": env_config} for name, env_c
         **SLOW_HDVS, **GAP_KEEPING, "reward": {"penalty_only": True, "weights": [200.0, 1.0, 4.0, 5.0 * k]}}
        for k in (4, 10)},
 }.items()}
+# The hyperparameters Alg. 1 leaves open, one at a time from the default setting (DEFAULT_ENV_CONFIG, 200 episodes).
+STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": DEFAULT_ENV_CONFIG, **values} for name, values in {
+    "lr-1e-3": {"lr": 1e-3},                      # lr 5e-4 -> 1e-3 ([chen2021]'s)
+    "target-period-200": {"target_period": 200},  # N⁻ 500 -> 200 env steps
+    "warmup-5000": {"warmup_steps": 5000},        # warm-up 1000 -> 5000 env steps (about 50 episodes)
+    "sigma0-0.25": {"sigma0": 0.25},              # NoisyNet: σ0 0.5 -> 0.25
+    "eps-decay-50": {"eps_decay_episodes": 50},   # MADQN: ε reaches its floor after 50 episodes, not 100
+}.items()}
 METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "cohesion", "mean_speed", "mean_return")
 
 
@@ -221,6 +229,38 @@ def format_summary(rows: list[dict]) -> str:
         cells = [f"{r[m]:.2f} [{r[m + '_ci'][0]:.2f}, {r[m + '_ci'][1]:.2f}]" if m != "mean_return"
                  else f"{r[m]:.0f} [{r[m + '_ci'][0]:.0f}, {r[m + '_ci'][1]:.0f}]" for m in METRICS]
         lines.append(f"| {r['cell']} | {r['seeds']} | " + " | ".join(cells) + f" | {r['wall_s']:.0f} |")
+    return "\n".join(lines)
+
+
+def budget(runs: list[Run], budgets=(200, 400, 600), window: int = 40) -> list[dict]:
+    """What a shorter training budget would have given, read off the periodic greedy evaluations (evals.csv, on
+    `eval_seeds`, not the held-out seeds): per cell and budget B, the median over seeds of each run's mean over its
+    evaluations at episodes B - window < e <= B. A budget beyond a run's episodes is skipped."""
+    import csv
+
+    import numpy as np
+
+    rows = []
+    for cell in dict.fromkeys(r.cell for r in runs):
+        done = [r for r in runs if r.cell == cell and is_done(r)]
+        for b in budgets:
+            per_seed = []
+            for run in done:
+                with open(run.folder / "evals.csv", newline="") as f:
+                    window_rows = [e for e in csv.DictReader(f) if b - window < int(e["episode"]) <= b]
+                if window_rows and b <= run.config.episodes:
+                    per_seed.append({m: np.mean([float(e[m]) for e in window_rows]) for m in METRICS})
+            if per_seed:
+                rows.append({"cell": cell, "budget": b, "seeds": len(per_seed)}
+                            | {m: float(np.median([p[m] for p in per_seed])) for m in METRICS})
+    return rows
+
+
+def format_budget(rows: list[dict]) -> str:
+    lines = ["| cell | episodes | seeds | " + " | ".join(METRICS) + " |", "|" + "---|" * (len(METRICS) + 3)]
+    for r in rows:
+        lines.append(f"| {r['cell']} | {r['budget']} | {r['seeds']} | " + " | ".join(
+            f"{r[m]:.2f}" if m != "mean_return" else f"{r[m]:.0f}" for m in METRICS) + " |")
     return "\n".join(lines)
 
 

@@ -86,6 +86,25 @@ def test_statistics_by_hand():
     assert s["poi_ci"][0] <= s["poi"] <= s["poi_ci"][1]
 
 
+def test_best_run_prefers_full_overtakes_then_no_collisions_then_return(tmp_path):
+    runs = compare.comparison("default", ("low",), ("noisynet",), [0, 1, 2, 3], tmp_path)
+    for run, (ovt, coll, ret) in zip(runs, [(0.5, 0.0, 900.0), (0.6, 0.2, 100.0), (0.6, 0.1, 50.0), (0.6, 0.1, 60.0)]):
+        run.folder.mkdir(parents=True)
+        (run.folder / "final_eval.json").write_text(json.dumps({"overtake_rate": ovt, "collision_rate": coll,
+                                                                "mean_return": ret}))
+    assert compare.best_run(runs) == runs[3]
+
+
+def test_verdict_names_the_winner_only_when_the_ci_of_the_difference_excludes_zero():
+    row = {"density": "low", "score": "s", "seeds": (5, 5), "noisynet": 10.0, "madqn": 5.0, "iqm_x": 10.0,
+           "iqm_x_ci": (9.0, 11.0), "iqm_y": 5.0, "iqm_y_ci": (4.0, 6.0), "poi": 0.9, "poi_ci": (0.7, 1.0)}
+    lines = compare.format_verdicts([row | {"diff": 5.0, "diff_ci": (1.0, 9.0)}, row | {"diff": 5.0, "diff_ci": (-1.0, 9.0)},
+                                     row | {"diff": -5.0, "diff_ci": (-9.0, -1.0)}]).splitlines()[2:]
+    assert [line.rsplit("|", 2)[1].strip() for line in lines] == ["NoisyNet-MADQN better", "no clear difference",
+                                                                  "MADQN better"]
+    assert "+5 [+1, +9]" in lines[0] and "0.90 [0.70, 1.00]" in lines[0]
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """A real tiny comparison: low density, both algorithms, 2 seeds, 5 episodes of 4 decisions."""
@@ -115,6 +134,14 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
                 first.append(float(next(csv.DictReader(f))["return"]))  # interval 1 = episode 1
         mean = np.mean(first)
         assert f"| low | {compare.ALGO_NAMES[algo]} | 2 | {mean:.0f} [" in text
+    last = {}
+    for algo in ("noisynet", "madqn"):
+        values = []
+        for run in (r for r in runs if r.config.algo == algo):
+            with open(run.folder / "episodes.csv", newline="") as f:
+                values.append(float(list(csv.DictReader(f))[-1]["return"]))  # interval 5 = episode 5
+        last[algo] = np.mean(values)
+    assert f"| low | {last['noisynet'] / last['madqn']:.2f} | {52.51 / 33.48:.2f} |" in text  # ours, the paper's
     assert "| low | last-interval training return | 2+2 |" in (out / "figures" / "verdict.md").read_text()
     assert "| low | scripted |" in (out / "figures" / "metrics.md").read_text()
 

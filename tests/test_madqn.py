@@ -494,3 +494,23 @@ def test_paper_preset_spells_out_the_paper_literal_setting(tmp_path, capsys):
         madqn.scripted_policy, "low", [100], {**madqn.PRESETS["paper"]["env_config"], "duration": 3})
     assert "--preset is for --policy" in one_line_error(capsys, ["evaluate", "--checkpoint",
                                                                  str(out / "checkpoint.pt"), "--preset", "paper"])
+
+
+def test_evaluate_headway_violations_is_the_share_of_av_steps_below_t_h():
+    """Oracle: the same episodes stepped here, counting AV-steps whose gap to the vehicle ahead (info's d_headway)
+    is below t_h v (info's speeds), over steps x AVs, averaged over episodes."""
+    from platoon.env import make_env
+
+    env_config = {"duration": 8, "hdv_target_speed": [15.0, 20.0]}
+    env, shares = make_env("high", **env_config), []
+    for seed in (100, 101):
+        obs, info = env.reset(seed=seed)
+        below = steps = 0
+        while True:
+            obs, _, terminated, truncated, info = env.step(madqn.scripted_policy(env, obs))
+            below, steps = below + int((info["d_headway"] < 1.2 * info["speeds"]).sum()), steps + 1
+            if terminated or truncated:
+                break
+        shares.append(below / (steps * 4))
+    got = madqn.evaluate(madqn.scripted_policy, "high", [100, 101], env_config)["headway_violations"]
+    assert got == pytest.approx(np.mean(shares)) and 0 < got < 1

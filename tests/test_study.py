@@ -41,7 +41,7 @@ def test_cells_grid_and_env_config_merge():
 def test_study_cells_are_explicit_deviations_from_the_paper_scene():
     """Every screening cell names its whole env_config (so a change of the defaults cannot change a cell); the
     paper-literal cell is make_env's own scene."""
-    assert all("env_config" in values and values["episodes"] == 600 for values in study.STUDY_CELLS.values())
+    assert all("env_config" in values for values in study.STUDY_CELLS.values())
     assert study.STUDY_CELLS["today"]["env_config"] == {}
 
 
@@ -165,3 +165,23 @@ def test_choice_rule_picks_the_cheapest_cell_meeting_the_target_else_the_nearest
     assert study.choose(misses) == (misses[2], False)
     with pytest.raises(ValueError, match="no finished cells"):
         study.choose([])
+
+
+def test_budget_reads_the_periodic_evaluations_before_each_budget(tmp_path):
+    """Hand-made evals.csv: evaluations every 20 episodes with collision rate = episode / 1000; at budget 40 the
+    window (0, 40] holds episodes 20 and 40 -> 0.03; a budget beyond the run is skipped; the median over seeds."""
+    import csv
+
+    runs = study.plan({"a": {"episodes": 80}}, [0, 1, 2], tmp_path, TINY | {"episodes": 80})
+    for k, run in enumerate(runs):
+        run.folder.mkdir(parents=True)
+        (run.folder / "final_eval.json").write_text("{}")
+        with open(run.folder / "evals.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, ["episode", *study.METRICS])
+            w.writeheader()
+            w.writerows({"episode": e, **{m: e / 1000 + k for m in study.METRICS}} for e in range(20, 81, 20))
+    rows = study.budget(runs, budgets=(40, 80, 120))
+    assert [(r["budget"], r["seeds"]) for r in rows] == [(40, 3), (80, 3)]
+    assert rows[0]["collision_rate"] == pytest.approx(0.03 + 1)  # seeds add 0, 1, 2: the median adds 1
+    assert rows[1]["cohesion"] == pytest.approx(0.07 + 1)
+    assert "| a | 40 | 3 | 1.03 |" in study.format_budget(rows)
