@@ -316,8 +316,12 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
         s = FINAL_EVAL_SEEDS[0] if seed is None else seed
         images, info = episode(int(s))
     env.close()
+    stack = np.stack(images)  # (T, H, W, 3): keep the rows where anything differs from the background colour
+    rows = np.where((stack != stack[0, 0, 0]).any(axis=(0, 2, 3)))[0]
+    if len(rows):
+        images = list(stack[:, max(rows[0] - 12, 0): rows[-1] + 12])
     picks = np.linspace(0, len(images) - 1, frames).astype(int)
-    fig, axes = plt.subplots(frames, 1, figsize=(9, 1.3 * frames))
+    fig, axes = plt.subplots(frames, 1, figsize=(9, 0.9 * frames))
     for ax, i in zip(axes, picks):
         ax.imshow(images[i])
         ax.set_axis_off()

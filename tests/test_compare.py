@@ -133,7 +133,9 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
             with open(run.folder / "episodes.csv", newline="") as f:
                 first.append(float(next(csv.DictReader(f))["return"]))  # interval 1 = episode 1
         mean = np.mean(first)
-        assert f"| low | {compare.ALGO_NAMES[algo]} | 2 | {mean:.0f} [" in text
+        row = next(line for line in text.splitlines() if line.startswith(f"| low | {compare.ALGO_NAMES[algo]} | 2 | "))
+        assert row.startswith(f"| low | {compare.ALGO_NAMES[algo]} | 2 | {mean:.0f} [")
+        assert row.endswith({"noisynet": "| 52.51 |", "madqn": "| 33.48 |"}[algo])  # the paper's last interval
     last = {}
     for algo in ("noisynet", "madqn"):
         values = []
