@@ -228,7 +228,8 @@ def bench_train(argv: list[str] | None = None) -> int:
     parser.add_argument("--density", choices=list(DENSITIES), default="low")
     parser.add_argument("--episodes", type=int, default=200)
     args = parser.parse_args(argv)
-    config = TrainConfig(algo=args.algo, density=args.density, episodes=args.episodes, eval_every=0)
+    # env_config {}: make_env's own scene, the paper's, as when the README's figures were measured
+    config = TrainConfig(algo=args.algo, density=args.density, episodes=args.episodes, eval_every=0, env_config={})
     start = time.perf_counter()
     result = train(config, out_dir=None, progress=False)
     t_train = time.perf_counter() - start
@@ -286,7 +287,8 @@ def _study_run(job: tuple[str, int, str, int, tuple[int, ...]]) -> dict:
     final = folder / "final_eval.json"
     if final.exists():
         return json.loads(final.read_text())
-    config = TrainConfig(per_agent_noise=variant, seed=seed, episodes=episodes, eval_every=0)
+    config = TrainConfig(per_agent_noise=variant, seed=seed, episodes=episodes, eval_every=0,
+                         env_config={})  # the paper's scene, as results/acting-study was run
     result = train(config, folder, progress=False)
     metrics = evaluate(greedy_policy(result["q_net"]), config.density, eval_seeds, config.env_config)
     metrics |= {"variant": variant, "seed": seed, "eval_seeds": list(eval_seeds),
