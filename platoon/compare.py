@@ -191,6 +191,29 @@ def format_metrics(runs: list[Run], refs: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def format_target(runs: list[Run]) -> str:
+    """Step 6's target for the default setting, per density and algorithm: medians over seeds of the held-out
+    evaluation against `study.TARGET` (at high density the overtake target is 0.4), and the median wall time."""
+    from platoon.study import TARGET, shortfalls
+
+    groups = finished(runs)
+    lines = ["| density | method | seeds | collision rate | overtake rate | cohesion | target met | training s per run |",
+             "|---|---|---|---|---|---|---|---|"]
+    for density in DENSITIES:
+        target = TARGET | ({"overtake_rate": (">=", 0.4)} if density == "high" else {})
+        for algo in ALGOS:
+            if (density, algo) not in groups:
+                continue
+            evals = final_evals(groups[(density, algo)])
+            row = {k: float(np.median([e[k] for e in evals])) for k in target}
+            missed = [k for k, v in shortfalls(row, target).items() if v > 0]
+            wall = np.median([e["train_wall_s"] for e in evals])
+            lines.append(f"| {density} | {ALGO_NAMES[algo]} | {len(evals)} | {row['collision_rate']:.2f} | "
+                         f"{row['overtake_rate']:.2f} | {row['cohesion']:.2f} | "
+                         f"{'yes' if not missed else 'no: ' + ', '.join(missed)} | {wall:.0f} |")
+    return "\n".join(lines)
+
+
 def verdicts(runs: list[Run], reps: int = 2000) -> list[dict]:
     """Per density with both algorithms finished: NoisyNet-MADQN vs MADQN on the last-interval training return
     and on the held-out evaluation return."""
@@ -363,7 +386,9 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
                      + "\n\nGreedy evaluation return during training (evals.csv, the paper's Fig. 4 curves) per "
                        "interval\n\n" + format_table2(runs, "eval"),
         "metrics.md": f"Held-out greedy evaluation (env seeds {FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]}), mean "
-                      "[95% bootstrap CI] over seeds; reference policies on the same seeds\n\n" + format_metrics(runs, refs),
+                      "[95% bootstrap CI] over seeds; reference policies on the same seeds\n\n" + format_metrics(runs, refs)
+                      + "\n\nStep 6's target (collision rate <= 0.10, full-platoon overtake rate >= 0.6 at low and "
+                        ">= 0.4 at high density, cohesion >= 0.5), medians over seeds\n\n" + format_target(runs),
         "verdict.md": "NoisyNet-MADQN vs MADQN per density; verdict from the CI of the difference of means\n\n"
                       + format_verdicts(verdicts(runs, reps)),
     }

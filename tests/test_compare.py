@@ -195,3 +195,21 @@ def test_compare_cli_errors_are_one_line_and_write_nothing(tmp_path):
         assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, \
             proc.stderr
     assert not (tmp_path / "o").exists() and not (tmp_path / "f").exists()
+
+
+def test_target_table_uses_medians_and_the_high_density_overtake_bound(tmp_path):
+    runs = compare.comparison("default", ("low", "high"), ("noisynet",), [0, 1, 2], tmp_path)
+    values = {"low": [(0.0, 0.7, 0.6), (0.0, 0.5, 0.9), (0.2, 0.6, 0.5)],   # medians 0.0, 0.6, 0.6: met
+              "high": [(0.1, 0.5, 0.1), (0.0, 0.4, 0.6), (0.3, 0.3, 0.7)]}  # medians 0.1, 0.4, 0.6: met at 0.4
+    for run in runs:
+        coll, ovt, coh = values[run.config.density][run.seed]
+        run.folder.mkdir(parents=True)
+        (run.folder / "final_eval.json").write_text(json.dumps({"collision_rate": coll, "overtake_rate": ovt,
+                                                                "cohesion": coh, "train_wall_s": 100.0 + run.seed}))
+    lines = compare.format_target(runs).splitlines()[2:]
+    assert lines == ["| low | NoisyNet-MADQN | 3 | 0.00 | 0.60 | 0.60 | yes | 101 |",
+                     "| high | NoisyNet-MADQN | 3 | 0.10 | 0.40 | 0.60 | yes | 101 |"]
+    (runs[3].folder / "final_eval.json").write_text(json.dumps({"collision_rate": 0.5, "overtake_rate": 0.0,
+                                                                "cohesion": 0.0, "train_wall_s": 1.0}))
+    assert compare.format_target(runs).splitlines()[3] == \
+        "| high | NoisyNet-MADQN | 3 | 0.30 | 0.30 | 0.60 | no: collision_rate, overtake_rate | 101 |"
