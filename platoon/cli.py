@@ -206,7 +206,7 @@ def main_compare(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-gif", action="store_true", help="skip the animated Fig. 5 (faster report)")
     args = parser.parse_args(argv)
     out = args.out or compare.default_out(args.preset)
-    figures = args.figures or (Path("figures") if args.preset == "default" else Path("figures") / args.preset)
+    figures = args.figures or compare.default_figures(args.preset)
     overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes else {})
     try:
         runs = compare.comparison(args.preset, pick(parser, args.densities, DENSITIES, "density", DENSITIES),

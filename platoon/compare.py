@@ -25,6 +25,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +49,11 @@ INTERVALS = 5
 def default_out(preset: str) -> Path:
     """results/compare for the default setting, results/compare-<preset> for another preset."""
     return Path("results") / ("compare" if preset == "default" else f"compare-{preset}")
+
+
+def default_figures(preset: str) -> Path:
+    """figures/ for the default setting's report, figures/<preset>/ for another preset's."""
+    return Path("figures") if preset == "default" else Path("figures") / preset
 
 
 def comparison(preset: str = "default", densities=tuple(DENSITIES), algos=ALGOS, seeds=range(5),
@@ -119,11 +125,14 @@ def rliable_scores(x, y, reps: int = 2000, seed: int = 0) -> dict:
     from rliable import library as rly
     from rliable import metrics
 
-    np.random.seed(seed)  # rliable draws its bootstrap from numpy's global generator
     scores = {"x": np.asarray(x, dtype=float)[:, None], "y": np.asarray(y, dtype=float)[:, None]}  # (seeds, 1 task)
-    iqm, iqm_ci = rly.get_interval_estimates(scores, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps)
-    poi, poi_ci = rly.get_interval_estimates({"x,y": (scores["x"], scores["y"])}, metrics.probability_of_improvement,
-                                             reps=reps)
+    with warnings.catch_warnings():  # rliable 1.2 hands arch a RandomState, which arch 7.2 calls deprecated
+        warnings.simplefilter("ignore", FutureWarning)
+        iqm, iqm_ci = rly.get_interval_estimates(scores, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps,
+                                                 random_state=np.random.RandomState(seed))
+        poi, poi_ci = rly.get_interval_estimates({"x,y": (scores["x"], scores["y"])},
+                                                 metrics.probability_of_improvement, reps=reps,
+                                                 random_state=np.random.RandomState(seed))
     return {"iqm_x": float(iqm["x"][0]), "iqm_x_ci": tuple(float(v) for v in iqm_ci["x"][:, 0]),
             "iqm_y": float(iqm["y"][0]), "iqm_y_ci": tuple(float(v) for v in iqm_ci["y"][:, 0]),
             "poi": float(poi["x,y"]), "poi_ci": tuple(float(v) for v in np.ravel(poi_ci["x,y"]))}
@@ -226,8 +235,10 @@ def verdicts(runs: list[Run], reps: int = 2000) -> list[dict]:
                            ("held-out evaluation return", lambda g: [e["mean_return"] for e in final_evals(g)])):
             sx, sy = get(x), get(y)
             diff, lo, hi = difference_ci(sx, sy)
+            verdict = "NoisyNet-MADQN better" if lo > 0 else "MADQN better" if hi < 0 else "no clear difference"
             rows.append({"density": density, "score": score, "seeds": (len(sx), len(sy)), "noisynet": float(np.mean(sx)),
-                         "madqn": float(np.mean(sy)), "diff": diff, "diff_ci": (lo, hi)} | rliable_scores(sx, sy, reps))
+                         "madqn": float(np.mean(sy)), "diff": diff, "diff_ci": (lo, hi), "verdict": verdict}
+                        | rliable_scores(sx, sy, reps))
     return rows
 
 
@@ -236,12 +247,11 @@ def format_verdicts(rows: list[dict]) -> str:
              "| P(NoisyNet > MADQN) [CI] | verdict |", "|" + "---|" * 8]
     for r in rows:
         lo, hi = r["diff_ci"]
-        verdict = ("NoisyNet-MADQN better" if lo > 0 else "MADQN better" if hi < 0 else "no clear difference")
         lines.append(
             f"| {r['density']} | {r['score']} | {r['seeds'][0]}+{r['seeds'][1]} | {r['noisynet']:.0f} "
             f"({r['iqm_x']:.0f} [{r['iqm_x_ci'][0]:.0f}, {r['iqm_x_ci'][1]:.0f}]) | {r['madqn']:.0f} "
             f"({r['iqm_y']:.0f} [{r['iqm_y_ci'][0]:.0f}, {r['iqm_y_ci'][1]:.0f}]) | {r['diff']:+.0f} [{lo:+.0f}, {hi:+.0f}] "
-            f"| {r['poi']:.2f} [{r['poi_ci'][0]:.2f}, {r['poi_ci'][1]:.2f}] | {verdict} |")
+            f"| {r['poi']:.2f} [{r['poi_ci'][0]:.2f}, {r['poi_ci'][1]:.2f}] | {r['verdict']} |")
     return "\n".join(lines)
 
 
@@ -368,9 +378,6 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
 def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps: int = 2000) -> str:
     """Every table and figure of the comparison from the finished runs on disk -> the markdown of the tables
     (also written to `<figures>/table2.md`, `metrics.md`, `verdict.md`)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     figures = Path(figures)
     figures.mkdir(parents=True, exist_ok=True)
     groups = finished(runs)

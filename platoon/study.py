@@ -272,14 +272,16 @@ def references(cells: dict[str, dict], out: str | os.PathLike, seeds=FINAL_EVAL_
 
     path = Path(out) / "references.json"
     saved = json.loads(path.read_text()) if path.exists() else {}
+    missing = [name for name in cells if name not in saved]
     for name, values in cells.items():
-        if name not in saved:
+        if name in missing:
             density = values.get("density", TrainConfig.density)
             env_config = values.get("env_config", DEFAULT_ENV_CONFIG)
             saved[name] = {"scripted": evaluate(scripted_policy, density, seeds, env_config),
                            "random": evaluate(random_policy(0), density, seeds, env_config)}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(saved, indent=2))
+    if missing:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(saved, indent=2))
     return {name: saved[name] for name in cells}
 
 

@@ -95,14 +95,36 @@ def test_best_run_prefers_full_overtakes_then_no_collisions_then_return(tmp_path
     assert compare.best_run(runs) == runs[3]
 
 
-def test_verdict_names_the_winner_only_when_the_ci_of_the_difference_excludes_zero():
+def test_verdict_table_formats_each_row():
     row = {"density": "low", "score": "s", "seeds": (5, 5), "noisynet": 10.0, "madqn": 5.0, "iqm_x": 10.0,
            "iqm_x_ci": (9.0, 11.0), "iqm_y": 5.0, "iqm_y_ci": (4.0, 6.0), "poi": 0.9, "poi_ci": (0.7, 1.0)}
-    lines = compare.format_verdicts([row | {"diff": 5.0, "diff_ci": (1.0, 9.0)}, row | {"diff": 5.0, "diff_ci": (-1.0, 9.0)},
-                                     row | {"diff": -5.0, "diff_ci": (-9.0, -1.0)}]).splitlines()[2:]
-    assert [line.rsplit("|", 2)[1].strip() for line in lines] == ["NoisyNet-MADQN better", "no clear difference",
-                                                                  "MADQN better"]
-    assert "+5 [+1, +9]" in lines[0] and "0.90 [0.70, 1.00]" in lines[0]
+    lines = compare.format_verdicts([row | {"diff": 5.0, "diff_ci": (1.0, 9.0), "verdict": "v"}]).splitlines()[2:]
+    assert "+5 [+1, +9]" in lines[0] and "0.90 [0.70, 1.00]" in lines[0] and lines[0].endswith("| v |")
+
+
+def test_verdict_names_the_winner_only_when_the_ci_of_the_difference_excludes_zero(tmp_path):
+    """Hand-made runs: NoisyNet's held-out returns 10, 11, 12 against MADQN's 0, 1, 2 (CI of the difference
+    inside [8, 12]); the same MADQN against NoisyNet 0, 1, 3 overlaps."""
+    def write(runs, returns):
+        for run, value in zip(runs, returns):
+            run.folder.mkdir(parents=True, exist_ok=True)
+            (run.folder / "final_eval.json").write_text(json.dumps({"mean_return": value}))
+            with open(run.folder / "episodes.csv", "w", newline="") as f:
+                w = csv.DictWriter(f, ["episode", "return"])
+                w.writeheader()
+                w.writerows({"episode": e, "return": value} for e in range(1, 6))
+
+    for name, noisynet, verdict in (("a", [10.0, 11.0, 12.0], "NoisyNet-MADQN better"),
+                                    ("b", [0.0, 1.0, 3.0], "no clear difference"),
+                                    ("c", [-12.0, -11.0, -10.0], "MADQN better")):
+        runs = compare.comparison("default", ("low",), ("noisynet", "madqn"), [0, 1, 2], tmp_path / name,
+                                  {"episodes": 5})
+        write(runs[:3], noisynet)
+        write(runs[3:], [0.0, 1.0, 2.0])
+        rows = compare.verdicts(runs, reps=200)
+        assert [r["score"] for r in rows] == ["last-interval training return", "held-out evaluation return"]
+        assert {r["verdict"] for r in rows} == {verdict}, name
+        assert rows[1]["diff"] == pytest.approx(np.mean(noisynet) - 1.0)
 
 
 @pytest.fixture(scope="module")

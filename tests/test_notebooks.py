@@ -2,7 +2,8 @@
 
 "Never redefining" has two parts. A notebook defines no function or class of the same name as one of its module,
 and it does not re-implement a module's computation under another name: an expression of at least
-`MIN_NODES` nodes whose normalised shape (`_shapes`) also occurs in a function body of a step's module (every
+`MIN_NODES` nodes that computes something (`_computes`: not only selects) and whose normalised shape (`_shapes`)
+also occurs in a function body of a step's module (every
 module of STEPS that exists), of the platoon modules those build on, or of any platoon module the notebook
 imports, counts as a re-implementation. It is allowed only where the same cell compares it with the module's own
 result (an assert, np.testing.*, torch.testing.*, pytest.approx, allclose, isclose, array_equal, equal), as when a
@@ -19,7 +20,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = {"01": "noisy", "02": "rewards", "03": "env", "04": "replay", "05": "madqn", "06": "study", "07": "compare"}
-REQUIRED = ("01", "02", "03", "04", "05")  # the steps that have landed: each must have its notebook
+REQUIRED = tuple(STEPS)  # every step has landed: each must have its notebook
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 MIN_NODES = 8  # smallest normalised expression that counts as a re-implementation (TD target 9, clipped r_os 10)
 
@@ -134,6 +135,17 @@ def _builds_on(modules):
     return seen
 
 
+def _computes(shape) -> bool:
+    """Whether a shape does arithmetic or calls something on computed arguments, beyond comparisons and boolean
+    logic: `[r for r in runs if r.seed > 0]` only selects, so it is no one's computation to re-implement."""
+    if not isinstance(shape, tuple):
+        return False
+    label = shape[0]
+    if label.startswith(("BinOp", "Call:", "IfExp")) or (label.startswith("UnaryOp") and label != "UnaryOp:Not"):
+        return True
+    return any(_computes(child) for child in shape[1:])
+
+
 @lru_cache(maxsize=None)
 def _module_shapes(name):
     """{shape: "module.function"} of every expression of at least MIN_NODES nodes in a function body of `name`."""
@@ -145,7 +157,7 @@ def _module_shapes(name):
             for stmt in fn.body:
                 for node in ast.walk(stmt):
                     shape, size = shapes.get(id(node), (None, 0))
-                    if size >= MIN_NODES:
+                    if size >= MIN_NODES and _computes(shape):
                         found.setdefault(shape, f"platoon.{name}.{fn.name}")
     return found
 
