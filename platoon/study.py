@@ -182,16 +182,18 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": DEFAULT_ENV_C
     "lr-1e-3": {"lr": 1e-3},                      # lr 5e-4 -> 1e-3 ([chen2021]'s)
     "target-period-200": {"target_period": 200},  # N⁻ 500 -> 200 env steps
     "warmup-5000": {"warmup_steps": 5000},        # warm-up 1000 -> 5000 env steps (about 50 episodes)
-    "sigma0-0.25": {"sigma0": 0.25},              # NoisyNet: σ0 0.5 -> 0.25
-    "eps-decay-50": {"eps_decay_episodes": 50},   # MADQN: ε reaches its floor after 50 episodes, not 100
+    "sigma0-0.25": {"sigma0": 0.25, "algo": "noisynet"},          # NoisyNet's σ0 0.5 -> 0.25
+    "eps-decay-50": {"eps_decay_episodes": 50, "algo": "madqn"},  # MADQN's ε at its floor after 50 episodes, not 100
 }.items()}
 METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "cohesion", "mean_speed", "mean_return")
 
 
 def grid(cells: dict[str, dict], densities=("low",), algos=("noisynet",)) -> dict[str, dict]:
-    """Every cell at every density with every algorithm, named `<density>-<algo>-<cell>`."""
+    """Every cell at every density with every algorithm (a cell that names its algo: with that one only), named
+    `<density>-<algo>-<cell>`."""
     return {f"{d}-{a}-{name}": {**values, "density": d, "algo": a}
-            for name, values in cells.items() for d in densities for a in algos}
+            for name, values in cells.items() for d in densities for a in ([values["algo"]] if "algo" in values
+                                                                             else algos)}
 
 
 def summarise(runs: list[Run]) -> list[dict]:
@@ -204,7 +206,7 @@ def summarise(runs: list[Run]) -> list[dict]:
         finals = [json.loads((r.folder / "final_eval.json").read_text()) for r in runs if r.cell == cell and is_done(r)]
         config = next(r.config for r in runs if r.cell == cell)
         row = {"cell": cell, "seeds": len(finals), "episodes": config.episodes,
-               "deviations": len(config.env_config) + sum(1 for k, v in config.env_config.get("reward", {}).items())}
+               "deviations": sum(k != "reward" for k in config.env_config) + len(config.env_config.get("reward", {}))}
         for metric in METRICS:
             values = np.array([f[metric] for f in finals], dtype=float)
             row[metric] = float(np.median(values)) if len(values) else float("nan")

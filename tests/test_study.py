@@ -28,6 +28,8 @@ def test_cells_grid_and_env_config_merge():
     cells = study.grid({"a": {"env_config": {"duration": 4}}}, densities=("low", "high"), algos=("madqn",))
     assert cells == {"low-madqn-a": {"env_config": {"duration": 4}, "density": "low", "algo": "madqn"},
                      "high-madqn-a": {"env_config": {"duration": 4}, "density": "high", "algo": "madqn"}}
+    # a cell that names its algorithm is gridded with that one only
+    assert list(study.grid({"b": {"algo": "madqn"}}, algos=("noisynet", "madqn"))) == ["low-madqn-b"]
     merged = study.merge({"env_config": {"duration": 4, "density": "low"}}, {"env_config": {"duration": 9}, "lr": 1})
     assert merged == {"env_config": {"duration": 9, "density": "low"}, "lr": 1}
     # no env_config in the base: the override goes on top of the default scene; nested dicts merge key by key
