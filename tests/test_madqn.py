@@ -408,7 +408,11 @@ def test_evaluate_reference_policies_take_an_env_config(capsys):
     got = json.loads(capsys.readouterr().out)
     assert got == madqn.evaluate(madqn.scripted_policy, "high", [100], {**madqn.DEFAULT_ENV_CONFIG, "duration": 3})
     assert got != madqn.evaluate(madqn.scripted_policy, "high", [100], {"duration": 3})
-    assert got != madqn.evaluate(madqn.scripted_policy, "high", [100])
+    assert got != madqn.evaluate(madqn.scripted_policy, "high", [100], {})  # make_env's own scene: the paper's
+    # no env_config: the default scene
+    assert madqn.evaluate(madqn.scripted_policy, "high", [100]) == \
+        madqn.evaluate(madqn.scripted_policy, "high", [100], madqn.DEFAULT_ENV_CONFIG)
+    assert madqn.evaluate(madqn.scripted_policy, "high", [100]) != madqn.evaluate(madqn.scripted_policy, "high", [100], {})
 
 
 def test_episode_log_has_one_reward_column_per_agent(tmp_path):

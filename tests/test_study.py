@@ -181,9 +181,9 @@ def test_budget_reads_the_periodic_evaluations_before_each_budget(tmp_path):
         with open(run.folder / "evals.csv", "w", newline="") as f:
             w = csv.DictWriter(f, ["episode", *study.METRICS])
             w.writeheader()
-            w.writerows({"episode": e, **{m: e / 1000 + k for m in study.METRICS}} for e in range(20, 81, 20))
-    rows = study.budget(runs, budgets=(40, 80, 120))
+            w.writerows({"episode": e, **{m: e / 1000 + [0, 1, 5][k] for m in study.METRICS}} for e in range(20, 81, 20))
+    rows = study.budget(runs, budgets=(40, 80, 100, 120))  # 100: beyond the 80-episode runs, though 80 is in its window
     assert [(r["budget"], r["seeds"]) for r in rows] == [(40, 3), (80, 3)]
-    assert rows[0]["collision_rate"] == pytest.approx(0.03 + 1)  # seeds add 0, 1, 2: the median adds 1
+    assert rows[0]["collision_rate"] == pytest.approx(0.03 + 1)  # seeds add 0, 1, 5: the median adds 1 (the mean 2)
     assert rows[1]["cohesion"] == pytest.approx(0.07 + 1)
     assert "| a | 40 | 3 | 1.03 |" in study.format_budget(rows)
