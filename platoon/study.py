@@ -299,7 +299,8 @@ def format_references(refs: dict[str, dict]) -> str:
 
 # The target for the default setting (issue 8), and the rule that picks it, stated before the study's results:
 # the cheapest cell (fewest training episodes, then fewest departures from the paper's scene) whose medians over
-# seeds meet every target; if none does, the cell that meets the most targets, then the smallest total shortfall.
+# seeds meet every target; if none does, the cell that meets the most targets, then the smallest total shortfall
+# (a tie there, an addition once the screening showed one: the cheaper cell, as above).
 TARGET = {"collision_rate": ("<=", 0.10), "overtake_rate": (">=", 0.6), "cohesion": (">=", 0.5)}
 
 
@@ -316,4 +317,4 @@ def choose(rows: list[dict], target: dict = TARGET) -> tuple[dict, bool]:
     if met:
         return min(met, key=lambda r: (r["episodes"], r["deviations"])), True
     return min(rows, key=lambda r: (sum(v > 0 for v in shortfalls(r, target).values()),
-                                    sum(shortfalls(r, target).values()))), False
+                                    round(sum(shortfalls(r, target).values()), 9), r["episodes"], r["deviations"])), False

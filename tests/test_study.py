@@ -165,6 +165,9 @@ def test_choice_rule_picks_the_cheapest_cell_meeting_the_target_else_the_nearest
     misses = [row("two-misses", 200, 0, 0.3, 0.1, 0.9), row("one-big-miss", 600, 1, 0.05, 0.0, 0.9),
               row("one-small-miss", 600, 2, 0.05, 0.5, 0.9)]
     assert study.choose(misses) == (misses[2], False)
+    # a tie in targets met and in shortfall: the cheaper cell, as when the target is met
+    ties = [row("long", 600, 3, 0.0, 0.2, 0.7), row("short", 200, 3, 0.0, 0.2, 0.9)]
+    assert study.choose(ties) == (ties[1], False)
     with pytest.raises(ValueError, match="no finished cells"):
         study.choose([])
 
