@@ -14,7 +14,8 @@ for several seeds into `<out>/<density>/<algo>/seed<k>/`, and this module turns 
                      improvement P(NoisyNet-MADQN > MADQN) [Agarwal et al., NeurIPS 2021]
     eval_curves.png  Fig. 4: the greedy evaluation return during training, mean and 95% CI band over seeds
     metrics.png      the held-out metrics per density, learners beside the reference policies
-    overtaking_<density>.png / .gif   Fig. 5: the best NoisyNet-MADQN seed's greedy platoon on a held-out seed
+    overtaking_<density>.png / .gif   Fig. 5: the best NoisyNet-MADQN seed's greedy platoon on the held-out env
+                     seed where it passes the most HDVs
 
 Statistics. Every CI is over training seeds (each seed is one sample), a 95% percentile bootstrap. With 5 seeds a
 bootstrap CI is rough, and a probability of improvement near 0.5 means "no detectable difference", not "equal".
@@ -319,9 +320,14 @@ def best_run(group: list[Run]) -> Run:
     return group[max(range(len(group)), key=lambda i: scores[i])]
 
 
+# The camera of Fig. 5: 2.5 px per m over the 900 px width (360 m), the leader at 60% of it, so all four AVs show
+VIEW = {"scaling": 2.5, "centering_position": [0.6, 0.5], "screen_height": 80}
+
+
 def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = None, frames: int = 6) -> int:
-    """Fig. 5: the run's greedy platoon on a held-out seed (the first on which all four pass every HDV, else the
-    first), as a strip of `frames` snapshots (png) and an animation (gif) -> the env seed shown."""
+    """Fig. 5: the run's greedy platoon on a held-out seed, as a strip of `frames` snapshots (png) and an animation
+    (gif) -> the env seed shown. Without `seed`: the held-out seed on which it passes the most HDVs (a full
+    overtake first, then the number passed; no crash)."""
     import matplotlib.pyplot as plt
     from matplotlib import animation
 
@@ -330,30 +336,33 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
 
     q_net, config = load_network(run.folder / "network.pt")
     policy = greedy_policy(q_net)
-    env = make_env(config.density, render_mode="rgb_array", **config.env_config)
 
-    def episode(s):
+    def episode(env, s):
         obs, info = env.reset(seed=s)
-        images = [env.render()]
+        images, passed = ([env.render()] if env.render_mode else []), [0]  # passed[t]: HDVs passed after t decisions
         while True:
             obs, _, terminated, truncated, info = env.step(policy(env, obs))
-            images.append(env.render())
+            passed.append(info["overtakes"])
+            if env.render_mode:
+                images.append(env.render())
             if terminated or truncated:
-                return images, info
+                return images, info, passed
 
-    for s in ([seed] if seed is not None else FINAL_EVAL_SEEDS):
-        images, info = episode(int(s))
-        if info["overtakes"] == info["hdvs_to_pass"] and not info["crashed"]:
-            break
-    else:
-        s = FINAL_EVAL_SEEDS[0] if seed is None else seed
-        images, info = episode(int(s))
+    if seed is None:
+        plain = make_env(config.density, **config.env_config)
+        infos = {s: episode(plain, s)[1] for s in FINAL_EVAL_SEEDS}
+        seed = max(FINAL_EVAL_SEEDS, key=lambda s: (not infos[s]["crashed"], infos[s]["overtakes"] ==
+                                                    infos[s]["hdvs_to_pass"] > 0, infos[s]["overtakes"], -s))
+    env = make_env(config.density, render_mode="rgb_array", **VIEW, **config.env_config)
+    images, info, passed = episode(env, int(seed))
+    last_pass = int(np.argmax(passed)) if max(passed) else len(images) - 1  # the decision of the last HDV passed
+    s = int(seed)
     env.close()
     stack = np.stack(images)  # (T, H, W, 3): keep the rows where anything differs from the background colour
     rows = np.where((stack != stack[0, 0, 0]).any(axis=(0, 2, 3)))[0]
     if len(rows):
         images = list(stack[:, max(rows[0] - 12, 0): rows[-1] + 12])
-    picks = np.linspace(0, len(images) - 1, frames).astype(int)
+    picks = np.linspace(0, min(last_pass + 3, len(images) - 1), frames).astype(int)  # the strip: up to the pass
     fig, axes = plt.subplots(frames, 1, figsize=(9, 0.9 * frames))
     for ax, i in zip(axes, picks):
         ax.imshow(images[i])
@@ -369,7 +378,8 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
         ax = fig.add_axes([0, 0, 1, 1])
         ax.set_axis_off()
         shown = ax.imshow(images[0])
-        anim = animation.FuncAnimation(fig, lambda i: [shown.set_data(images[i])], frames=len(images))
+        anim = animation.FuncAnimation(fig, lambda i: [shown.set_data(images[i])],
+                                       frames=min(last_pass + 15, len(images)))
         anim.save(gif, writer=animation.PillowWriter(fps=5))
         plt.close(fig)
     return int(s)
