@@ -127,13 +127,20 @@ def rliable_scores(x, y, reps: int = 2000, seed: int = 0) -> dict:
     from rliable import metrics
 
     scores = {"x": np.asarray(x, dtype=float)[:, None], "y": np.asarray(y, dtype=float)[:, None]}  # (seeds, 1 task)
-    with warnings.catch_warnings():  # rliable 1.2 hands arch a RandomState, which arch 7.2 calls deprecated
-        warnings.simplefilter("ignore", FutureWarning)
-        iqm, iqm_ci = rly.get_interval_estimates(scores, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps,
-                                                 random_state=np.random.RandomState(seed))
-        poi, poi_ci = rly.get_interval_estimates({"x,y": (scores["x"], scores["y"])},
-                                                 metrics.probability_of_improvement, reps=reps,
-                                                 random_state=np.random.RandomState(seed))
+    # rliable 1.2's StratifiedBootstrap draws from numpy's global generator whatever random_state says: seed it for
+    # the call and put its state back, so the same runs give the same CIs and nothing else is disturbed
+    global_state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():  # rliable 1.2 hands arch a RandomState, which arch 7.2 calls deprecated
+            warnings.simplefilter("ignore", FutureWarning)
+            iqm, iqm_ci = rly.get_interval_estimates(scores, lambda s: np.array([metrics.aggregate_iqm(s)]),
+                                                     reps=reps, random_state=np.random.RandomState(seed))
+            poi, poi_ci = rly.get_interval_estimates({"x,y": (scores["x"], scores["y"])},
+                                                     metrics.probability_of_improvement, reps=reps,
+                                                     random_state=np.random.RandomState(seed))
+    finally:
+        np.random.set_state(global_state)
     return {"iqm_x": float(iqm["x"][0]), "iqm_x_ci": tuple(float(v) for v in iqm_ci["x"][:, 0]),
             "iqm_y": float(iqm["y"][0]), "iqm_y_ci": tuple(float(v) for v in iqm_ci["y"][:, 0]),
             "poi": float(poi["x,y"]), "poi_ci": tuple(float(v) for v in np.ravel(poi_ci["x,y"]))}

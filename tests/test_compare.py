@@ -84,6 +84,12 @@ def test_statistics_by_hand():
     # P(X > Y) + P(X = Y) / 2 over the 16 pairs: 1 beats 2 of y, 2 and 3 beat 2 each, 10 beats all 4 -> 10/16
     assert s["poi"] == pytest.approx(10 / 16)
     assert s["poi_ci"][0] <= s["poi"] <= s["poi_ci"][1]
+    # the same scores give the same CIs, whatever numpy's global generator did before; its state is left as it was
+    np.random.seed(1)
+    np.random.random(7)
+    before = np.random.get_state()[1].copy()
+    again = compare.rliable_scores([1.0, 2.0, 3.0, 10.0], [0.0, 0.0, 5.0, 5.0], reps=200)
+    assert again == s and (np.random.get_state()[1] == before).all()
 
 
 def test_best_run_prefers_full_overtakes_then_no_collisions_then_return(tmp_path):
