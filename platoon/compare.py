@@ -24,7 +24,6 @@ Our reward scale is not the paper's (its simulator details differ), so only orde
 from __future__ import annotations
 
 import csv
-import json
 import os
 import warnings
 from pathlib import Path
@@ -33,7 +32,7 @@ import numpy as np
 
 from platoon.env import DENSITIES
 from platoon.madqn import ALGOS, PRESETS, merge
-from platoon.study import FINAL_EVAL_SEEDS, Run, is_done, plan, references
+from platoon.study import FINAL_EVAL_SEEDS, Run, final_eval, is_done, plan, references
 
 ALGO_NAMES = {"noisynet": "NoisyNet-MADQN", "madqn": "MADQN"}
 # The paper's Table 2 (training reward per 40-episode interval; 2 seeds; its own reward scale).
@@ -156,7 +155,7 @@ def finished(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
 
 
 def final_evals(group: list[Run]) -> list[dict]:
-    return [json.loads((r.folder / "final_eval.json").read_text()) for r in group]
+    return [final_eval(r) for r in group]
 
 
 # ----- the tables ---------------------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ Decisions and deviations (README "Deviations"; PAPER_NOTES §2, §6):
 """
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import json
@@ -47,7 +48,7 @@ from platoon.replay import ReplayBuffer
 
 ALGOS = ("noisynet", "madqn")
 TRAIN_SEED_BASE = 1_000_000  # training episode e of seed s uses env seed 1e6 + 1e4 s + e: never an eval seed
-# The project's scene and reward (issue 8's study, README deviations 19-21): HDVs slower than the AVs' slowest speed,
+# The project's scene and reward (step 6's study, README deviation 17): HDVs slower than the AVs' slowest speed,
 # AVs that keep a gap to the vehicle ahead, and [chen2021]'s penalty-only r_h. make_env's own defaults stay the
 # paper's, so every run's config.json names each deviation.
 DEFAULT_ENV_CONFIG = {"hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True, "reward": {"penalty_only": True}}
@@ -119,7 +120,7 @@ class TrainConfig:
     """Env seeds of the evaluation episodes, never used for training [ours]."""
     checkpoint_every: int = 5
     """Episodes between checkpoints (and one at the end) [ours]."""
-    env_config: dict = field(default_factory=lambda: json.loads(json.dumps(DEFAULT_ENV_CONFIG)))
+    env_config: dict = field(default_factory=lambda: copy.deepcopy(DEFAULT_ENV_CONFIG))
     """platoon.env config keys on top of make_env's (the paper's); default: the study's scene [ours, issue 8]."""
     torch_threads: int = 1
     """torch threads: the networks are tiny, runs are parallelised across processes [ours]."""

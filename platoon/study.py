@@ -83,6 +83,11 @@ def is_done(run: Run) -> bool:
     return (run.folder / "final_eval.json").exists()
 
 
+def final_eval(run: Run) -> dict:
+    """A finished run's held-out evaluation (its final_eval.json)."""
+    return json.loads((run.folder / "final_eval.json").read_text())
+
+
 def run_one(run: Run) -> dict:
     """Train (or resume) one run, evaluate it on FINAL_EVAL_SEEDS, write its files; -> its final_eval dict."""
     torch.set_num_threads(run.config.torch_threads)
@@ -157,7 +162,7 @@ def sweep(runs: list[Run], workers: int | None = None, backend: str = "process",
                 bar.update(1)
     finally:
         bar.close()
-    return [json.loads((r.folder / "final_eval.json").read_text()) for r in runs]
+    return [final_eval(r) for r in runs]
 
 
 # ----- the study of step 6: what makes a platoon learn to overtake --------------------------------------------
@@ -203,7 +208,7 @@ def summarise(runs: list[Run]) -> list[dict]:
 
     rows = []
     for cell in dict.fromkeys(r.cell for r in runs):
-        finals = [json.loads((r.folder / "final_eval.json").read_text()) for r in runs if r.cell == cell and is_done(r)]
+        finals = [final_eval(r) for r in runs if r.cell == cell and is_done(r)]
         config = next(r.config for r in runs if r.cell == cell)
         row = {"cell": cell, "seeds": len(finals), "episodes": config.episodes,
                "deviations": sum(k != "reward" for k in config.env_config) + len(config.env_config.get("reward", {}))}
