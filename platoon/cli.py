@@ -11,8 +11,8 @@ import sys
 from pathlib import Path
 
 from platoon.env import DENSITIES
-from platoon.madqn import (ALGOS, PRESETS, CheckpointError, TrainConfig, evaluate, greedy_policy, load_network,
-                           merge, random_policy, scripted_policy, train)
+from platoon.madqn import (ALGOS, PRESETS, REFERENCE_POLICIES, CheckpointError, TrainConfig, evaluate, greedy_policy,
+                           load_network, merge, reference_policy, train, untrained_network)
 
 
 class Parser(argparse.ArgumentParser):
@@ -85,11 +85,16 @@ def main_train(argv: list[str] | None = None) -> int:
 def main_evaluate(argv: list[str] | None = None) -> int:
     """``python -m platoon evaluate --checkpoint runs/x/checkpoint.pt --seeds 100-119 --json``"""
     parser = Parser(prog="python -m platoon evaluate", description="Greedy evaluation on held-out seeds of a "
-                    "checkpoint, the scripted platoon or a random policy. With a checkpoint, its own density and "
-                    "env_config are the defaults.")
+                    "checkpoint, a reference platoon (scripted, random, or every AV on one action) or the untrained "
+                    "network of a training seed. With a checkpoint, its own density and env_config are the defaults.")
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", type=Path)
-    source.add_argument("--policy", choices=["scripted", "random"])
+    policies = [*REFERENCE_POLICIES, "untrained"]
+    source.add_argument("--policy", metavar="POLICY", help=f"one of {', '.join(policies)}")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="with --policy untrained: the training seed whose initial network is evaluated")
+    parser.add_argument("--algo", choices=ALGOS, default=None,
+                        help=f"with --policy untrained: the network's kind (default {TrainConfig.algo})")
     parser.add_argument("--density", choices=list(DENSITIES), default=None,
                         help="default: the checkpoint's, or low for a reference policy")
     parser.add_argument("--seeds", type=parse_seeds, default=parse_seeds("100-119"))
@@ -104,6 +109,14 @@ def main_evaluate(argv: list[str] | None = None) -> int:
         parser.error(f"env_config must be a JSON object such as {{\"duration\": 20}}, got {extra!r}")
     if args.preset and args.checkpoint:
         parser.error("--preset is for --policy; a checkpoint brings its own settings")
+    if args.policy is not None and args.policy not in policies:
+        parser.error(f"unknown policy {args.policy!r}; valid: {', '.join(policies)}")
+    if args.policy != "untrained" and (args.seed is not None or args.algo is not None):
+        parser.error("--seed and --algo are for --policy untrained")
+    if args.policy == "untrained" and args.seed is None:
+        parser.error("--policy untrained needs --seed K, the training seed whose initial network to evaluate")
+    if args.seed is not None and args.seed < 0:
+        parser.error(f"--seed must be a training seed >= 0, got {args.seed}")
     density = args.density
     if args.checkpoint:
         try:
@@ -112,9 +125,13 @@ def main_evaluate(argv: list[str] | None = None) -> int:
             parser.error(str(err))
         base, density = {"env_config": cfg.env_config}, density or cfg.density
         policy, name = greedy_policy(q_net), f"{cfg.algo} ({args.checkpoint})"
+    elif args.policy == "untrained":
+        base, density = PRESETS[args.preset or "default"], density or "low"
+        cfg = TrainConfig.from_dict(merge(base, {"seed": args.seed, "algo": args.algo or TrainConfig.algo}))
+        policy, name = greedy_policy(untrained_network(cfg)), f"untrained {cfg.algo} network of training seed {cfg.seed}"
     else:
         base, density = PRESETS[args.preset or "default"], density or "low"
-        policy, name = (scripted_policy if args.policy == "scripted" else random_policy(0)), args.policy
+        policy, name = reference_policy(args.policy), args.policy
     env_config = merge(base, {"env_config": extra})["env_config"]
     try:
         metrics = evaluate(policy, density, args.seeds, env_config)
@@ -125,7 +142,7 @@ def main_evaluate(argv: list[str] | None = None) -> int:
     else:
         print(f"{name}, density {density}, {len(args.seeds)} episodes:")
         for k, v in metrics.items():
-            print(f"  {k:15s} {v:.3f}" if isinstance(v, float) else f"  {k:15s} {v}")
+            print(f"  {k:24s} {v:.3f}" if isinstance(v, float) else f"  {k:24s} {v}")
     return 0
 
 
@@ -181,9 +198,16 @@ def main_study(argv: list[str] | None = None) -> int:
         parser.error(f"no study at {out}; run it first (without --report) or give its --out")
     if not args.report:
         study.sweep(runs, args.workers, args.backend, args.address)
-    refs = study.references({name: merge(values, overrides) for name, values in grid.items()}, out)
+    study.complete(runs, args.workers)
+    refs = study.references({name: merge(values, overrides) for name, values in grid.items()}, out,
+                            workers=args.workers)
+    learned = {cell: study.learned_row([r for r in runs if r.cell == cell and study.is_done(r)], refs[cell])
+               for cell in refs if any(r.cell == cell and study.is_done(r) for r in runs)}
     text = study.format_summary(study.summarise(runs)) + "\n\nReference policies in the same scenes:\n\n" + \
-        study.format_references(refs) + "\n\nShorter budgets, from the periodic greedy evaluations (evals.csv, " \
+        study.format_references(refs) + "\n\nHas each cell learned? Its held-out return against the best constant " \
+        "platoon of its scene and against its own seeds' untrained networks; means over seeds, 95% bootstrap CIs of " \
+        "the per-seed paired differences (learned: both CIs above 0):\n\n" + study.format_learned(learned) + \
+        "\n\nShorter budgets, from the periodic greedy evaluations (evals.csv, " \
         "eval_seeds; mean over the evaluations of the last 40 episodes before each budget; median over seeds):\n\n" \
         + study.format_budget(study.budget(runs))
     print(text)
@@ -217,7 +241,7 @@ def main_compare(argv: list[str] | None = None) -> int:
         parser.error(f"no finished runs in {out}; run the comparison first (without --report) or give its --out")
     if not args.report:
         study.sweep(runs, args.workers, args.backend, args.address)
-    print(compare.report(runs, figures, gifs=not args.no_gif))
+    print(compare.report(runs, figures, gifs=not args.no_gif, workers=args.workers))
     print(f"\nreport written to {figures}/")
     return 0
 

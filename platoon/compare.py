@@ -7,15 +7,21 @@ for several seeds into `<out>/<density>/<algo>/seed<k>/`, and this module turns 
 
     table2.md        Table 2: the return per interval, mean [95% CI] over seeds, beside the paper's own values; once
                      for the training episodes and once for the greedy evaluations during training
-    metrics.md       the held-out evaluation of every run (collision, overtakes, cohesion, speed, headway) beside
-                     the scripted platoon and random actions in the same scene
-    verdict.md       per density: does NoisyNet-MADQN beat MADQN? The difference of means with its bootstrap CI,
-                     rliable's interquartile mean (IQM) with stratified-bootstrap CIs, and the probability of
-                     improvement P(NoisyNet-MADQN > MADQN) [Agarwal et al., NeurIPS 2021]
+    metrics.md       the held-out evaluation of every run (return, collision, passes in any lane and own-lane
+                     overtakes, cohesion, speed, headway) beside the reference platoons in the same scene: the
+                     scripted platoon, random actions, each constant platoon, and the runs' untrained networks
+    verdict.md       per density and algorithm: has it learned (the learned test of step 6: above the best
+                     constant platoon and its own untrained networks, paired CIs above 0)? Then NoisyNet-MADQN vs
+                     MADQN: the difference of means with its bootstrap CI, rliable's interquartile mean (IQM) with
+                     stratified-bootstrap CIs, and the probability of improvement P(NoisyNet-MADQN > MADQN)
+                     [Agarwal et al., NeurIPS 2021], and whether that compares two learners
     eval_curves.png  Fig. 4: the greedy evaluation return during training, mean and 95% CI band over seeds
     metrics.png      the held-out metrics per density, learners beside the reference policies
     overtaking_<density>.png / .gif   Fig. 5: the best NoisyNet-MADQN seed's greedy platoon on the held-out env
                      seed where it passes the most HDVs
+
+Table 2 gets a reference row: the best constant platoon (by held-out return) driven on the same training
+episodes' env seeds, so the paper's own metric can be read against a platoon that presses one button.
 
 Statistics. Every CI is over training seeds (each seed is one sample), a 95% percentile bootstrap. With 5 seeds a
 bootstrap CI is rough, and a probability of improvement near 0.5 means "no detectable difference", not "equal".
@@ -24,6 +30,7 @@ Our reward scale is not the paper's (its simulator details differ), so only orde
 from __future__ import annotations
 
 import csv
+import json
 import os
 import warnings
 from pathlib import Path
@@ -31,8 +38,9 @@ from pathlib import Path
 import numpy as np
 
 from platoon.env import DENSITIES
-from platoon.madqn import ALGOS, PRESETS, merge
-from platoon.study import FINAL_EVAL_SEEDS, Run, final_eval, is_done, plan, references
+from platoon.madqn import ALGOS, EVAL_METRICS, PRESETS, merge, summarise_episodes, training_seeds
+from platoon.study import (FINAL_EVAL_SEEDS, LABELS, Job, Run, best_constant, complete, final_eval, is_done,
+                           learned_row, plan, play_all, references, untrained_eval)
 
 ALGO_NAMES = {"noisynet": "NoisyNet-MADQN", "madqn": "MADQN"}
 # The paper's Table 2 (training reward per 40-episode interval; 2 seeds; its own reward scale).
@@ -42,7 +50,7 @@ PAPER_TABLE2 = {
     ("middle", "madqn"): (-15.75, 28.51, 19.77, 17.48, 29.01),
     ("high", "noisynet"): (-4.48, 19.28, 33.52, 51.58, 52.34), ("high", "madqn"): (-19.13, 28.62, 26.60, 31.72, 31.29),
 }
-METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "cohesion", "mean_speed", "headway_violations")
+METRICS = EVAL_METRICS
 INTERVALS = 5
 
 
@@ -159,8 +167,45 @@ def final_evals(group: list[Run]) -> list[dict]:
 
 
 # ----- the tables ---------------------------------------------------------------------------------------------
-def format_table2(runs: list[Run], source: str = "training") -> str:
-    """Table 2 for our runs: mean [95% CI] per interval and the last-interval ratio, beside the paper's values."""
+def training_references(runs: list[Run], refs: dict[str, dict], out: str | os.PathLike, workers: int | None = None,
+                        progress: bool = True) -> dict[str, dict]:
+    """Table 2's reference row: per density, the best constant platoon (by held-out return, `refs`) driven on every
+    training episode's env seed of every training seed there -> {density: {"policy", "returns": {seed: [R per
+    episode]}, "eval": R on the periodic evaluation's eval_seeds}}. Cached in `<out>/references_training.json`."""
+    path = Path(out) / "references_training.json"
+    saved = json.loads(path.read_text()) if path.exists() else {}
+    jobs, todo = [], []
+    for (density, _), group in finished(runs).items():
+        config = group[0].config
+        policy = best_constant(refs[density])
+        scene = {"policy": policy, "env_config": config.env_config, "eval_seeds": list(config.eval_seeds)}
+        entry = saved.get(density, {})
+        if {k: entry.get(k) for k in scene} != json.loads(json.dumps(scene)):
+            entry = saved[density] = scene | {"returns": {}}
+            jobs.append(Job(policy, density, config.env_config, tuple(config.eval_seeds)))
+            todo.append((density, "eval"))
+        for run in group:
+            key = str(run.seed)
+            seeds = tuple(training_seeds(run.config))
+            if key not in entry["returns"] and (density, key) not in todo:
+                jobs.append(Job(policy, density, config.env_config, seeds))
+                todo.append((density, key))
+    for (density, key), rows in zip(todo, play_all(jobs, workers, progress)):
+        if key == "eval":
+            saved[density]["eval"] = summarise_episodes(rows)["mean_return"]
+        else:
+            saved[density]["returns"][key] = [r["return"] for r in rows]
+    if todo:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.with_suffix(".tmp").write_text(json.dumps(saved, indent=2))
+        os.replace(path.with_suffix(".tmp"), path)
+    return saved
+
+
+def format_table2(runs: list[Run], source: str = "training", training_refs: dict | None = None) -> str:
+    """Table 2 for our runs: mean [95% CI] per interval and the last-interval ratio, beside the paper's values;
+    with `training_refs` (`training_references`), the best constant platoon on the same env seeds below each
+    density (training: on the training episodes' seeds; eval: on the periodic evaluation's seeds)."""
     groups = finished(runs)
     if not groups:
         return "No finished runs yet."
@@ -169,10 +214,12 @@ def format_table2(runs: list[Run], source: str = "training") -> str:
     head = "| density | method | seeds | " + " | ".join(f"{a}-{b}" for a, b in edges) + " | paper, last interval |"
     lines = [head, "|" + "---|" * (len(edges) + 4)]
     for density in DENSITIES:
+        seeds = []
         for algo in ALGOS:
             group = groups.get((density, algo), [])
             if not group:
                 continue
+            seeds += [r.seed for r in group if r.seed not in seeds]
             per_seed = np.array([interval_returns(r, source) for r in group])  # (seeds, INTERVALS)
             cells = []
             for column in per_seed.T:
@@ -180,6 +227,18 @@ def format_table2(runs: list[Run], source: str = "training") -> str:
                 cells.append(f"{m:.0f} [{lo:.0f}, {hi:.0f}]")
             paper = PAPER_TABLE2[(density, algo)][-1]
             lines.append(f"| {density} | {ALGO_NAMES[algo]} | {len(group)} | " + " | ".join(cells) + f" | {paper:.2f} |")
+        ref = (training_refs or {}).get(density)
+        if ref and source == "training" and all(str(k) in ref["returns"] for k in seeds):
+            returns = np.array([ref["returns"][str(k)] for k in seeds])  # (seeds, episodes)
+            cells = []
+            for first, last in edges:
+                m, lo, hi = mean_ci(returns[:, first - 1 : last].mean(axis=1))
+                cells.append(f"{m:.0f} [{lo:.0f}, {hi:.0f}]")
+            lines.append(f"| {density} | {ref['policy']}, the same env seeds | {len(seeds)} | " + " | ".join(cells)
+                         + " | |")
+        elif ref and source == "eval" and "eval" in ref:
+            lines.append(f"| {density} | {ref['policy']}, the same eval seeds | | "
+                         + " | ".join(f"{ref['eval']:.0f}" for _ in edges) + " | |")
     lines += ["", "Last-interval ratio NoisyNet-MADQN / MADQN (ours: means over seeds; paper: its Table 2):", "",
               "| density | ours | paper |", "|---|---|---|"]
     for density in DENSITIES:
@@ -191,19 +250,32 @@ def format_table2(runs: list[Run], source: str = "training") -> str:
     return "\n".join(lines)
 
 
+def _number(metric: str, value: float) -> str:
+    return f"{value:.0f}" if metric == "mean_return" else f"{value:.2f}"
+
+
 def format_metrics(runs: list[Run], refs: dict[str, dict]) -> str:
-    """The held-out evaluation per (density, algo): mean [95% CI] over seeds; the reference policies beside."""
+    """The held-out evaluation per (density, algo): mean [95% CI] over seeds; below each density the runs'
+    untrained networks (mean [CI] over the same seeds) and the reference platoons, the best constant one marked."""
     groups = finished(runs)
-    lines = ["| density | policy | seeds | " + " | ".join(METRICS) + " |", "|" + "---|" * (len(METRICS) + 3)]
+    lines = ["| density | policy | seeds | " + " | ".join(LABELS.get(m, m) for m in METRICS) + " |",
+             "|" + "---|" * (len(METRICS) + 3)]
+
+    def row(density, name, evals):
+        cells = [f"{_number(k, m)} [{_number(k, lo)}, {_number(k, hi)}]" for k, (m, lo, hi) in
+                 ((k, mean_ci([e.get(k, np.nan) for e in evals])) for k in METRICS)]
+        return f"| {density} | {name} | {len(evals)} | " + " | ".join(cells) + " |"
+
     for density in DENSITIES:
-        for algo in ALGOS:
-            if (density, algo) in groups:
-                evals = final_evals(groups[(density, algo)])
-                cells = [f"{m:.2f} [{lo:.2f}, {hi:.2f}]" for m, lo, hi in
-                         (mean_ci([e.get(k, np.nan) for e in evals]) for k in METRICS)]
-                lines.append(f"| {density} | {ALGO_NAMES[algo]} | {len(evals)} | " + " | ".join(cells) + " |")
-        for policy, m in refs.get(density, {}).items():
-            lines.append(f"| {density} | {policy} | | " + " | ".join(f"{m.get(k, np.nan):.2f}" for k in METRICS) + " |")
+        present = [a for a in ALGOS if (density, a) in groups]
+        lines += [row(density, ALGO_NAMES[a], final_evals(groups[(density, a)])) for a in present]
+        lines += [row(density, f"untrained {ALGO_NAMES[a]} networks", [untrained_eval(r) for r in groups[(density, a)]])
+                  for a in present]
+        policies = refs.get(density, {})
+        best = best_constant(policies) if policies else None
+        for policy, m in policies.items():
+            name = f"{policy} (best constant)" if policy == best else policy
+            lines.append(f"| {density} | {name} | | " + " | ".join(_number(k, m.get(k, np.nan)) for k in METRICS) + " |")
     return "\n".join(lines)
 
 
@@ -230,9 +302,32 @@ def format_target(runs: list[Run]) -> str:
     return "\n".join(lines)
 
 
-def verdicts(runs: list[Run], reps: int = 2000) -> list[dict]:
+def learned(runs: list[Run], refs: dict[str, dict]) -> dict[tuple[str, str], dict]:
+    """Step 6's learned test per (density, algo) with finished runs: `study.learned_row` against the density's
+    reference platoons."""
+    return {key: learned_row(group, refs[key[0]]) for key, group in finished(runs).items() if key[0] in refs}
+
+
+def format_learned(tests: dict[tuple[str, str], dict]) -> str:
+    from platoon.study import format_learned as table
+
+    return table({f"{d} / {ALGO_NAMES[a]}": tests[(d, a)] for d in DENSITIES for a in ALGOS if (d, a) in tests})
+
+
+def compares(tests: dict[tuple[str, str], dict], density: str) -> str:
+    """What the NoisyNet-MADQN vs MADQN verdict at a density compares: two learners, a learner and a
+    non-learner, or two non-learners (by the learned test; "untested" without it)."""
+    if not all((density, a) in tests for a in ALGOS):
+        return "untested"
+    winners = [ALGO_NAMES[a] for a in ALGOS if tests[(density, a)]["learned"]]
+    if len(winners) == 1:
+        return f"a learner ({winners[0]}) and a non-learner"
+    return "two learners" if winners else "two non-learners"
+
+
+def verdicts(runs: list[Run], reps: int = 2000, tests: dict | None = None) -> list[dict]:
     """Per density with both algorithms finished: NoisyNet-MADQN vs MADQN on the last-interval training return
-    and on the held-out evaluation return."""
+    and on the held-out evaluation return; with `tests` (`learned`), what the comparison compares."""
     groups, rows = finished(runs), []
     for density in DENSITIES:
         x, y = groups.get((density, "noisynet")), groups.get((density, "madqn"))
@@ -244,21 +339,22 @@ def verdicts(runs: list[Run], reps: int = 2000) -> list[dict]:
             diff, lo, hi = difference_ci(sx, sy)
             verdict = "NoisyNet-MADQN better" if lo > 0 else "MADQN better" if hi < 0 else "no clear difference"
             rows.append({"density": density, "score": score, "seeds": (len(sx), len(sy)), "noisynet": float(np.mean(sx)),
-                         "madqn": float(np.mean(sy)), "diff": diff, "diff_ci": (lo, hi), "verdict": verdict}
-                        | rliable_scores(sx, sy, reps))
+                         "madqn": float(np.mean(sy)), "diff": diff, "diff_ci": (lo, hi), "verdict": verdict,
+                         "compares": compares(tests or {}, density)} | rliable_scores(sx, sy, reps))
     return rows
 
 
 def format_verdicts(rows: list[dict]) -> str:
     lines = ["| density | score | seeds | NoisyNet-MADQN mean (IQM [CI]) | MADQN mean (IQM [CI]) | difference [95% CI] "
-             "| P(NoisyNet > MADQN) [CI] | verdict |", "|" + "---|" * 8]
+             "| P(NoisyNet > MADQN) [CI] | verdict | compares |", "|" + "---|" * 9]
     for r in rows:
         lo, hi = r["diff_ci"]
         lines.append(
             f"| {r['density']} | {r['score']} | {r['seeds'][0]}+{r['seeds'][1]} | {r['noisynet']:.0f} "
             f"({r['iqm_x']:.0f} [{r['iqm_x_ci'][0]:.0f}, {r['iqm_x_ci'][1]:.0f}]) | {r['madqn']:.0f} "
             f"({r['iqm_y']:.0f} [{r['iqm_y_ci'][0]:.0f}, {r['iqm_y_ci'][1]:.0f}]) | {r['diff']:+.0f} [{lo:+.0f}, {hi:+.0f}] "
-            f"| {r['poi']:.2f} [{r['poi_ci'][0]:.2f}, {r['poi_ci'][1]:.2f}] | {r['verdict']} |")
+            f"| {r['poi']:.2f} [{r['poi_ci'][0]:.2f}, {r['poi_ci'][1]:.2f}] | {r['verdict']} | "
+            f"{r.get('compares', 'untested')} |")
     return "\n".join(lines)
 
 
@@ -296,22 +392,29 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     groups = finished(runs)
-    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5))
+    fig, axes = plt.subplots(3, 3, figsize=(13, 9.5))
     x = np.arange(len(DENSITIES))
     for ax, metric in zip(axes.flat, METRICS):
         for k, (algo, colour) in enumerate(zip(ALGOS, ("tab:green", "tab:grey"))):
             for i, density in enumerate(DENSITIES):
-                values = [e.get(metric, np.nan) for e in final_evals(groups.get((density, algo), []))]
+                group = groups.get((density, algo), [])
+                values = [e.get(metric, np.nan) for e in final_evals(group)]
                 if not values:
                     continue
                 m, lo, hi = mean_ci(values)
-                ax.errorbar(i + 0.15 * (k - 0.5), m, yerr=[[m - lo], [hi - m]], fmt="o", color=colour, capsize=3,
+                ax.errorbar(i - 0.3 + 0.15 * k, m, yerr=[[m - lo], [hi - m]], fmt="o", color=colour, capsize=3,
                             label=ALGO_NAMES[algo] if i == 0 else None)
-                ax.scatter(np.full(len(values), i + 0.15 * (k - 0.5) + 0.05), values, s=8, color=colour, alpha=0.5)
-        for policy, marker in (("scripted", "x"), ("random", "+")):
-            ys = [refs.get(d, {}).get(policy, {}).get(metric, np.nan) for d in DENSITIES]
-            ax.scatter(x + 0.3, ys, marker=marker, color="tab:blue", label=policy)
-        ax.set(title=metric, xticks=x, xticklabels=DENSITIES)
+                ax.scatter(np.full(len(values), i - 0.3 + 0.15 * k + 0.05), values, s=8, color=colour, alpha=0.5)
+                untrained = np.mean([untrained_eval(r).get(metric, np.nan) for r in group])
+                ax.scatter(i - 0.3 + 0.15 * k, untrained, marker="o", facecolors="none", edgecolors=colour, s=40,
+                           label=f"untrained {ALGO_NAMES[algo]} (mean)" if i == 0 else None)
+        best = {d: best_constant(refs[d]) for d in DENSITIES if d in refs}
+        for policy, marker in (("scripted", "x"), ("random", "+"), ("best constant", "s")):
+            ys = [refs.get(d, {}).get(best.get(d) if policy == "best constant" else policy, {}).get(metric, np.nan)
+                  for d in DENSITIES]
+            ax.scatter(x + 0.25, ys, marker=marker, color="tab:blue" if policy != "best constant" else "tab:red",
+                       label=policy, facecolors="none" if marker == "s" else None)
+        ax.set(title=LABELS.get(metric, metric), xticks=x, xticklabels=DENSITIES)
     axes.flat[0].legend(fontsize=7)
     fig.suptitle(f"Held-out greedy evaluation (env seeds {FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]})")
     fig.tight_layout()
@@ -375,7 +478,9 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
         ax.set_axis_off()
         ax.set_title(f"decision {i}", fontsize=8, loc="left")
     fig.suptitle(f"{ALGO_NAMES[config.algo]}, {config.density} density, training seed {config.seed}, env seed {s}: "
-                 f"{info['overtakes']}/{info['hdvs_to_pass']} HDVs passed, crashed: {info['crashed']}", fontsize=9)
+                 f"{info['overtakes']}/{info['hdvs_to_pass']} HDVs passed in any lane, {info['own_lane_overtakes']}/"
+                 f"{info['own_lane_to_pass']} of those in its own lane (a lane change), crashed: {info['crashed']}",
+                 fontsize=9)
     fig.tight_layout()
     fig.savefig(png, dpi=100)
     plt.close(fig)
@@ -391,30 +496,46 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
     return int(s)
 
 
-def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps: int = 2000) -> str:
+def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps: int = 2000,
+           workers: int | None = None, progress: bool = True) -> str:
     """Every table and figure of the comparison from the finished runs on disk -> the markdown of the tables
-    (also written to `<figures>/table2.md`, `metrics.md`, `verdict.md`)."""
+    (also written to `<figures>/table2.md`, `metrics.md`, `verdict.md`). Evaluations the runs lack (untrained
+    networks, metrics added since they ran) and the reference platoons are computed first and cached beside them."""
     figures = Path(figures)
-    figures.mkdir(parents=True, exist_ok=True)
     groups = finished(runs)
     if not groups:
         raise ValueError(f"no finished runs under {runs[0].folder.parents[2]}; run the comparison first (without --report)")
+    out = runs[0].folder.parents[2]
+    complete(runs, workers, progress)
     scenes = {}
     for (density, _), group in groups.items():
         scenes.setdefault(density, {"density": density, "env_config": group[0].config.env_config})
-    refs = references(scenes, runs[0].folder.parents[2])  # cached in <out>/references.json
+    refs = references(scenes, out, workers=workers, progress=progress)  # cached in <out>/references.json
+    training_refs = training_references(runs, refs, out, workers, progress)  # <out>/references_training.json
+    tests = learned(runs, refs)
     sections = {
-        "table2.md": "Training return per interval (episodes.csv), mean [95% bootstrap CI] over seeds\n\n"
-                     + format_table2(runs, "training")
+        "table2.md": "Training return per interval (episodes.csv), mean [95% bootstrap CI] over seeds; below each "
+                     "density the best constant platoon (by held-out return) on the same training episodes' env "
+                     "seeds\n\n" + format_table2(runs, "training", training_refs)
                      + "\n\nGreedy evaluation return during training (evals.csv, the paper's Fig. 4 curves) per "
-                       "interval\n\n" + format_table2(runs, "eval"),
+                       "interval; below each density the best constant platoon on the same eval seeds\n\n"
+                     + format_table2(runs, "eval", training_refs),
         "metrics.md": f"Held-out greedy evaluation (env seeds {FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]}), mean "
-                      "[95% bootstrap CI] over seeds; reference policies on the same seeds\n\n" + format_metrics(runs, refs)
+                      "[95% bootstrap CI] over seeds; the runs' untrained networks and the reference platoons on the "
+                      "same seeds. Passed-all rate: every HDV that started ahead of the rear AV ends behind every AV, "
+                      "in either lane; own-lane overtakes: only the HDVs that started in the platoon's lane (a pass "
+                      "that takes a lane change); own-lane overtake rate: the share of the episodes with such an HDV "
+                      "in which the platoon passed them all\n\n" + format_metrics(runs, refs)
                       + "\n\nStep 6's target (collision rate <= 0.10, full-platoon overtake rate >= 0.6 at low and "
                         ">= 0.4 at high density, cohesion >= 0.5), medians over seeds\n\n" + format_target(runs),
-        "verdict.md": "NoisyNet-MADQN vs MADQN per density; verdict from the CI of the difference of means\n\n"
-                      + format_verdicts(verdicts(runs, reps)),
+        "verdict.md": "Has each learner learned? Its held-out return against the best constant platoon of its scene "
+                      "and against its own training seeds' untrained networks (means over seeds; 95% bootstrap CIs "
+                      "of the per-seed paired differences; learned: both CIs above 0)\n\n" + format_learned(tests)
+                      + "\n\nNoisyNet-MADQN vs MADQN per density; verdict from the CI of the difference of means; "
+                        "compares: what the learned test says the two are\n\n"
+                      + format_verdicts(verdicts(runs, reps, tests)),
     }
+    figures.mkdir(parents=True, exist_ok=True)
     for name, text in sections.items():
         (figures / name).write_text(text + "\n")
     plot_eval_curves(runs, figures / "eval_curves.png")

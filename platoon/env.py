@@ -28,7 +28,10 @@ Decisions and deviations (README, "Deviations"):
 - HDV target speeds are drawn below the AVs' top speed (``hdv_target_speed`` = 20-25 m/s) so overtaking pays.
 - d_headway is centre-to-centre to the nearest vehicle ahead in the agent's lane within 150 m ([chen2021]).
 - The episode ends (terminated) when any AV crashes; ``info["agents_terminated"]`` says which AVs crashed.
-- A platoon overtake counts an HDV that started ahead of the rear AV and is now behind every AV.
+- A platoon pass (``overtakes``) counts an HDV that started ahead of the rear AV and is now behind every AV, in
+  either lane: a platoon that never changes lane scores on it when a slower HDV in the other lane drops behind.
+  An own-lane overtake (``own_lane_overtakes``) counts only the HDVs that started in the platoon's lane: passing
+  one needs a lane change (the platoon's, or the HDV's own MOBIL change).
 """
 from __future__ import annotations
 
@@ -311,12 +314,21 @@ class PlatoonOvertakingEnv(AbstractEnv):
             self.hdvs.append(hdv)
             self.road.vehicles.append(hdv)
         self._decisions = 0
-        self._av_start_x = np.array(xs)
-        self._hdv_start_x = np.array([h.position[0] for h in self.hdvs])
-        self._hdv_start_ahead = self._hdv_start_x > self._av_start_x[-1]  # HDVs the platoon has to pass
+        self.mark_start()
         self._stats = {"steps": 0, "cohesive_steps": 0, "speed_sum": 0.0, "headway_violations": 0,
                        "collisions": 0, "cut_ins": 0, "beside_steps": 0}
         self._between = np.zeros(len(self.hdvs), dtype=bool)
+
+    def mark_start(self) -> None:
+        """Take the vehicles' current places as the episode's start, from which the pass counts are counted
+        (``_reset`` calls it; a hand-built scene calls it again after placing its vehicles)."""
+        self._av_start_x = np.array([v.position[0] for v in self.controlled_vehicles])
+        self._hdv_start_x = np.array([h.position[0] for h in self.hdvs])
+        self._hdv_start_ahead = self._hdv_start_x > self._av_start_x[-1]  # HDVs the platoon has to pass
+        # of those, the HDVs that started in the platoon's (its leader's) lane: passing them takes a lane change
+        lane = self.controlled_vehicles[0].lane_index[2]
+        self._hdv_start_own_lane = self._hdv_start_ahead & (np.array([h.lane_index[2] for h in self.hdvs],
+                                                                     dtype=int) == lane)
 
     # ----- step ---------------------------------------------------------------------------------------------
     def step(self, action):
@@ -409,6 +421,8 @@ class PlatoonOvertakingEnv(AbstractEnv):
             "n_hdv": len(self.hdvs),
             "hdvs_to_pass": int(self._hdv_start_ahead.sum()),
             "overtakes": int((self._hdv_start_ahead & passed_by.all(axis=0)).sum()),
+            "own_lane_to_pass": int(self._hdv_start_own_lane.sum()),
+            "own_lane_overtakes": int((self._hdv_start_own_lane & passed_by.all(axis=0)).sum()),
             "overtakes_per_av": (started_ahead & passed_by).sum(axis=1),
             "cohesion": st["cohesive_steps"] / steps,
             "mean_speed": st["speed_sum"] / (steps * len(s["av_x"])),

@@ -260,6 +260,19 @@ def learn(q_net: QNetwork, target_net: QNetwork, optimizer: torch.optim.Optimize
     return loss.detach().item()
 
 
+def q_network(config: TrainConfig) -> QNetwork:
+    """The Q-network of Fig. 3 for a run's settings (V from its env_config), freshly initialised."""
+    return QNetwork(config.env_config.get("vehicles_count", 5), noisy=config.algo == "noisynet", sigma0=config.sigma0)
+
+
+def untrained_network(config: TrainConfig) -> QNetwork:
+    """The network ``train(config)`` starts from, before its first step: torch seeded with ``config.seed``, then
+    ``q_network(config)``. torch's global generator is left as it was."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)
+        return q_network(config)
+
+
 # ----- evaluation ---------------------------------------------------------------------------------------------
 def greedy_policy(q_net: QNetwork):
     """The learned platoon without exploration: the mean network (NoisyNet) or ε = 0 (MADQN)."""
@@ -283,8 +296,32 @@ def scripted_policy(env, obs):
     return scripted_actions(env)
 
 
-def evaluate(policy, density: str, seeds, env_config: dict | None = None) -> dict:
-    """Greedy episodes of ``policy(env, obs) -> actions`` on the given env seeds -> the summary metrics.
+def constant_policy(action: int | str):
+    """A trivial platoon: every AV takes the same meta-action (an index or a name of ACTIONS) at every step."""
+    index = ACTIONS.index(action) if isinstance(action, str) and action in ACTIONS else action
+    if not (isinstance(index, (int, np.integer)) and 0 <= index < len(ACTIONS)):
+        raise ValueError(f"unknown action {action!r}; valid: {', '.join(ACTIONS)} or 0-{len(ACTIONS) - 1}")
+    return lambda env, obs: np.full(len(obs), int(index), dtype=np.int64)
+
+
+# The reference platoons every learner is read against: the scripted platoon, uniform random actions, and each
+# constant platoon (issue 13). A learner that does not beat the best constant one has not learned to drive.
+REFERENCE_POLICIES = ("scripted", "random", *(f"constant:{a}" for a in ACTIONS))
+
+
+def reference_policy(name: str):
+    """"scripted", "random" (seed 0) or "constant:<ACTION>" -> the policy; anything else raises, naming the valid."""
+    if name == "scripted":
+        return scripted_policy
+    if name == "random":
+        return random_policy(0)
+    if name.startswith("constant:") and name.split(":", 1)[1] in ACTIONS:
+        return constant_policy(name.split(":", 1)[1])
+    raise ValueError(f"unknown reference policy {name!r}; valid: {', '.join(REFERENCE_POLICIES)}")
+
+
+def play(policy, density: str, seeds, env_config: dict | None = None) -> list[dict]:
+    """One greedy episode of ``policy(env, obs) -> actions`` per env seed -> one dict of its metrics per episode.
     env_config None: the default scene (DEFAULT_ENV_CONFIG); {}: make_env's own, the paper's."""
     env = make_env(density, **(DEFAULT_ENV_CONFIG if env_config is None else env_config))
     rows = []
@@ -296,13 +333,39 @@ def evaluate(policy, density: str, seeds, env_config: dict | None = None) -> dic
             ret, steps = ret + reward, steps + 1
             if terminated or truncated:
                 break
-        rows.append((ret, info["crashed"], info["overtakes"] == info["hdvs_to_pass"], info["overtakes"],
-                     info["cohesion"], info["mean_speed"], info["headway_violations"] / (steps * len(obs))))
-    r = np.array(rows, dtype=float)
-    # headway_violations: the share of AV-steps with a time headway below t_h
-    names = ("mean_return", "collision_rate", "overtake_rate", "mean_overtakes", "cohesion", "mean_speed",
-             "headway_violations")
-    return {k: float(v) for k, v in zip(names, r.mean(axis=0))} | {"episodes": len(rows)}
+        rows.append({"seed": int(seed), "return": ret, "crashed": info["crashed"], "steps": steps,
+                     "hdvs_to_pass": info["hdvs_to_pass"], "overtakes": info["overtakes"],
+                     "own_lane_to_pass": info["own_lane_to_pass"], "own_lane_overtakes": info["own_lane_overtakes"],
+                     "cohesion": info["cohesion"], "mean_speed": info["mean_speed"],
+                     # the share of AV-steps with a time headway below t_h
+                     "headway_violations": info["headway_violations"] / (steps * len(obs))})
+    return rows
+
+
+EVAL_METRICS = ("mean_return", "collision_rate", "overtake_rate", "mean_overtakes", "own_lane_overtake_rate",
+                "mean_own_lane_overtakes", "cohesion", "mean_speed", "headway_violations")  # what `evaluate` reports
+
+
+def summarise_episodes(rows: list[dict]) -> dict:
+    """Per-episode metrics (``play``) -> their means over the episodes. Two rates: ``overtake_rate``, the share of
+    episodes in which every HDV that started ahead of the rear AV ends behind every AV (in either lane; an
+    episode with nothing to pass counts as done), and ``own_lane_overtake_rate``, the same over the HDVs that
+    started in the platoon's lane, among the episodes that have one (nan if none has)."""
+    mean = lambda key: float(np.mean([float(r[key]) for r in rows]))  # noqa: E731
+    own = [r["own_lane_overtakes"] == r["own_lane_to_pass"] for r in rows if r["own_lane_to_pass"] > 0]
+    return {"mean_return": mean("return"), "collision_rate": mean("crashed"),
+            "overtake_rate": float(np.mean([r["overtakes"] == r["hdvs_to_pass"] for r in rows])),
+            "mean_overtakes": mean("overtakes"),
+            "own_lane_overtake_rate": float(np.mean(own)) if own else float("nan"),
+            "mean_own_lane_overtakes": mean("own_lane_overtakes"),
+            "cohesion": mean("cohesion"), "mean_speed": mean("mean_speed"),
+            "headway_violations": mean("headway_violations"), "episodes": len(rows)}
+
+
+def evaluate(policy, density: str, seeds, env_config: dict | None = None) -> dict:
+    """Greedy episodes of ``policy(env, obs) -> actions`` on the given env seeds -> the summary metrics
+    (``summarise_episodes`` of ``play``)."""
+    return summarise_episodes(play(policy, density, seeds, env_config))
 
 
 # ----- checkpoints and logs -----------------------------------------------------------------------------------
@@ -354,8 +417,7 @@ def load_network(path: str | os.PathLike):
     """The trained Q-network of a network.pt or checkpoint.pt -> (QNetwork in train mode, TrainConfig)."""
     state = load_checkpoint(Path(path))
     config = TrainConfig.from_dict(state["config"])
-    q_net = QNetwork(config.env_config.get("vehicles_count", 5), noisy=config.algo == "noisynet",
-                     sigma0=config.sigma0)
+    q_net = q_network(config)
     q_net.load_state_dict(state["q_net"])
     return q_net, config
 
@@ -396,8 +458,8 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
     env = make_env(config.density, **config.env_config)
     n_agents = env.config["controlled_vehicles"]
     vehicles = env.config["vehicles_count"]
-    q_net = QNetwork(vehicles, noisy=noisy, sigma0=config.sigma0)
-    target_net = QNetwork(vehicles, noisy=noisy, sigma0=config.sigma0)
+    q_net = q_network(config)  # what `untrained_network(config)` gives
+    target_net = q_network(config)
     update_target(q_net, target_net)
     if config.optimizer == "adam":  # fused: one kernel for all parameters, 2-3x faster on this CPU
         optimizer = torch.optim.Adam(q_net.parameters(), lr=config.lr, fused=True)

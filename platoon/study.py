@@ -8,8 +8,9 @@ A finished run folder holds
     config.json        the run's TrainConfig
     episodes.csv       one row per training episode, written as it goes
     evals.csv          the periodic greedy evaluations (the paper's Fig. 4)
-    final_eval.json    the held-out evaluation (the metrics of `evaluate`) and the wall time; written last
     network.pt         the trained Q-network only (`python -m platoon evaluate --checkpoint .../network.pt`)
+    untrained_eval.json  the same held-out evaluation of the network the run started from (`untrained_network`)
+    final_eval.json    the held-out evaluation (the metrics of `evaluate`) and the wall time; written last
 
 All are small enough to commit. While a run is unfinished its folder also holds `checkpoint.pt` (networks,
 optimiser, replay buffer, RNG states: about 21 MB, git-ignored); it is deleted once `final_eval.json` is written.
@@ -18,6 +19,12 @@ Resuming: a second invocation skips finished runs and resumes unfinished ones fr
 `checkpoint_every` episodes), so Ctrl-C loses at most the episodes since then. Every input is checked before any
 work starts: an unknown key, density or algo, an empty seed list, or an output folder that holds a run of other
 settings is a one-line error and nothing is written.
+
+Has it learned? (issue 13.) A trained network is read against the trivial platoons of its own scene: each
+constant platoon (every AV on one meta-action, every step), and its own untrained network. `references` caches
+the reference platoons per scene in `<out>/references.json`; `complete` adds `untrained_eval.json` to finished
+runs that lack it. `learned_test`: a cell has learned only if its held-out return beats the best constant platoon
+and its seeds' untrained networks, with the 95% bootstrap CI of the per-seed paired difference above 0.
 
 Backends: `process` (default) runs one worker process per core on this machine; `ray` sends each run as a task to
 a Ray cluster (`address=None` starts a local one): each task trains in a scratch folder of its node and returns the
@@ -34,10 +41,12 @@ from pathlib import Path
 import torch
 
 from platoon.env import make_env
-from platoon.madqn import DEFAULT_ENV_CONFIG, TrainConfig, evaluate, greedy_policy, load_network, merge, train  # noqa: F401
+from platoon.madqn import (DEFAULT_ENV_CONFIG, EVAL_FIELDS, EVAL_METRICS, REFERENCE_POLICIES,  # noqa: F401
+                           TrainConfig, evaluate, greedy_policy, load_network, merge, play, reference_policy,
+                           summarise_episodes, train, untrained_network)
 
 FINAL_EVAL_SEEDS = tuple(range(200, 220))  # held out: not training seeds, not the default periodic eval_seeds
-RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt")
+RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt", "untrained_eval.json")
 BACKENDS = ("process", "ray")
 
 
@@ -88,8 +97,20 @@ def final_eval(run: Run) -> dict:
     return json.loads((run.folder / "final_eval.json").read_text())
 
 
+def untrained_eval(run: Run) -> dict:
+    """A finished run's held-out evaluation of the network it started from (its untrained_eval.json)."""
+    return json.loads((run.folder / "untrained_eval.json").read_text())
+
+
+def _write_json(path: Path, data: dict) -> None:
+    """Write atomically: a crash mid-write leaves the previous file (or none)."""
+    path.with_suffix(".tmp").write_text(json.dumps(data, indent=2))
+    os.replace(path.with_suffix(".tmp"), path)
+
+
 def run_one(run: Run) -> dict:
-    """Train (or resume) one run, evaluate it on FINAL_EVAL_SEEDS, write its files; -> its final_eval dict."""
+    """Train (or resume) one run, evaluate it and its untrained network on FINAL_EVAL_SEEDS, write its files;
+    -> its final_eval dict."""
     torch.set_num_threads(run.config.torch_threads)
     start = time.perf_counter()
     result = train(run.config, run.folder, progress=False)
@@ -97,14 +118,81 @@ def run_one(run: Run) -> dict:
     metrics |= {"cell": run.cell, "seed": run.seed, "eval_seeds": list(FINAL_EVAL_SEEDS),
                 "training_crashes": sum(row["crashed"] for row in result["episodes"]),
                 "train_wall_s": result["episodes"][-1]["wall_s"], "this_call_s": round(time.perf_counter() - start, 1)}
+    untrained = evaluate(greedy_policy(untrained_network(run.config)), run.config.density, FINAL_EVAL_SEEDS,
+                         run.config.env_config)
     network = run.folder / "network.pt"
     torch.save({"config": asdict(run.config), "q_net": result["q_net"].state_dict()}, network.with_suffix(".tmp"))
     os.replace(network.with_suffix(".tmp"), network)
-    final = run.folder / "final_eval.json"
-    final.with_suffix(".tmp").write_text(json.dumps(metrics, indent=2))
-    os.replace(final.with_suffix(".tmp"), final)  # written last: its presence marks the run as finished
+    _write_json(run.folder / "untrained_eval.json", untrained | {"eval_seeds": list(FINAL_EVAL_SEEDS)})
+    _write_json(run.folder / "final_eval.json", metrics)  # written last: its presence marks the run as finished
     (run.folder / "checkpoint.pt").unlink(missing_ok=True)
     return metrics
+
+
+# ----- evaluations in parallel: reference platoons, untrained and trained networks ------------------------------
+@dataclass(frozen=True)
+class Job:
+    """One greedy evaluation: `policy` (a REFERENCE_POLICIES name, "untrained" with a run's `config`, or "network"
+    with a network.pt `path`) in a scene, on env seeds."""
+
+    policy: str
+    density: str
+    env_config: dict
+    seeds: tuple[int, ...] = FINAL_EVAL_SEEDS
+    config: dict | None = None
+    path: str | None = None
+
+
+def _play(job: Job) -> list[dict]:
+    torch.set_num_threads(1)
+    if job.policy == "untrained":
+        policy = greedy_policy(untrained_network(TrainConfig.from_dict(job.config)))
+    elif job.policy == "network":
+        policy = greedy_policy(load_network(job.path)[0])
+    else:
+        policy = reference_policy(job.policy)
+    return play(policy, job.density, job.seeds, job.env_config)
+
+
+def play_all(jobs: list[Job], workers: int | None = None, progress: bool = True) -> list[list[dict]]:
+    """`play` every job, in worker processes (default: one per core) -> each job's per-episode rows, in order."""
+    from tqdm import tqdm
+
+    workers = workers or os.cpu_count() or 1
+    if workers == 1 or len(jobs) <= 1:
+        return [_play(job) for job in tqdm(jobs, desc="evaluate", unit="job", disable=not progress or not jobs)]
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
+        return list(tqdm(pool.map(_play, jobs), total=len(jobs), desc="evaluate", unit="job", disable=not progress))
+
+
+def complete(runs: list[Run], workers: int | None = None, progress: bool = True) -> int:
+    """Bring the finished runs' evaluations up to date -> how many runs it changed. A run that lacks
+    untrained_eval.json gets it; a final_eval.json that lacks a metric `evaluate` now reports is re-evaluated from
+    network.pt on its own eval_seeds, and the metrics it had must come out the same (else RuntimeError)."""
+    current = set(EVAL_METRICS)
+    jobs, todo = [], []
+    for run in (r for r in runs if is_done(r)):
+        final = final_eval(run)
+        seeds = tuple(final.get("eval_seeds", FINAL_EVAL_SEEDS))
+        if not (run.folder / "untrained_eval.json").exists():
+            jobs.append(Job("untrained", run.config.density, run.config.env_config, seeds, asdict(run.config)))
+            todo.append((run, "untrained_eval.json", {"eval_seeds": list(seeds)}))
+        if not current <= set(final):
+            jobs.append(Job("network", run.config.density, run.config.env_config, seeds,
+                            path=str(run.folder / "network.pt")))
+            todo.append((run, "final_eval.json", final))
+    for (run, name, base), rows in zip(todo, play_all(jobs, workers, progress)):
+        metrics = summarise_episodes(rows)
+        if name == "final_eval.json":
+            drift = {k: (base[k], v) for k, v in metrics.items() if k in base and abs(v - base[k]) > 1e-9 * (1 + abs(v))}
+            if drift:
+                raise RuntimeError(f"{run.folder}: network.pt no longer gives its final_eval.json "
+                                   f"({', '.join(f'{k}: {a} then, {b} now' for k, (a, b) in drift.items())})")
+        _write_json(run.folder / name, base | metrics)
+    return len({run.folder for run, _, _ in todo})
 
 
 def _run_and_return_files(run: Run) -> dict[str, bytes]:
@@ -190,7 +278,11 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": DEFAULT_ENV_C
     "sigma0-0.25": {"sigma0": 0.25, "algo": "noisynet"},          # NoisyNet's σ0 0.5 -> 0.25
     "eps-decay-50": {"eps_decay_episodes": 50, "algo": "madqn"},  # MADQN's ε at its floor after 50 episodes, not 100
 }.items()}
-METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "cohesion", "mean_speed", "mean_return")
+METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "own_lane_overtake_rate", "mean_own_lane_overtakes",
+           "cohesion", "mean_speed", "mean_return")
+# The table headings of the pass counts, named for what they count (`summarise_episodes`).
+LABELS = {"overtake_rate": "passed-all rate (any lane)", "mean_overtakes": "HDVs passed (any lane)",
+          "own_lane_overtake_rate": "own-lane overtake rate", "mean_own_lane_overtakes": "own-lane overtakes"}
 
 
 def grid(cells: dict[str, dict], densities=("low",), algos=("noisynet",)) -> dict[str, dict]:
@@ -227,7 +319,7 @@ def summarise(runs: list[Run]) -> list[dict]:
 
 def format_summary(rows: list[dict]) -> str:
     """The summary as a markdown table: median [95% CI] per metric."""
-    head = "| cell | seeds | " + " | ".join(METRICS) + " | wall s per run |"
+    head = "| cell | seeds | " + " | ".join(LABELS.get(m, m) for m in METRICS) + " | wall s per run |"
     lines = [head, "|" + "---|" * (len(METRICS) + 3)]
     for r in rows:
         if not r["seeds"]:
@@ -247,6 +339,7 @@ def budget(runs: list[Run], budgets=(200, 400, 600), window: int = 40) -> list[d
 
     import numpy as np
 
+    logged = [m for m in METRICS if m in EVAL_FIELDS]  # evals.csv has no own-lane counts
     rows = []
     for cell in dict.fromkeys(r.cell for r in runs):
         done = [r for r in runs if r.cell == cell and is_done(r)]
@@ -256,49 +349,115 @@ def budget(runs: list[Run], budgets=(200, 400, 600), window: int = 40) -> list[d
                 with open(run.folder / "evals.csv", newline="") as f:
                     window_rows = [e for e in csv.DictReader(f) if b - window < int(e["episode"]) <= b]
                 if window_rows and b <= run.config.episodes:
-                    per_seed.append({m: np.mean([float(e[m]) for e in window_rows]) for m in METRICS})
+                    per_seed.append({m: np.mean([float(e[m]) for e in window_rows]) for m in logged})
             if per_seed:
                 rows.append({"cell": cell, "budget": b, "seeds": len(per_seed)}
-                            | {m: float(np.median([p[m] for p in per_seed])) for m in METRICS})
+                            | {m: float(np.median([p[m] for p in per_seed])) for m in logged})
     return rows
 
 
 def format_budget(rows: list[dict]) -> str:
-    lines = ["| cell | episodes | seeds | " + " | ".join(METRICS) + " |", "|" + "---|" * (len(METRICS) + 3)]
+    logged = [m for m in METRICS if m in EVAL_FIELDS]
+    lines = ["| cell | episodes | seeds | " + " | ".join(LABELS.get(m, m) for m in logged) + " |",
+             "|" + "---|" * (len(logged) + 3)]
     for r in rows:
         lines.append(f"| {r['cell']} | {r['budget']} | {r['seeds']} | " + " | ".join(
-            f"{r[m]:.2f}" if m != "mean_return" else f"{r[m]:.0f}" for m in METRICS) + " |")
+            f"{r[m]:.2f}" if m != "mean_return" else f"{r[m]:.0f}" for m in logged) + " |")
     return "\n".join(lines)
 
 
-def references(cells: dict[str, dict], out: str | os.PathLike, seeds=FINAL_EVAL_SEEDS) -> dict[str, dict]:
-    """The scripted platoon and uniform random actions in each cell's scene (density and env_config), on the same
-    held-out seeds as the learners -> {cell: {"scripted": metrics, "random": metrics}}; cached in
-    `<out>/references.json` (recomputed for cells it lacks)."""
-    from platoon.madqn import random_policy, scripted_policy
-
+def references(cells: dict[str, dict], out: str | os.PathLike, seeds=FINAL_EVAL_SEEDS, workers: int | None = None,
+               progress: bool = True) -> dict[str, dict]:
+    """The reference platoons (REFERENCE_POLICIES: scripted, random, each constant action) in each cell's scene
+    (density and env_config), on the same held-out seeds as the learners -> {cell: {policy: metrics}}. Cached in
+    `<out>/references.json` with each cell's scene; a cell whose scene, policies or metrics differ from the
+    cache's is evaluated again."""
     path = Path(out) / "references.json"
     saved = json.loads(path.read_text()) if path.exists() else {}
-    missing = [name for name in cells if name not in saved]
+    jobs, todo = [], []
     for name, values in cells.items():
-        if name in missing:
-            density = values.get("density", TrainConfig.density)
-            env_config = values.get("env_config", DEFAULT_ENV_CONFIG)
-            saved[name] = {"scripted": evaluate(scripted_policy, density, seeds, env_config),
-                           "random": evaluate(random_policy(0), density, seeds, env_config)}
-    if missing:
+        scene = {"density": values.get("density", TrainConfig.density),
+                 "env_config": values.get("env_config", DEFAULT_ENV_CONFIG), "seeds": [int(s) for s in seeds]}
+        entry = saved.get(name, {})
+        policies = entry.get("policies", {}) if entry.get("scene") == json.loads(json.dumps(scene)) else {}
+        missing = [p for p in REFERENCE_POLICIES if not set(EVAL_METRICS) <= set(policies.get(p, {}))]
+        saved[name] = {"scene": scene, "policies": {p: policies[p] for p in REFERENCE_POLICIES if p not in missing}}
+        jobs += [Job(p, scene["density"], scene["env_config"], tuple(scene["seeds"])) for p in missing]
+        todo += [(name, p) for p in missing]
+    for (name, policy), rows in zip(todo, play_all(jobs, workers, progress)):
+        saved[name]["policies"][policy] = summarise_episodes(rows)
+    if todo:
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(saved, indent=2))
-    return {name: saved[name] for name in cells}
+        _write_json(path, saved)
+    return {name: {p: saved[name]["policies"][p] for p in REFERENCE_POLICIES} for name in cells}
+
+
+def best_constant(policies: dict[str, dict]) -> str:
+    """The constant platoon with the highest held-out return among a scene's reference policies."""
+    return max((p for p in policies if p.startswith("constant:")), key=lambda p: policies[p]["mean_return"])
 
 
 def format_references(refs: dict[str, dict]) -> str:
-    """The reference policies' held-out metrics per cell, as a markdown table."""
-    lines = ["| cell | policy | " + " | ".join(METRICS) + " |", "|" + "---|" * (len(METRICS) + 2)]
+    """The reference policies' held-out metrics per cell, as a markdown table; the best constant platoon marked."""
+    lines = ["| cell | policy | " + " | ".join(LABELS.get(m, m) for m in METRICS) + " |",
+             "|" + "---|" * (len(METRICS) + 2)]
     for cell, policies in refs.items():
+        best = best_constant(policies)
         for policy, m in policies.items():
-            lines.append(f"| {cell} | {policy} | " + " | ".join(f"{m[k]:.2f}" if k != "mean_return" else
-                                                                 f"{m[k]:.0f}" for k in METRICS) + " |")
+            lines.append(f"| {cell} | {policy}{' (best constant)' if policy == best else ''} | " + " | ".join(
+                f"{m[k]:.2f}" if k != "mean_return" else f"{m[k]:.0f}" for k in METRICS) + " |")
+    return "\n".join(lines)
+
+
+# ----- has it learned? ----------------------------------------------------------------------------------------
+def paired_ci(differences, seed: int = 0) -> tuple[float, float, float]:
+    """Mean of per-seed paired differences and its 95% percentile-bootstrap CI over seeds (nan with one seed)."""
+    import numpy as np
+    from scipy.stats import bootstrap
+
+    d = np.asarray(differences, dtype=float)
+    mean = float(d.mean())
+    if len(d) < 2:
+        return mean, float("nan"), float("nan")
+    if np.ptp(d) == 0:
+        return mean, mean, mean
+    ci = bootstrap((d,), np.mean, method="percentile", random_state=seed).confidence_interval
+    return mean, float(ci.low), float(ci.high)
+
+
+def learned_test(learner, untrained, constant: float) -> dict:
+    """The learned test (issue 13). `learner`, `untrained`: held-out returns per training seed, paired by seed (the
+    trained network and the one it started from); `constant`: the best constant platoon's held-out return.
+        d_k = R_k(trained) - R_const,   d'_k = R_k(trained) - R_k(untrained),
+    learned iff the 95% CI of mean(d) and of mean(d') both lie above 0."""
+    import numpy as np
+
+    learner, untrained = np.asarray(learner, dtype=float), np.asarray(untrained, dtype=float)
+    if learner.shape != untrained.shape:
+        raise ValueError(f"need one untrained return per learner seed, got {len(untrained)} for {len(learner)}")
+    vs_constant, vs_untrained = paired_ci(learner - constant), paired_ci(learner - untrained)
+    return {"seeds": len(learner), "learner": float(learner.mean()), "untrained": float(untrained.mean()),
+            "constant": float(constant), "vs_constant": vs_constant, "vs_untrained": vs_untrained,
+            "learned": bool(vs_constant[1] > 0 and vs_untrained[1] > 0)}
+
+
+def learned_row(group: list[Run], policies: dict[str, dict]) -> dict:
+    """The learned test of one group of finished runs (one cell, its seeds) against its scene's references."""
+    best = best_constant(policies)
+    test = learned_test([final_eval(r)["mean_return"] for r in group],
+                        [untrained_eval(r)["mean_return"] for r in group], policies[best]["mean_return"])
+    return test | {"best_constant": best}
+
+
+def format_learned(rows: dict[str, dict]) -> str:
+    """{name: learned_row} -> a markdown table: the returns, both paired differences with their CIs, the verdict."""
+    lines = ["| cell | seeds | learner return | best constant platoon (return) | untrained networks | learner - best "
+             "constant [95% CI] | learner - untrained [95% CI] | learned? |", "|" + "---|" * 8]
+    ci = lambda t: f"{t[0]:+.1f} [{t[1]:+.1f}, {t[2]:+.1f}]"  # noqa: E731
+    for name, r in rows.items():
+        lines.append(f"| {name} | {r['seeds']} | {r['learner']:.1f} | {r['best_constant']} ({r['constant']:.1f}) | "
+                     f"{r['untrained']:.1f} | {ci(r['vs_constant'])} | {ci(r['vs_untrained'])} | "
+                     f"{'yes' if r['learned'] else 'no'} |")
     return "\n".join(lines)
 
 

@@ -172,8 +172,25 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
                 values.append(float(list(csv.DictReader(f))[-1]["return"]))  # interval 5 = episode 5
         last[algo] = np.mean(values)
     assert f"| low | {last['noisynet'] / last['madqn']:.2f} | {52.51 / 33.48:.2f} |" in text  # ours, the paper's
-    assert "| low | last-interval training return | 2+2 |" in (out / "figures" / "verdict.md").read_text()
-    assert "| low | scripted |" in (out / "figures" / "metrics.md").read_text()
+    verdict = (out / "figures" / "verdict.md").read_text()
+    assert "| low | last-interval training return | 2+2 |" in verdict
+    metrics = (out / "figures" / "metrics.md").read_text()
+    assert "| low | scripted |" in metrics and "(best constant) |" in metrics
+    assert "| low | untrained NoisyNet-MADQN networks | 2 |" in metrics
+    # the learned test per algorithm, against the runs' own untrained networks (untrained_eval.json, by hand)
+    refs = json.loads((out / "results" / "references.json").read_text())["low"]["policies"]
+    best = max((p for p in refs if p.startswith("constant:")), key=lambda p: refs[p]["mean_return"])
+    for algo in ("noisynet", "madqn"):
+        group = [r for r in runs if r.config.algo == algo]
+        untrained = np.mean([json.loads((r.folder / "untrained_eval.json").read_text())["mean_return"] for r in group])
+        assert f"| low / {compare.ALGO_NAMES[algo]} | 2 | " in verdict
+        assert f"| {best} ({refs[best]['mean_return']:.1f}) | {untrained:.1f} |" in verdict
+    assert verdict.count("two non-learners") + verdict.count("two learners") + verdict.count("and a non-learner") == 2
+    # Table 2's reference row: the best constant platoon on the runs' training env seeds (references_training.json)
+    training = json.loads((out / "results" / "references_training.json").read_text())["low"]
+    assert training["policy"] == best and sorted(training["returns"]) == ["0", "1"]
+    first = np.mean([training["returns"][k][0] for k in ("0", "1")])  # interval 1 = episode 1
+    assert f"| low | {best}, the same env seeds | 2 | {first:.0f} [" in text
 
 
 def test_report_refuses_without_finished_runs(tmp_path):
@@ -208,7 +225,7 @@ def test_compare_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_resul
     for seed in (0, 1):
         a, b = (json.loads((tmp_path / w / "results" / "low" / "madqn" / f"seed{seed}" / "final_eval.json").read_text())
                 for w in ("whole", "cut"))
-        assert {k: a[k] for k in compare.METRICS} == {k: b[k] for k in compare.METRICS}
+        assert json.dumps({k: a[k] for k in compare.METRICS}) == json.dumps({k: b[k] for k in compare.METRICS})
     assert (tmp_path / "whole" / "figures" / "table2.md").read_text() == \
         (tmp_path / "cut" / "figures" / "table2.md").read_text()
 
@@ -241,3 +258,46 @@ def test_target_table_uses_medians_and_the_high_density_overtake_bound(tmp_path)
                                                                 "cohesion": 0.0, "train_wall_s": 1.0}))
     assert compare.format_target(runs).splitlines()[3] == \
         "| high | NoisyNet-MADQN | 3 | 0.30 | 0.30 | 0.60 | no: collision_rate, overtake_rate | 101 |"
+
+
+def test_training_reference_returns_are_the_constant_platoon_on_the_training_seeds(tiny):
+    """Oracle: play() of the cached policy on each run's training_seeds, in the runs' scene."""
+    from platoon.madqn import play, reference_policy, training_seeds
+
+    runs, out = tiny
+    refs = study.references({"low": {"density": "low", "env_config": runs[0].config.env_config}}, out / "results",
+                            workers=1, progress=False)
+    training = compare.training_references(runs, refs, out / "results", workers=1, progress=False)["low"]
+    for run in runs[:2]:
+        rows = play(reference_policy(training["policy"]), "low", training_seeds(run.config), run.config.env_config)
+        assert training["returns"][str(run.seed)] == [r["return"] for r in rows]
+
+
+def test_compares_says_whether_the_verdict_compares_learners():
+    tests = {("low", "noisynet"): {"learned": True}, ("low", "madqn"): {"learned": False},
+             ("high", "noisynet"): {"learned": False}, ("high", "madqn"): {"learned": False},
+             ("middle", "noisynet"): {"learned": True}, ("middle", "madqn"): {"learned": True}}
+    assert compare.compares(tests, "low") == "a learner (NoisyNet-MADQN) and a non-learner"
+    assert compare.compares(tests, "high") == "two non-learners"
+    assert compare.compares(tests, "middle") == "two learners"
+    assert compare.compares({}, "low") == "untested"
+
+
+def test_table2_reference_row_by_hand(tmp_path):
+    """Hand-made logs of 10 episodes and a hand-made training reference: returns e for episode e of seed 0 and 2e
+    of seed 1 -> interval 1: means 1.5 and 3 (2.25 over seeds); interval 5 (episodes 9-10): 9.5 and 19 (14.25)."""
+    runs = compare.comparison("default", ("low",), ("madqn",), [0, 1], tmp_path, {"episodes": 10})
+    for run in runs:
+        run.folder.mkdir(parents=True)
+        (run.folder / "final_eval.json").write_text("{}")
+        with open(run.folder / "episodes.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, ["episode", "return"])
+            w.writeheader()
+            w.writerows({"episode": e, "return": 0.0} for e in range(1, 11))
+        (run.folder / "evals.csv").write_text("episode,mean_return\n10,0.0\n")
+    ref = {"low": {"policy": "constant:IDLE", "returns": {"0": [float(e) for e in range(1, 11)],
+                                                          "1": [2.0 * e for e in range(1, 11)]}, "eval": 7.0}}
+    lines = compare.format_table2(runs, "training", ref).splitlines()
+    assert lines[3].startswith("| low | constant:IDLE, the same env seeds | 2 | 2 [") and "| 14 [" in lines[3]
+    assert compare.format_table2(runs, "eval", ref).splitlines()[3] == \
+        "| low | constant:IDLE, the same eval seeds | | 7 | 7 | 7 | 7 | 7 | |"

@@ -661,3 +661,49 @@ def test_gap_keeping_brakes_at_most_6_m_s2_and_never_into_reverse():
             if terminated or truncated:
                 break
     assert 0.0 <= slowest
+
+
+def drive(env, policy, steps=100):
+    """Step a placed scene with `policy(env) -> actions` until it ends or `steps` decisions; -> the last info."""
+    for _ in range(steps):
+        _, _, terminated, truncated, info = env.step(policy(env))
+        if terminated or truncated:
+            break
+    return info
+
+
+def test_own_lane_overtakes_count_only_passes_of_hdvs_that_started_in_the_platoons_lane():
+    """Hand-built scenes, hand counts. (a) A constant platoon (every AV IDLE at 25 m/s, lane 1) passes a 15 m/s HDV
+    in the other lane: one HDV passed in any lane, none in its own lane (nothing there to pass). (b) The same HDV in
+    the platoon's lane, 100 m ahead of the leader: the scripted platoon changes lane and passes it, 1 of 1; the
+    constant platoon (AVs with gap keeping, so it brakes behind the HDV instead of crashing) passes 0 of 1."""
+    platoon = [(250.0, 1, 25.0), (200.0, 1, 25.0), (150.0, 1, 25.0), (100.0, 1, 25.0)]
+    env = make_env("low", av_gap_keeping=True)
+    scene(env, platoon, [(300.0, 0, 15.0)]).mark_start()
+    info = drive(env, lambda e: [IDLE] * 4)
+    assert not info["crashed"]
+    assert (info["hdvs_to_pass"], info["overtakes"]) == (1, 1)  # passed, in the other lane
+    assert (info["own_lane_to_pass"], info["own_lane_overtakes"]) == (0, 0)
+    for policy, passed in ((scripted_actions, 1), (lambda e: [IDLE] * 4, 0)):
+        scene(env, platoon, [(350.0, 1, 15.0)]).mark_start()
+        midway = []  # own-lane counts while the HDV is between the leader and the rear AV: passed by some AVs only
+        for _ in range(100):
+            _, _, terminated, truncated, info = env.step(policy(env))
+            if env.controlled_vehicles[-1].position[0] < env.hdvs[0].position[0] < env.controlled_vehicles[0].position[0]:
+                midway.append(info["own_lane_overtakes"])
+            if terminated or truncated:
+                break
+        assert not info["crashed"]
+        assert (info["own_lane_to_pass"], info["own_lane_overtakes"]) == (1, passed)
+        assert info["overtakes"] == passed
+        assert midway == [0] * len(midway) and (len(midway) > 0) == (passed == 1)
+
+
+def test_mark_start_counts_from_the_placed_scene():
+    """Without mark_start a placed scene keeps the start of its reset (here: 1-2 random HDVs); with it, the hand
+    placement: one HDV ahead in the platoon's lane, one behind the rear AV (nothing to pass)."""
+    env = make_env("low")
+    scene(env, [(250.0, 1, 25.0), (200.0, 1, 25.0), (150.0, 1, 25.0), (100.0, 1, 25.0)],
+          [(400.0, 1, 20.0), (50.0, 0, 20.0)]).mark_start()
+    _, _, _, _, info = env.step([IDLE] * 4)
+    assert (info["hdvs_to_pass"], info["own_lane_to_pass"]) == (1, 1)

@@ -391,11 +391,11 @@ def test_evaluate_defaults_to_the_checkpoints_density_and_env_config(tmp_path, c
     capsys.readouterr()
     assert main(["evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--seeds", "100-101", "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
-    assert got == madqn.evaluate(madqn.greedy_policy(result["q_net"]), "high", [100, 101], {"duration": 4})
+    assert same(got, madqn.evaluate(madqn.greedy_policy(result["q_net"]), "high", [100, 101], {"duration": 4}))
     assert main(["evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 2}']) == 0
-    assert json.loads(capsys.readouterr().out) == madqn.evaluate(
-        madqn.greedy_policy(result["q_net"]), "high", [100], {"duration": 2})
+    assert same(json.loads(capsys.readouterr().out), madqn.evaluate(
+        madqn.greedy_policy(result["q_net"]), "high", [100], {"duration": 2}))
 
 
 def test_evaluate_reference_policies_take_an_env_config(capsys):
@@ -406,13 +406,14 @@ def test_evaluate_reference_policies_take_an_env_config(capsys):
     assert main(["evaluate", "--policy", "scripted", "--density", "high", "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 3}']) == 0
     got = json.loads(capsys.readouterr().out)
-    assert got == madqn.evaluate(madqn.scripted_policy, "high", [100], {**madqn.DEFAULT_ENV_CONFIG, "duration": 3})
-    assert got != madqn.evaluate(madqn.scripted_policy, "high", [100], {"duration": 3})
-    assert got != madqn.evaluate(madqn.scripted_policy, "high", [100], {})  # make_env's own scene: the paper's
+    assert same(got, madqn.evaluate(madqn.scripted_policy, "high", [100], {**madqn.DEFAULT_ENV_CONFIG, "duration": 3}))
+    assert not same(got, madqn.evaluate(madqn.scripted_policy, "high", [100], {"duration": 3}))
+    assert not same(got, madqn.evaluate(madqn.scripted_policy, "high", [100], {}))  # make_env's own: the paper's
     # no env_config: the default scene
-    assert madqn.evaluate(madqn.scripted_policy, "high", [100]) == \
-        madqn.evaluate(madqn.scripted_policy, "high", [100], madqn.DEFAULT_ENV_CONFIG)
-    assert madqn.evaluate(madqn.scripted_policy, "high", [100]) != madqn.evaluate(madqn.scripted_policy, "high", [100], {})
+    assert same(madqn.evaluate(madqn.scripted_policy, "high", [100]),
+                madqn.evaluate(madqn.scripted_policy, "high", [100], madqn.DEFAULT_ENV_CONFIG))
+    assert not same(madqn.evaluate(madqn.scripted_policy, "high", [100]),
+                    madqn.evaluate(madqn.scripted_policy, "high", [100], {}))
 
 
 def test_episode_log_has_one_reward_column_per_agent(tmp_path):
@@ -494,8 +495,8 @@ def test_paper_preset_spells_out_the_paper_literal_setting(tmp_path, capsys):
     capsys.readouterr()
     assert main(["evaluate", "--policy", "scripted", "--preset", "paper", "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 3}']) == 0
-    assert json.loads(capsys.readouterr().out) == madqn.evaluate(
-        madqn.scripted_policy, "low", [100], {**madqn.PRESETS["paper"]["env_config"], "duration": 3})
+    assert same(json.loads(capsys.readouterr().out), madqn.evaluate(
+        madqn.scripted_policy, "low", [100], {**madqn.PRESETS["paper"]["env_config"], "duration": 3}))
     assert "--preset is for --policy" in one_line_error(capsys, ["evaluate", "--checkpoint",
                                                                  str(out / "checkpoint.pt"), "--preset", "paper"])
 
@@ -518,3 +519,75 @@ def test_evaluate_headway_violations_is_the_share_of_av_steps_below_t_h():
         shares.append(below / (steps * 4))
     got = madqn.evaluate(madqn.scripted_policy, "high", [100, 101], env_config)["headway_violations"]
     assert got == pytest.approx(np.mean(shares)) and 0 < got < 1
+
+
+def same(a: dict, b: dict) -> bool:
+    """Dict equality in which nan equals nan (an own-lane overtake rate with no own-lane HDV is nan)."""
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def test_constant_policy_gives_every_agent_the_same_action_and_rejects_bad_ones():
+    obs = np.zeros((4, 5, 5), dtype=np.float32)
+    assert madqn.constant_policy("FASTER")(None, obs).tolist() == [3, 3, 3, 3]
+    assert madqn.constant_policy(0)(None, obs[:3]).tolist() == [0, 0, 0]
+    for bad in ("FAST", 5, -1, 1.0):
+        with pytest.raises(ValueError, match="unknown action .* valid: LANE_LEFT, IDLE"):
+            madqn.constant_policy(bad)
+    assert madqn.REFERENCE_POLICIES[2:] == tuple(f"constant:{a}" for a in madqn.ACTIONS)
+    with pytest.raises(ValueError, match="unknown reference policy 'constant:UP'; valid: scripted, random"):
+        madqn.reference_policy("constant:UP")
+
+
+def test_untrained_network_is_the_one_train_starts_from():
+    """Oracle: train() with no gradient step (warm-up longer than the run) returns its initial network. Another
+    seed gives another network; torch's global generator is left alone."""
+    for algo in madqn.ALGOS:
+        cfg = TrainConfig(**{**TINY, "algo": algo, "episodes": 1, "warmup_steps": 10_000, "eval_every": 0, "seed": 3})
+        trained = dict(train(cfg, progress=False)["q_net"].named_parameters())
+        torch.manual_seed(123)
+        before = torch.get_rng_state()
+        untrained = dict(madqn.untrained_network(cfg).named_parameters())
+        assert torch.equal(torch.get_rng_state(), before)
+        assert trained.keys() == untrained.keys()
+        assert all(torch.equal(trained[k], untrained[k]) for k in trained), algo
+        other = madqn.untrained_network(TrainConfig(**{**TINY, "algo": algo, "seed": 4}))
+        assert not torch.equal(other.out.weight_mu if algo == "noisynet" else other.out.weight,
+                               untrained["out.weight_mu" if algo == "noisynet" else "out.weight"])
+
+
+def test_summary_rates_by_hand():
+    """Hand-made episodes: the passed-all rate counts an episode with nothing to pass as done; the own-lane rate is
+    taken over the episodes that have an own-lane HDV (2 here, 1 of them passed in full), nan if none has."""
+    def ep(to_pass, passed, own_to_pass, own_passed, ret=1.0):
+        return {"return": ret, "crashed": False, "steps": 10, "hdvs_to_pass": to_pass, "overtakes": passed,
+                "own_lane_to_pass": own_to_pass, "own_lane_overtakes": own_passed, "cohesion": 1.0,
+                "mean_speed": 20.0, "headway_violations": 0.0}
+
+    rows = [ep(2, 2, 1, 1), ep(2, 1, 2, 1), ep(1, 1, 0, 0), ep(0, 0, 0, 0)]
+    m = madqn.summarise_episodes(rows)
+    assert m["overtake_rate"] == 0.75 and m["mean_overtakes"] == 1.0
+    assert m["own_lane_overtake_rate"] == 0.5 and m["mean_own_lane_overtakes"] == 0.5
+    assert tuple(k for k in m if k != "episodes") == madqn.EVAL_METRICS
+    assert np.isnan(madqn.summarise_episodes(rows[2:])["own_lane_overtake_rate"])
+
+
+def test_evaluate_constant_and_untrained_policies_from_the_command_line(capsys):
+    """Oracle: evaluate() called directly on the same policies; bad names and seeds get one line."""
+    from platoon.__main__ import main
+
+    assert main(["evaluate", "--policy", "constant:FASTER", "--seeds", "100", "--json", "--set",
+                 'env_config={"duration": 3}']) == 0
+    got = json.loads(capsys.readouterr().out)
+    scene = {**madqn.DEFAULT_ENV_CONFIG, "duration": 3}
+    assert same(got, madqn.evaluate(madqn.constant_policy("FASTER"), "low", [100], scene))
+    assert not same(got, madqn.evaluate(madqn.constant_policy("SLOWER"), "low", [100], scene))
+    assert main(["evaluate", "--policy", "untrained", "--seed", "2", "--algo", "madqn", "--seeds", "100", "--json",
+                 "--set", 'env_config={"duration": 3}']) == 0
+    got = json.loads(capsys.readouterr().out)
+    net = madqn.untrained_network(TrainConfig(algo="madqn", seed=2))
+    assert same(got, madqn.evaluate(madqn.greedy_policy(net), "low", [100], scene))
+    for argv, message in ((["--policy", "constant:FAST"], "unknown policy 'constant:FAST'; valid: scripted, random"),
+                          (["--policy", "untrained"], "needs --seed"),
+                          (["--policy", "untrained", "--seed", "-1"], "--seed must be a training seed >= 0"),
+                          (["--policy", "scripted", "--seed", "1"], "--seed and --algo are for --policy untrained")):
+        assert message in one_line_error(capsys, ["evaluate", *argv])

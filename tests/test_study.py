@@ -20,6 +20,11 @@ TINY_ARGS = ["--episodes", "3", "--set", "warmup_steps=5", "batch_size=8", "eval
              'env_config={"duration": 4}']
 
 
+def same(a, b) -> bool:
+    """Equality in which nan equals nan (an own-lane overtake rate with no own-lane HDV is nan)."""
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
 def files(folder: Path) -> dict:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
@@ -69,7 +74,10 @@ def test_sweep_writes_small_files_skips_finished_runs_and_refuses_other_settings
         assert sorted(files(run.folder)) == sorted(study.RUN_FILES)  # checkpoint.pt deleted once finished
         q_net, config = study.load_network(run.folder / "network.pt")
         again = evaluate(greedy_policy(q_net), config.density, study.FINAL_EVAL_SEEDS, config.env_config)
-        assert {k: final[k] for k in again} == again and final["eval_seeds"] == list(range(200, 220))
+        assert same({k: final[k] for k in again}, again) and final["eval_seeds"] == list(range(200, 220))
+        start = evaluate(greedy_policy(study.untrained_network(config)), config.density, study.FINAL_EVAL_SEEDS,
+                         config.env_config)
+        assert same({k: study.untrained_eval(run)[k] for k in start}, start)
     before = files(tmp_path)
     assert study.sweep(study.plan({"a": {}}, [0, 1], tmp_path, TINY), progress=False) == finals
     assert files(tmp_path) == before  # nothing retrained, nothing rewritten
@@ -110,7 +118,7 @@ def test_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_pa
         strip = lambda p: [line.rsplit(",", 1)[0] for line in p.read_text().splitlines()]  # noqa: E731 (wall_s)
         assert strip(a / "episodes.csv") == strip(b / "episodes.csv")
         ours, theirs = json.loads((a / "final_eval.json").read_text()), json.loads((b / "final_eval.json").read_text())
-        assert {k: ours[k] for k in study.METRICS} == {k: theirs[k] for k in study.METRICS}
+        assert same({k: ours[k] for k in study.METRICS}, {k: theirs[k] for k in study.METRICS})
 
 
 def test_study_cli_errors_are_one_line_before_any_work(tmp_path):
@@ -147,7 +155,7 @@ def test_ray_backend_gives_the_process_backends_results(tmp_path):
     finally:
         ray.shutdown()
     keys = study.METRICS + ("training_crashes",)
-    assert [{k: f[k] for k in keys} for f in finals["ray"]] == [{k: f[k] for k in keys} for f in finals["process"]]
+    assert same([{k: f[k] for k in keys} for f in finals["ray"]], [{k: f[k] for k in keys} for f in finals["process"]])
     assert sorted(files(runs["ray"][0].folder)) == sorted(study.RUN_FILES)
     assert np.isfinite(finals["ray"][0]["mean_return"])
 
@@ -190,3 +198,67 @@ def test_budget_reads_the_periodic_evaluations_before_each_budget(tmp_path):
     assert rows[0]["collision_rate"] == pytest.approx(0.03 + 1)  # seeds add 0, 1, 5: the median adds 1 (the mean 2)
     assert rows[1]["cohesion"] == pytest.approx(0.07 + 1)
     assert "| a | 40 | 3 | 1.03 |" in study.format_budget(rows)
+
+
+# ----- has it learned? (issue 13) -------------------------------------------------------------------------------
+def test_learned_test_pairs_each_seed_with_its_own_untrained_network():
+    """By hand. Learner 10, 20, 30 against untrained 9, 19, 29: every paired difference is +1, so the CI is [1, 1]
+    and it has learned, although the two groups' spreads overlap entirely; the same learner against untrained
+    29, 9, 19 (the same values, other pairs) has not. Equal to the best constant platoon: not learned. One seed:
+    no CI, not learned."""
+    test = study.learned_test([10.0, 20.0, 30.0], [9.0, 19.0, 29.0], constant=5.0)
+    assert test["vs_untrained"] == (1.0, 1.0, 1.0) and test["vs_constant"][0] == 15.0 and test["learned"]
+    assert test["vs_constant"][1] > 0 and test["untrained"] == 19.0 and test["constant"] == 5.0
+    shuffled = study.learned_test([10.0, 20.0, 30.0], [29.0, 9.0, 19.0], constant=5.0)
+    assert shuffled["vs_untrained"][0] == pytest.approx(1.0) and shuffled["vs_untrained"][1] < 0
+    assert not shuffled["learned"]
+    assert not study.learned_test([10.0, 20.0, 30.0], [0.0, 0.0, 0.0], constant=20.0)["learned"]
+    single = study.learned_test([10.0], [0.0], constant=0.0)
+    assert np.isnan(single["vs_constant"][1]) and not single["learned"]
+    with pytest.raises(ValueError, match="one untrained return per learner seed"):
+        study.learned_test([1.0, 2.0], [1.0], 0.0)
+    assert study.best_constant({"scripted": {"mean_return": 9.0}, "constant:IDLE": {"mean_return": 3.0},
+                                "constant:FASTER": {"mean_return": 4.0}}) == "constant:FASTER"
+    line = study.format_learned({"a": test | {"best_constant": "constant:IDLE"}}).splitlines()[2]
+    assert line == "| a | 3 | 20.0 | constant:IDLE (5.0) | 19.0 | +15.0 [" + line.split("[", 1)[1].split("]")[0] + \
+        "] | +1.0 [+1.0, +1.0] | yes |"
+
+
+def test_references_are_every_reference_platoon_cached_per_scene(tmp_path):
+    """Oracle: evaluate() of each reference policy in the cell's scene. A second call reads the cache (the file is
+    not rewritten); a changed scene, or a cache without the scene (the old format), is evaluated again."""
+    cells = {"a": {"density": "high", "env_config": {"duration": 3}}}
+    refs = study.references(cells, tmp_path, seeds=(200, 201), workers=1, progress=False)
+    assert list(refs["a"]) == list(study.REFERENCE_POLICIES)
+    for name in ("constant:LANE_LEFT", "scripted"):
+        assert same(refs["a"][name], evaluate(study.reference_policy(name), "high", (200, 201), {"duration": 3}))
+    path = tmp_path / "references.json"
+    stamp = path.stat().st_mtime_ns
+    assert same(study.references(cells, tmp_path, seeds=(200, 201), workers=1, progress=False), refs)
+    assert path.stat().st_mtime_ns == stamp
+    other = study.references({"a": {"density": "high", "env_config": {"duration": 2}}}, tmp_path, seeds=(200, 201),
+                             workers=1, progress=False)
+    assert not same(other, refs)
+    assert same(other["a"]["constant:IDLE"], evaluate(study.reference_policy("constant:IDLE"), "high", (200, 201),
+                                                      {"duration": 2}))
+    path.write_text(json.dumps({"a": {"scripted": {"mean_return": 0.0}}}))  # the cache before issue 13
+    assert same(study.references(cells, tmp_path, seeds=(200, 201), workers=2, progress=False), refs)
+
+
+def test_complete_adds_the_untrained_evaluation_and_refreshes_old_final_evals(tmp_path):
+    """A finished run as the sweeps before issue 13 left it (no untrained_eval.json, no own-lane metrics) is brought
+    to what a sweep writes now; one whose network no longer gives its final_eval.json is refused."""
+    runs = study.plan({"a": {}}, [0], tmp_path, TINY)
+    study.sweep(runs, workers=1, progress=False)
+    folder = runs[0].folder
+    now = {name: json.loads((folder / name).read_text()) for name in ("final_eval.json", "untrained_eval.json")}
+    old = {k: v for k, v in now["final_eval.json"].items() if not k.startswith(("own_lane", "mean_own_lane"))}
+    (folder / "final_eval.json").write_text(json.dumps(old))
+    (folder / "untrained_eval.json").unlink()
+    assert study.complete(runs, workers=1, progress=False) == 1
+    assert same(json.loads((folder / "final_eval.json").read_text()), now["final_eval.json"])
+    assert same(json.loads((folder / "untrained_eval.json").read_text()), now["untrained_eval.json"])
+    assert study.complete(runs, workers=1, progress=False) == 0  # nothing left to do
+    (folder / "final_eval.json").write_text(json.dumps(old | {"mean_return": old["mean_return"] + 1}))
+    with pytest.raises(RuntimeError, match="no longer gives its final_eval.json .*mean_return"):
+        study.complete(runs, workers=1, progress=False)
