@@ -392,6 +392,14 @@ def references(cells: dict[str, dict], out: str | os.PathLike, seeds=FINAL_EVAL_
     return {name: {p: saved[name]["policies"][p] for p in REFERENCE_POLICIES} for name in cells}
 
 
+def read_references(out: str | os.PathLike) -> dict[str, dict]:
+    """The cached reference platoons of a results folder, computing nothing -> {cell: {policy: metrics}} ({} if
+    there is no cache yet)."""
+    path = Path(out) / "references.json"
+    saved = json.loads(path.read_text()) if path.exists() else {}
+    return {name: entry["policies"] for name, entry in saved.items() if "policies" in entry}
+
+
 def best_constant(policies: dict[str, dict]) -> str:
     """The constant platoon with the highest held-out return among a scene's reference policies."""
     return max((p for p in policies if p.startswith("constant:")), key=lambda p: policies[p]["mean_return"])
