@@ -17,8 +17,8 @@ for several seeds into `<out>/<density>/<algo>/seed<k>/`, and this module turns 
                      [Agarwal et al., NeurIPS 2021], and whether that compares two learners
     eval_curves.png  Fig. 4: the greedy evaluation return during training, mean and 95% CI band over seeds
     metrics.png      the held-out metrics per density, learners beside the reference policies
-    overtaking_<density>.png / .gif   Fig. 5: the best NoisyNet-MADQN seed's greedy platoon on the held-out env
-                     seed where it passes the most HDVs
+    overtaking_<density>.png / .gif   Fig. 5: the best NoisyNet-MADQN seed's greedy platoon (most own-lane
+                     overtakes) on the held-out env seed where it passes the most HDVs
 
 Table 2 gets a reference row: the best constant platoon (by held-out return) driven on the same training
 episodes' env seeds, so the paper's own metric can be read against a platoon that presses one button.
@@ -415,17 +415,19 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
             ax.scatter(x + 0.25, ys, marker=marker, color="tab:blue" if policy != "best constant" else "tab:red",
                        label=policy, facecolors="none" if marker == "s" else None)
         ax.set(title=LABELS.get(metric, metric), xticks=x, xticklabels=DENSITIES)
-    axes.flat[0].legend(fontsize=7)
-    fig.suptitle(f"Held-out greedy evaluation (env seeds {FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]})")
-    fig.tight_layout()
+    fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="lower center", ncol=7, fontsize=8, frameon=False)
+    fig.suptitle(f"Held-out greedy evaluation (env seeds {FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]}): learners "
+                 "(mean, 95% CI, seeds as dots) beside their untrained networks and the reference platoons")
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def best_run(group: list[Run]) -> Run:
-    """The seed whose held-out evaluation has the most full-platoon overtakes, then the fewest collisions, then
-    the highest return."""
-    scores = [(e["overtake_rate"], -e["collision_rate"], e["mean_return"]) for e in final_evals(group)]
+    """The seed whose held-out evaluation has the most own-lane overtakes (passes that take a lane change), then
+    the most full-platoon passes in any lane, then the fewest collisions, then the highest return."""
+    scores = [(e.get("mean_own_lane_overtakes", 0.0), e["overtake_rate"], -e["collision_rate"], e["mean_return"])
+              for e in final_evals(group)]
     return group[max(range(len(group)), key=lambda i: scores[i])]
 
 
@@ -435,8 +437,8 @@ VIEW = {"scaling": 2.5, "centering_position": [0.6, 0.5], "screen_height": 80}
 
 def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = None, frames: int = 6) -> int:
     """Fig. 5: the run's greedy platoon on a held-out seed, as a strip of `frames` snapshots (png) and an animation
-    (gif) -> the env seed shown. Without `seed`: the held-out seed on which it passes the most HDVs (a full
-    overtake first, then the number passed; no crash)."""
+    (gif) -> the env seed shown. Without `seed`: the held-out seed on which it passes the most HDVs (no crash,
+    then the most own-lane overtakes, then a full pass, then the number passed in any lane)."""
     import matplotlib.pyplot as plt
     from matplotlib import animation
 
@@ -460,8 +462,9 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
     if seed is None:
         plain = make_env(config.density, **config.env_config)
         infos = {s: episode(plain, s)[1] for s in FINAL_EVAL_SEEDS}
-        seed = max(FINAL_EVAL_SEEDS, key=lambda s: (not infos[s]["crashed"], infos[s]["overtakes"] ==
-                                                    infos[s]["hdvs_to_pass"] > 0, infos[s]["overtakes"], -s))
+        seed = max(FINAL_EVAL_SEEDS, key=lambda s: (not infos[s]["crashed"], infos[s]["own_lane_overtakes"],
+                                                    infos[s]["overtakes"] == infos[s]["hdvs_to_pass"] > 0,
+                                                    infos[s]["overtakes"], -s))
     env = make_env(config.density, render_mode="rgb_array", **VIEW, **config.env_config)
     images, info, passed = episode(env, int(seed))
     last_pass = int(np.argmax(passed)) if max(passed) else len(images) - 1  # the decision of the last HDV passed
@@ -477,10 +480,10 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
         ax.imshow(images[i])
         ax.set_axis_off()
         ax.set_title(f"decision {i}", fontsize=8, loc="left")
-    fig.suptitle(f"{ALGO_NAMES[config.algo]}, {config.density} density, training seed {config.seed}, env seed {s}: "
-                 f"{info['overtakes']}/{info['hdvs_to_pass']} HDVs passed in any lane, {info['own_lane_overtakes']}/"
-                 f"{info['own_lane_to_pass']} of those in its own lane (a lane change), crashed: {info['crashed']}",
-                 fontsize=9)
+    fig.suptitle(f"{ALGO_NAMES[config.algo]}, {config.density} density, training seed {config.seed}, env seed {s}\n"
+                 f"HDVs passed: {info['overtakes']}/{info['hdvs_to_pass']} in any lane, {info['own_lane_overtakes']}/"
+                 f"{info['own_lane_to_pass']} that started in its own lane (a pass that takes a lane change); "
+                 f"crashed: {info['crashed']}", fontsize=9)
     fig.tight_layout()
     fig.savefig(png, dpi=100)
     plt.close(fig)

@@ -92,20 +92,26 @@ def test_statistics_by_hand():
     assert again == s and (np.random.get_state()[1] == before).all()
 
 
-def test_best_run_prefers_full_overtakes_then_no_collisions_then_return(tmp_path):
-    runs = compare.comparison("default", ("low",), ("noisynet",), [0, 1, 2, 3], tmp_path)
-    for run, (ovt, coll, ret) in zip(runs, [(0.5, 0.0, 900.0), (0.6, 0.2, 100.0), (0.6, 0.1, 50.0), (0.6, 0.1, 60.0)]):
+def test_best_run_prefers_own_lane_overtakes_then_full_passes_then_no_collisions_then_return(tmp_path):
+    runs = compare.comparison("default", ("low",), ("noisynet",), [0, 1, 2, 3, 4], tmp_path)
+    for run, (own, ovt, coll, ret) in zip(runs, [(0.1, 0.5, 0.0, 900.0), (0.1, 0.6, 0.2, 100.0),
+                                                 (0.1, 0.6, 0.1, 50.0), (0.1, 0.6, 0.1, 60.0), (0.0, 0.9, 0.0, 999.0)]):
         run.folder.mkdir(parents=True)
-        (run.folder / "final_eval.json").write_text(json.dumps({"overtake_rate": ovt, "collision_rate": coll,
-                                                                "mean_return": ret}))
+        (run.folder / "final_eval.json").write_text(json.dumps({"mean_own_lane_overtakes": own, "overtake_rate": ovt,
+                                                                "collision_rate": coll, "mean_return": ret}))
     assert compare.best_run(runs) == runs[3]
+    (runs[4].folder / "final_eval.json").write_text(json.dumps({"mean_own_lane_overtakes": 0.2, "overtake_rate": 0.0,
+                                                                "collision_rate": 0.5, "mean_return": 0.0}))
+    assert compare.best_run(runs) == runs[4]
 
 
 def test_verdict_table_formats_each_row():
     row = {"density": "low", "score": "s", "seeds": (5, 5), "noisynet": 10.0, "madqn": 5.0, "iqm_x": 10.0,
            "iqm_x_ci": (9.0, 11.0), "iqm_y": 5.0, "iqm_y_ci": (4.0, 6.0), "poi": 0.9, "poi_ci": (0.7, 1.0)}
-    lines = compare.format_verdicts([row | {"diff": 5.0, "diff_ci": (1.0, 9.0), "verdict": "v"}]).splitlines()[2:]
-    assert "+5 [+1, +9]" in lines[0] and "0.90 [0.70, 1.00]" in lines[0] and lines[0].endswith("| v |")
+    lines = compare.format_verdicts([row | {"diff": 5.0, "diff_ci": (1.0, 9.0), "verdict": "v", "compares": "c"},
+                                     row | {"diff": 5.0, "diff_ci": (1.0, 9.0), "verdict": "v"}]).splitlines()[2:]
+    assert "+5 [+1, +9]" in lines[0] and "0.90 [0.70, 1.00]" in lines[0] and lines[0].endswith("| v | c |")
+    assert lines[1].endswith("| v | untested |")
 
 
 def test_verdict_names_the_winner_only_when_the_ci_of_the_difference_excludes_zero(tmp_path):
