@@ -128,7 +128,8 @@ def main_evaluate(argv: list[str] | None = None) -> int:
     elif args.policy == "untrained":
         base, density = PRESETS[args.preset or "default"], density or "low"
         cfg = TrainConfig.from_dict(merge(base, {"seed": args.seed, "algo": args.algo or TrainConfig.algo}))
-        policy, name = greedy_policy(untrained_network(cfg)), f"untrained {cfg.algo} network of training seed {cfg.seed}"
+        policy = greedy_policy(untrained_network(cfg))
+        name = f"untrained {cfg.algo} network of training seed {cfg.seed}"
     else:
         base, density = PRESETS[args.preset or "default"], density or "low"
         policy, name = reference_policy(args.policy), args.policy

@@ -275,7 +275,8 @@ def format_metrics(runs: list[Run], refs: dict[str, dict]) -> str:
         best = best_constant(policies) if policies else None
         for policy, m in policies.items():
             name = f"{policy} (best constant)" if policy == best else policy
-            lines.append(f"| {density} | {name} | | " + " | ".join(_number(k, m.get(k, np.nan)) for k in METRICS) + " |")
+            values = " | ".join(_number(k, m.get(k, np.nan)) for k in METRICS)
+            lines.append(f"| {density} | {name} | | {values} |")
     return "\n".join(lines)
 
 
@@ -451,13 +452,15 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
     def episode(env, s):
         obs, info = env.reset(seed=s)
         images, passed = ([env.render()] if env.render_mode else []), [0]  # passed[t]: HDVs passed after t decisions
+        lanes = [info["lanes"]]  # each AV's lane after every decision
         while True:
             obs, _, terminated, truncated, info = env.step(policy(env, obs))
             passed.append(info["overtakes"])
+            lanes.append(info["lanes"])
             if env.render_mode:
                 images.append(env.render())
             if terminated or truncated:
-                return images, info, passed
+                return images, info, passed, np.array(lanes)
 
     if seed is None:
         plain = make_env(config.density, **config.env_config)
@@ -466,8 +469,9 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
                                                     infos[s]["overtakes"] == infos[s]["hdvs_to_pass"] > 0,
                                                     infos[s]["overtakes"], -s))
     env = make_env(config.density, render_mode="rgb_array", **VIEW, **config.env_config)
-    images, info, passed = episode(env, int(seed))
+    images, info, passed, lanes = episode(env, int(seed))
     last_pass = int(np.argmax(passed)) if max(passed) else len(images) - 1  # the decision of the last HDV passed
+    changes = int((np.diff(lanes[: last_pass + 1], axis=0) != 0).sum())  # AV lane changes up to that decision
     s = int(seed)
     env.close()
     stack = np.stack(images)  # (T, H, W, 3): keep the rows where anything differs from the background colour
@@ -482,8 +486,8 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
         ax.set_title(f"decision {i}", fontsize=8, loc="left")
     fig.suptitle(f"{ALGO_NAMES[config.algo]}, {config.density} density, training seed {config.seed}, env seed {s}\n"
                  f"HDVs passed: {info['overtakes']}/{info['hdvs_to_pass']} in any lane, {info['own_lane_overtakes']}/"
-                 f"{info['own_lane_to_pass']} that started in its own lane (a pass that takes a lane change); "
-                 f"crashed: {info['crashed']}", fontsize=9)
+                 f"{info['own_lane_to_pass']} that started in its own lane; AV lane changes up to the last pass: "
+                 f"{changes}; crashed: {info['crashed']}", fontsize=9)
     fig.tight_layout()
     fig.savefig(png, dpi=100)
     plt.close(fig)

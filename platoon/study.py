@@ -187,7 +187,8 @@ def complete(runs: list[Run], workers: int | None = None, progress: bool = True)
     for (run, name, base), rows in zip(todo, play_all(jobs, workers, progress)):
         metrics = summarise_episodes(rows)
         if name == "final_eval.json":
-            drift = {k: (base[k], v) for k, v in metrics.items() if k in base and abs(v - base[k]) > 1e-9 * (1 + abs(v))}
+            drift = {k: (base[k], v) for k, v in metrics.items()
+                     if k in base and abs(v - base[k]) > 1e-9 * (1 + abs(v))}
             if drift:
                 raise RuntimeError(f"{run.folder}: network.pt no longer gives its final_eval.json "
                                    f"({', '.join(f'{k}: {a} then, {b} now' for k, (a, b) in drift.items())})")
@@ -278,6 +279,12 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": DEFAULT_ENV_C
     "sigma0-0.25": {"sigma0": 0.25, "algo": "noisynet"},          # NoisyNet's σ0 0.5 -> 0.25
     "eps-decay-50": {"eps_decay_episodes": 50, "algo": "madqn"},  # MADQN's ε at its floor after 50 episodes, not 100
 }.items()}
+# Issue 14's screen, first factor: the discount γ and the target period N⁻, from the default setting (200 episodes).
+# highway-env's own DQN example uses γ 0.8 and a target update every 50 steps; the default (0.99, 500) is the
+# comparison's runs and is not repeated here.
+STUDY_CELLS |= {f"default+gamma-{g}+target-period-{n}": {"episodes": 200, "env_config": DEFAULT_ENV_CONFIG,
+                                                          "gamma": g, "target_period": n}
+                for g in (0.8, 0.9, 0.95, 0.99) for n in (50, 100, 500) if (g, n) != (0.99, 500)}
 METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "own_lane_overtake_rate", "mean_own_lane_overtakes",
            "cohesion", "mean_speed", "mean_return")
 # The table headings of the pass counts, named for what they count (`summarise_episodes`).
@@ -370,23 +377,32 @@ def references(cells: dict[str, dict], out: str | os.PathLike, seeds=FINAL_EVAL_
                progress: bool = True) -> dict[str, dict]:
     """The reference platoons (REFERENCE_POLICIES: scripted, random, each constant action) in each cell's scene
     (density and env_config), on the same held-out seeds as the learners -> {cell: {policy: metrics}}. Cached in
-    `<out>/references.json` with each cell's scene; a cell whose scene, policies or metrics differ from the
-    cache's is evaluated again."""
+    `<out>/references.json` with each cell's scene; a policy is evaluated once per scene, and again only when the
+    cache lacks it (or a metric `evaluate` now reports)."""
     path = Path(out) / "references.json"
-    saved = json.loads(path.read_text()) if path.exists() else {}
-    jobs, todo = [], []
+    before = path.read_text() if path.exists() else ""
+    saved = json.loads(before) if before else {}
+    complete = lambda metrics: set(EVAL_METRICS) <= set(metrics)  # noqa: E731
+    known = {}  # (scene, policy) -> metrics already cached for any cell of that scene
+    for entry in saved.values():
+        for policy, metrics in entry.get("policies", {}).items():
+            if complete(metrics):
+                known[json.dumps(entry["scene"], sort_keys=True), policy] = metrics
+    jobs, todo = [], {}  # todo: (scene, policy) -> the cells waiting for it
     for name, values in cells.items():
-        scene = {"density": values.get("density", TrainConfig.density),
-                 "env_config": values.get("env_config", DEFAULT_ENV_CONFIG), "seeds": [int(s) for s in seeds]}
-        entry = saved.get(name, {})
-        policies = entry.get("policies", {}) if entry.get("scene") == json.loads(json.dumps(scene)) else {}
-        missing = [p for p in REFERENCE_POLICIES if not set(EVAL_METRICS) <= set(policies.get(p, {}))]
-        saved[name] = {"scene": scene, "policies": {p: policies[p] for p in REFERENCE_POLICIES if p not in missing}}
-        jobs += [Job(p, scene["density"], scene["env_config"], tuple(scene["seeds"])) for p in missing]
-        todo += [(name, p) for p in missing]
-    for (name, policy), rows in zip(todo, play_all(jobs, workers, progress)):
-        saved[name]["policies"][policy] = summarise_episodes(rows)
-    if todo:
+        scene = json.loads(json.dumps({"density": values.get("density", TrainConfig.density),
+                                       "env_config": values.get("env_config", DEFAULT_ENV_CONFIG),
+                                       "seeds": [int(s) for s in seeds]}))
+        key = json.dumps(scene, sort_keys=True)
+        saved[name] = {"scene": scene, "policies": {p: known[key, p] for p in REFERENCE_POLICIES if (key, p) in known}}
+        for policy in (p for p in REFERENCE_POLICIES if (key, p) not in known):
+            if (key, policy) not in todo:
+                jobs.append(Job(policy, scene["density"], scene["env_config"], tuple(scene["seeds"])))
+            todo.setdefault((key, policy), []).append(name)
+    for ((_, policy), names), rows in zip(todo.items(), play_all(jobs, workers, progress)):
+        for name in names:
+            saved[name]["policies"][policy] = summarise_episodes(rows)
+    if json.dumps(saved, indent=2) != before:
         path.parent.mkdir(parents=True, exist_ok=True)
         _write_json(path, saved)
     return {name: {p: saved[name]["policies"][p] for p in REFERENCE_POLICIES} for name in cells}

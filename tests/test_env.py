@@ -677,19 +677,21 @@ def test_own_lane_overtakes_count_only_passes_of_hdvs_that_started_in_the_platoo
     in the other lane: one HDV passed in any lane, none in its own lane (nothing there to pass). (b) The same HDV in
     the platoon's lane, 100 m ahead of the leader: the scripted platoon changes lane and passes it, 1 of 1; the
     constant platoon (AVs with gap keeping, so it brakes behind the HDV instead of crashing) passes 0 of 1."""
-    platoon = [(250.0, 1, 25.0), (200.0, 1, 25.0), (150.0, 1, 25.0), (100.0, 1, 25.0)]
+    avs = [(250.0, 1, 25.0), (200.0, 1, 25.0), (150.0, 1, 25.0), (100.0, 1, 25.0)]
     env = make_env("low", av_gap_keeping=True)
-    scene(env, platoon, [(300.0, 0, 15.0)]).mark_start()
+    scene(env, avs, [(300.0, 0, 15.0)]).mark_start()
     info = drive(env, lambda e: [IDLE] * 4)
     assert not info["crashed"]
     assert (info["hdvs_to_pass"], info["overtakes"]) == (1, 1)  # passed, in the other lane
     assert (info["own_lane_to_pass"], info["own_lane_overtakes"]) == (0, 0)
     for policy, passed in ((scripted_actions, 1), (lambda e: [IDLE] * 4, 0)):
-        scene(env, platoon, [(350.0, 1, 15.0)]).mark_start()
+        scene(env, avs, [(350.0, 1, 15.0)]).mark_start()
         midway = []  # own-lane counts while the HDV is between the leader and the rear AV: passed by some AVs only
         for _ in range(100):
             _, _, terminated, truncated, info = env.step(policy(env))
-            if env.controlled_vehicles[-1].position[0] < env.hdvs[0].position[0] < env.controlled_vehicles[0].position[0]:
+            rear, leader, hdv = (v.position[0] for v in (env.controlled_vehicles[-1], env.controlled_vehicles[0],
+                                                          env.hdvs[0]))
+            if rear < hdv < leader:
                 midway.append(info["own_lane_overtakes"])
             if terminated or truncated:
                 break

@@ -245,6 +245,19 @@ def test_references_are_every_reference_platoon_cached_per_scene(tmp_path):
     assert same(study.references(cells, tmp_path, seeds=(200, 201), workers=2, progress=False), refs)
 
 
+def test_references_evaluate_each_scene_once(tmp_path, monkeypatch):
+    """Two cells of one scene, and a third cell of it added later: every policy is played once per scene."""
+    played = []
+    real = study.play_all
+    monkeypatch.setattr(study, "play_all", lambda jobs, *a, **k: played.extend(jobs) or real(jobs, *a, **k))
+    scene = {"density": "low", "env_config": {"duration": 2}}
+    refs = study.references({"a": scene, "b": {**scene, "lr": 1.0}}, tmp_path, seeds=(200,), workers=1, progress=False)
+    assert len(played) == len(study.REFERENCE_POLICIES) and same(refs["a"], refs["b"])
+    again = study.references({"c": scene}, tmp_path, seeds=(200,), workers=1, progress=False)
+    assert len(played) == len(study.REFERENCE_POLICIES) and same(again["c"], refs["a"])
+    assert set(json.loads((tmp_path / "references.json").read_text())) == {"a", "b", "c"}
+
+
 def test_complete_adds_the_untrained_evaluation_and_refreshes_old_final_evals(tmp_path):
     """A finished run as the sweeps before issue 13 left it (no untrained_eval.json, no own-lane metrics) is brought
     to what a sweep writes now; one whose network no longer gives its final_eval.json is refused."""
