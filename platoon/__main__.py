@@ -9,6 +9,7 @@ Each command is the `main(argv)` of the module that owns it, so every module sta
     train           train NoisyNet-MADQN or MADQN; resumes from --out (platoon.cli)
     evaluate        greedy evaluation of a checkpoint, the scripted platoon or a random policy (platoon.cli)
     study           step 6: train every study cell x seed in parallel (resumable), summarise (platoon.study)
+    diagnose        step 6: a trained network's Q-values in canonical scenes, its action gaps (platoon.diagnostics)
     compare         step 7: NoisyNet-MADQN vs MADQN at three densities, then its report (platoon.compare)
 """
 from __future__ import annotations
@@ -22,6 +23,7 @@ COMMANDS = {
     "train": ("platoon.cli", "main_train"),
     "evaluate": ("platoon.cli", "main_evaluate"),
     "study": ("platoon.cli", "main_study"),
+    "diagnose": ("platoon.cli", "main_diagnose"),
     "compare": ("platoon.cli", "main_compare"),
 }
 

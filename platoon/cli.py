@@ -147,6 +147,34 @@ def main_evaluate(argv: list[str] | None = None) -> int:
     return 0
 
 
+def main_diagnose(argv: list[str] | None = None) -> int:
+    """``python -m platoon diagnose --checkpoint results/compare/low/noisynet/seed0/network.pt [--seeds 200-204]``"""
+    from platoon import diagnostics
+
+    parser = Parser(prog="python -m platoon diagnose", description="Step 6's diagnostics of a trained network: its "
+                    "Q-values and action gaps in the canonical scenes beside its untrained network's, and how its "
+                    "greedy actions relate on held-out episodes (the checkpoint's density and scene).")
+    parser.add_argument("--checkpoint", type=Path, required=True, help="a run's network.pt or checkpoint.pt")
+    parser.add_argument("--seeds", type=parse_seeds, default=parse_seeds("200-204"), help="env seeds (default 200-204)")
+    args = parser.parse_args(argv)
+    try:
+        q_net, cfg = load_network(args.checkpoint)
+    except CheckpointError as err:
+        parser.error(str(err))
+    untrained = untrained_network(cfg)
+    print(f"{cfg.algo}, {cfg.density} density, training seed {cfg.seed} ({args.checkpoint}); Q in reward_scale units")
+    print(diagnostics.format_scenes(diagnostics.q_in_scenes({"trained": q_net, "untrained": untrained}, cfg.density,
+                                                            cfg.env_config)))
+    for label, net, other in (("trained", q_net, untrained), ("untrained", untrained, q_net)):
+        a = diagnostics.agreement(net, other, cfg.density, args.seeds, cfg.env_config)
+        shares = ", ".join(f"{k} {v:.2f}" for k, v in a["action_share"].items())
+        print(f"{label}: {a['steps']} steps on env seeds {args.seeds[0]}-{args.seeds[-1]}; agents' greedy actions "
+              f"differ on {a['agents_differ']:.2f} of the steps; the {'untrained' if label == 'trained' else 'trained'}"
+              f" network would act otherwise on {a['differs_from']:.2f} of the agent-steps; median action gap "
+              f"{a['median_gap']:.4f}; actions: {shares}")
+    return 0
+
+
 def sweep_parser(prog: str, description: str, seeds: str, out: str) -> Parser:
     """The options that `study` and `compare` share: which seeds, how long, where, and on what."""
     from platoon.study import BACKENDS

@@ -532,6 +532,40 @@ def scripted_actions(env: PlatoonOvertakingEnv) -> np.ndarray:
     return np.array(actions, dtype=np.int64)
 
 
+# ----- hand-built scenes (tests, step 6's diagnostics) -----------------------------------------------------------
+def place(env: PlatoonOvertakingEnv, vehicle: Vehicle, x: float, lane: int, speed: float, heading: float = 0.0) -> None:
+    """Put a vehicle on lane `lane` at longitudinal x, driving straight at `speed` (kept as its target); an HDV
+    placed this way no longer changes lane."""
+    index = ("0", "1", lane)
+    vehicle.lane_index = vehicle.target_lane_index = index
+    vehicle.lane = env.road.network.get_lane(index)
+    vehicle.position = vehicle.lane.position(x, 0.0)
+    vehicle.heading, vehicle.speed, vehicle.target_speed = heading, speed, speed
+    if isinstance(vehicle, IDMVehicle):
+        vehicle.enable_lane_change = False
+
+
+def arrange(env: PlatoonOvertakingEnv, avs, hdvs) -> PlatoonOvertakingEnv:
+    """Place the AVs (leader first) and HDVs of an env that has been reset, each at (x, lane, speed); HDVs left over
+    park 5 km ahead in lane 0, and missing ones are added. The pass counts still count from the reset: call
+    ``env.mark_start()`` to count from here."""
+    for av, spec in zip(env.controlled_vehicles, avs, strict=True):
+        place(env, av, *spec)
+    while len(env.hdvs) < len(hdvs):
+        extra = IDMVehicle(env.road, [0.0, 0.0], speed=20.0)
+        env.hdvs.append(extra)
+        env.road.vehicles.append(extra)
+    for k, h in enumerate(env.hdvs):
+        place(env, h, *(hdvs[k] if k < len(hdvs) else (5000.0 + 100 * k, 0, 20.0)))
+    return env
+
+
+def hand_scene(env: PlatoonOvertakingEnv, avs, hdvs, seed: int = 0) -> PlatoonOvertakingEnv:
+    """Reset with `seed`, then `arrange` the vehicles."""
+    env.reset(seed=seed)
+    return arrange(env, avs, hdvs)
+
+
 def make_env(density: str = "low", render_mode: str | None = None, **config) -> PlatoonOvertakingEnv:
     """The short way: ``make_env("middle", fast_observation=False)``; keys are those of ``default_config``."""
     return gym.make(ENV_ID, config={"density": density, **config}, render_mode=render_mode).unwrapped

@@ -231,6 +231,24 @@ def act(q_net: QNetwork, obs: np.ndarray, config: TrainConfig, episode: int, rng
     return np.where(explore, rng.integers(0, len(ACTIONS), len(obs)), greedy).astype(np.int64)
 
 
+@torch.no_grad()
+def q_diagnostics(q_net: QNetwork, obs: np.ndarray, generator: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """What the agents' Q-values say at one step (issue 14; `train` logs them per episode). obs (A, V, 5) ->
+        gap (A,):    max_a Q(s, a) - the second-highest Q(s, a) of the mean network (the action gap),
+        spread (A,): mean over a of |Q(s, a, ξ_i) - Q(s, a)|, one fresh noise sample ξ_i per agent drawn from
+                     `generator` (0 for plain layers): how far the noise moves the Q-values it acts on."""
+    x = torch.as_tensor(obs)
+    q_net.eval()
+    mean = q_net(x)                                   # (A, 5): W = μ
+    q_net.train()
+    top2 = mean.topk(2, dim=1).values                 # (A, 2)
+    if q_net.noisy:
+        spread = (q_net(x, noise_per_row=generator) - mean).abs().mean(dim=1)
+    else:
+        spread = torch.zeros(len(x))
+    return (top2[:, 0] - top2[:, 1]).numpy(), spread.numpy()
+
+
 def td_target(target_net: QNetwork, reward: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor,
               gamma: float) -> torch.Tensor:
     """y = r at a terminal s', else r + γ max_a' Q(s', a', ε'; ζ⁻)  (Alg. 1 lines 14-18). -> (B,)"""
@@ -370,9 +388,11 @@ def evaluate(policy, density: str, seeds, env_config: dict | None = None) -> dic
 
 # ----- checkpoints and logs -----------------------------------------------------------------------------------
 def episode_fields(n_agents: int) -> list[str]:
-    """Columns of episodes.csv; r_av<i> is agent i's mean local reward per step."""
+    """Columns of episodes.csv; r_av<i> is agent i's mean local reward per step; action_gap and q_noise are the
+    median action gap and the mean noise spread of `q_diagnostics` over the episode's agent-steps (in the learner's
+    reward_scale units)."""
     return ["episode", "return", *(f"r_av{i}" for i in range(n_agents)), "crashed", "overtakes", "mean_speed",
-            "cohesion", "steps", "mean_loss", "exploration", "wall_s"]
+            "cohesion", "steps", "mean_loss", "exploration", "action_gap", "q_noise", "wall_s"]
 
 
 EVAL_FIELDS = ["episode", "step", "mean_return", "collision_rate", "overtake_rate", "mean_overtakes", "cohesion",
@@ -468,6 +488,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
     replay = ReplayBuffer(config.buffer_capacity, (vehicles, 5), seed=config.seed, n_actions=len(ACTIONS))
     rng = np.random.default_rng(config.seed)        # ε-greedy draws
     noise = torch.Generator().manual_seed(config.seed)  # every noise sample ξ
+    probe = torch.Generator().manual_seed(TRAIN_SEED_BASE + config.seed)  # q_diagnostics' samples: ξ stays as it was
     counters = {"episode": 0, "step": 0, "gradient_steps": 0}
     episodes_log, evals_log = [], []
     ckpt = out / "checkpoint.pt" if out else None
@@ -482,6 +503,8 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
             replay.load_state_dict(state["replay"])
             rng.bit_generator.state = state["rng"]
             noise.set_state(state["noise"])
+            if "probe" in state:  # checkpoints before issue 14 have none: the diagnostics' stream starts afresh
+                probe.set_state(state["probe"])
             torch.set_rng_state(state["torch_rng"])
             counters = state["counters"]
             episodes_log, evals_log = state["episodes_log"], state["evals_log"]
@@ -496,6 +519,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
                 "config": asdict(config), "counters": dict(counters), "q_net": q_net.state_dict(),
                 "target_net": target_net.state_dict(), "optimizer": optimizer.state_dict(),
                 "replay": replay.state_dict(), "rng": rng.bit_generator.state, "noise": noise.get_state(),
+                "probe": probe.get_state(),
                 "torch_rng": torch.get_rng_state(), "episodes_log": episodes_log, "evals_log": evals_log,
             })
 
@@ -507,8 +531,11 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
                unit="ep", file=sys.stderr)
     while counters["episode"] < config.episodes:
         obs, info = env.reset(seed=seeds[counters["episode"]])
-        ret, local, losses, steps = 0.0, np.zeros(n_agents), [], 0
+        ret, local, losses, steps, gaps, spreads = 0.0, np.zeros(n_agents), [], 0, [], []
         while True:
+            gap, spread = q_diagnostics(q_net, obs, probe)  # outside the timed parts
+            gaps.append(gap)
+            spreads.append(spread)
             t0 = clock()
             action = act(q_net, obs, config, counters["episode"], rng, noise)
             t1 = clock()
@@ -540,6 +567,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
                "cohesion": info["cohesion"], "steps": steps,
                "mean_loss": float(np.mean(losses)) if losses else math.nan,
                "exploration": mean_abs_sigma(q_net) if noisy else epsilon(config, counters["episode"] - 1),
+               "action_gap": float(np.median(gaps)), "q_noise": float(np.mean(spreads)),
                "wall_s": round(time.perf_counter() - wall0, 3)}
         episodes_log.append(row)
         if out:

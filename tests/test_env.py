@@ -334,34 +334,7 @@ def test_reward_config_from_dict_changes_the_headway_term():
 
 # ---- hand-built scenes: the oracle is hand computation (Eq. 1, Eq. 9-13) or highway-env itself ----
 
-def place(env, vehicle, x, lane, speed, heading=0.0):
-    """Put a vehicle on lane `lane` at longitudinal x, driving straight at `speed` (kept as its target)."""
-    index = ("0", "1", lane)
-    vehicle.lane_index = vehicle.target_lane_index = index
-    vehicle.lane = env.road.network.get_lane(index)
-    vehicle.position = vehicle.lane.position(x, 0.0)
-    vehicle.heading, vehicle.speed, vehicle.target_speed = heading, speed, speed
-    if isinstance(vehicle, penv.IDMVehicle):
-        vehicle.enable_lane_change = False
-
-
-def scene(env, avs, hdvs, seed=0):
-    """Reset, then place the 4 AVs and len(hdvs) HDVs at (x, lane, speed); HDVs left over park 5 km ahead."""
-    env.reset(seed=seed)
-    return arrange(env, avs, hdvs)
-
-
-def arrange(env, avs, hdvs):
-    """Place the vehicles of an env that has been reset (see `scene`)."""
-    for av, spec in zip(env.controlled_vehicles, avs, strict=True):
-        place(env, av, *spec)
-    while len(env.hdvs) < len(hdvs):
-        extra = penv.IDMVehicle(env.road, [0.0, 0.0], speed=20.0)
-        env.hdvs.append(extra)
-        env.road.vehicles.append(extra)
-    for k, h in enumerate(env.hdvs):
-        place(env, h, *(hdvs[k] if k < len(hdvs) else (5000.0 + 100 * k, 0, 20.0)))
-    return env
+place, scene, arrange = penv.place, penv.hand_scene, penv.arrange  # step 3's hand-built scenes
 
 
 def hand_total(v, d, dx, same_lane, crashed=False):

@@ -591,3 +591,37 @@ def test_evaluate_constant_and_untrained_policies_from_the_command_line(capsys):
                           (["--policy", "untrained", "--seed", "-1"], "--seed must be a training seed >= 0"),
                           (["--policy", "scripted", "--seed", "1"], "--seed and --algo are for --policy untrained")):
         assert message in one_line_error(capsys, ["evaluate", *argv])
+
+
+def test_q_diagnostics_by_hand():
+    """A network whose Q-values are its output bias (1, 3, 2, 0, -1) in every state: the action gap is 3 - 2 = 1 for
+    every agent; plain layers have no noise spread, noisy layers with σ = 0 none either, with σ > 0 some."""
+    obs = np.random.default_rng(0).random((4, 5, 5)).astype(np.float32)
+    generator = torch.Generator().manual_seed(0)
+    plain = QNetwork(noisy=False)
+    with torch.no_grad():
+        plain.out.weight.zero_()
+        plain.out.bias.copy_(torch.tensor([1.0, 3.0, 2.0, 0.0, -1.0]))
+    gap, spread = madqn.q_diagnostics(plain, obs, generator)
+    assert gap.tolist() == [1.0] * 4 and spread.tolist() == [0.0] * 4
+    noisy = QNetwork(noisy=True, sigma0=0.0)
+    gap, spread = madqn.q_diagnostics(noisy, obs, generator)
+    q = noisy.eval()(torch.as_tensor(obs)).detach().numpy()
+    noisy.train()
+    top = np.sort(q, axis=1)
+    np.testing.assert_allclose(gap, top[:, -1] - top[:, -2], rtol=1e-6)
+    np.testing.assert_allclose(spread, 0.0, atol=1e-7)
+    assert (madqn.q_diagnostics(QNetwork(noisy=True, sigma0=0.5), obs, generator)[1] > 0).all()
+
+
+def test_training_logs_the_diagnostics_without_changing_the_run(monkeypatch):
+    """Oracle: the same run with q_diagnostics replaced by zeros gives the same log, gradient steps included: the
+    diagnostics draw their noise from a generator of their own."""
+    cfg = TrainConfig(**{**TINY, "eval_every": 0})
+    logged = train(cfg, progress=False)["episodes"]
+    assert all(r["action_gap"] > 0 and r["q_noise"] > 0 for r in logged)
+    assert any(np.isfinite(r["mean_loss"]) for r in logged)  # learning happened
+    monkeypatch.setattr(madqn, "q_diagnostics", lambda q_net, obs, g: (np.zeros(len(obs)), np.zeros(len(obs))))
+    silent = train(cfg, progress=False)["episodes"]
+    keep = lambda log: [{k: v for k, v in r.items() if k not in ("action_gap", "q_noise", "wall_s")} for r in log]  # noqa: E731
+    assert json.dumps(keep(logged)) == json.dumps(keep(silent))
