@@ -216,17 +216,19 @@ def compare_cli(out: Path, *extra: str) -> subprocess.Popen:
 def test_compare_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_path):
     """Oracle: an uninterrupted comparison; Ctrl-C (SIGINT to the process group) while the second run trains; the
     same command again finishes it, with the same held-out results and the same Table 2."""
-    whole = compare_cli(tmp_path / "whole")
+    longer = ("--episodes", "40")  # so that the second run is still training when the signal comes, even under load
+    whole = compare_cli(tmp_path / "whole", *longer)
     assert whole.wait(timeout=300) == 0, whole.stderr.read()
-    cut = compare_cli(tmp_path / "cut")
+    cut = compare_cli(tmp_path / "cut", *longer)
     second = tmp_path / "cut" / "results" / "low" / "madqn" / "seed1" / "episodes.csv"
     deadline = time.time() + 240
     while time.time() < deadline and not (second.exists() and len(second.read_text().splitlines()) >= 3):
         time.sleep(0.05)
+    assert cut.poll() is None, "the comparison ended before it could be interrupted"
     os.killpg(cut.pid, signal.SIGINT)
     assert cut.wait(timeout=60) != 0
     assert not (second.parent / "final_eval.json").exists()
-    resumed = compare_cli(tmp_path / "cut")
+    resumed = compare_cli(tmp_path / "cut", *longer)
     assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
     for seed in (0, 1):
         a, b = (json.loads((tmp_path / w / "results" / "low" / "madqn" / f"seed{seed}" / "final_eval.json").read_text())

@@ -96,20 +96,22 @@ def run_study(out: Path, *extra: str) -> subprocess.Popen:
 def test_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_path):
     """Oracle: an uninterrupted sweep of the same settings; Ctrl-C (SIGINT to the process group) while the second
     run trains; the same command again skips the finished run and resumes the other from its checkpoint."""
-    whole = run_study(tmp_path / "whole")
+    longer = ("--episodes", "40")  # so that the second run is still training when the signal comes, even under load
+    whole = run_study(tmp_path / "whole", *longer)
     assert whole.wait(timeout=300) == 0, whole.stderr.read()
-    cut = run_study(tmp_path / "cut")
+    cut = run_study(tmp_path / "cut", *longer)
     first = tmp_path / "cut" / "low-noisynet-today" / "seed0" / "final_eval.json"
     second = first.parent.parent / "seed1" / "episodes.csv"
     deadline = time.time() + 240
     while not (first.exists() and second.exists() and len(second.read_text().splitlines()) >= 2):
         assert time.time() < deadline and cut.poll() is None, "the sweep ended before it could be interrupted"
         time.sleep(0.05)
+    assert cut.poll() is None, "the sweep ended before it could be interrupted"
     os.killpg(cut.pid, signal.SIGINT)  # Ctrl-C: the driver and its worker processes all get SIGINT
     cut.wait(timeout=120)
     assert cut.returncode != 0
     finished = first.read_bytes()
-    resumed = run_study(tmp_path / "cut")
+    resumed = run_study(tmp_path / "cut", *longer)
     assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
     assert first.read_bytes() == finished  # the finished run was skipped
     for seed in (0, 1):
