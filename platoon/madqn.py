@@ -124,6 +124,10 @@ class TrainConfig:
     """platoon.env config keys on top of make_env's (the paper's); default: the study's scene [ours, issue 8]."""
     torch_threads: int = 1
     """torch threads: the networks are tiny, runs are parallelised across processes [ours]."""
+    double: bool = False
+    """Double DQN targets: the online network picks a', the target network values it [deviation; issue 14]."""
+    dueling: bool = False
+    """A dueling head, Q = V + A - mean(A), on Fig. 3's 128 hidden units [deviation; issue 14]."""
 
     def __post_init__(self):
         self.eval_seeds = tuple(int(s) for s in self.eval_seeds)
@@ -166,6 +170,12 @@ class TrainConfig:
         return cls(**values)
 
 
+def with_defaults(values: dict) -> dict:
+    """A saved config (config.json, a checkpoint's) with the fields added since it was written filled in with their
+    defaults, which keep the behaviour it was trained with (e.g. `double`, `dueling`: off)."""
+    return {**asdict(TrainConfig()), **values}
+
+
 def training_seeds(config: TrainConfig) -> range:
     """Env seeds of the training episodes 0 .. episodes-1."""
     start = TRAIN_SEED_BASE + 10_000 * config.seed
@@ -176,15 +186,18 @@ def training_seeds(config: TrainConfig) -> range:
 class QNetwork(nn.Module):
     """obs (B, V, 5) -> Q (B, 5). Branches: presence (column 0), position (1-2), velocity (3-4), 64 units each."""
 
-    def __init__(self, vehicles: int = 5, n_actions: int = len(ACTIONS), noisy: bool = True, sigma0: float = 0.5):
+    def __init__(self, vehicles: int = 5, n_actions: int = len(ACTIONS), noisy: bool = True, sigma0: float = 0.5,
+                 dueling: bool = False):
         super().__init__()
         linear = (lambda p, q: NoisyLinear(p, q, sigma0)) if noisy else nn.Linear
-        self.vehicles, self.noisy = vehicles, noisy
+        self.vehicles, self.noisy, self.dueling = vehicles, noisy, dueling
         self.presence = linear(vehicles, 64)
         self.position = linear(2 * vehicles, 64)
         self.velocity = linear(2 * vehicles, 64)
         self.hidden = linear(3 * 64, 128)
-        self.out = linear(128, n_actions)
+        self.out = linear(128, n_actions)  # Q(s, ·); with dueling, the advantage stream A(s, ·)
+        if dueling:
+            self.value = linear(128, 1)  # V(s)
 
     def forward(self, obs: torch.Tensor, noise_per_row: torch.Generator | None = None) -> torch.Tensor:
         """obs (B, V, 5) -> Q (B, 5). ``noise_per_row``: give each row its own fresh noise sample, drawn from this
@@ -200,7 +213,11 @@ class QNetwork(nn.Module):
         position = F.relu(layer(self.position, obs[:, :, 1:3].reshape(b, -1)))  # (B, 2V) -> (B, 64)
         velocity = F.relu(layer(self.velocity, obs[:, :, 3:5].reshape(b, -1)))  # (B, 2V) -> (B, 64)
         h = F.relu(layer(self.hidden, torch.cat([presence, position, velocity], dim=1)))  # (B, 192) -> (B, 128)
-        return layer(self.out, h)                                                # (B, 5)
+        q = layer(self.out, h)                                                   # (B, 5)
+        if self.dueling:
+            # Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a')  (Wang et al., ICML 2016, Eq. 9)
+            q = layer(self.value, h) + q - q.mean(dim=1, keepdim=True)           # (B, 1) + (B, 5)
+        return q
 
 
 def epsilon(config: TrainConfig, episode: int) -> float:
@@ -250,10 +267,17 @@ def q_diagnostics(q_net: QNetwork, obs: np.ndarray, generator: torch.Generator) 
 
 
 def td_target(target_net: QNetwork, reward: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor,
-              gamma: float) -> torch.Tensor:
-    """y = r at a terminal s', else r + γ max_a' Q(s', a', ε'; ζ⁻)  (Alg. 1 lines 14-18). -> (B,)"""
+              gamma: float, online_net: QNetwork | None = None) -> torch.Tensor:
+    """y = r at a terminal s', else r + γ max_a' Q(s', a', ε'; ζ⁻)  (Alg. 1 lines 14-18). -> (B,)
+    With `online_net` (double DQN, a deviation: van Hasselt et al., AAAI 2016), the online network picks the
+    action and the target network values it: r + γ Q(s', argmax_a' Q(s', a', ε; ζ), ε'; ζ⁻)."""
     with torch.no_grad():
-        return reward + gamma * (1.0 - terminated) * target_net(next_obs).max(dim=1).values
+        q_next = target_net(next_obs)                                                          # (B, 5)
+        if online_net is None:
+            best = q_next.max(dim=1).values                                                    # (B,)
+        else:
+            best = q_next.gather(1, online_net(next_obs).argmax(dim=1, keepdim=True)).squeeze(1)  # (B,)
+        return reward + gamma * (1.0 - terminated) * best
 
 
 def update_target(q_net: QNetwork, target_net: QNetwork) -> None:
@@ -268,7 +292,8 @@ def learn(q_net: QNetwork, target_net: QNetwork, optimizer: torch.optim.Optimize
         reset_noise(q_net, noise)       # ξ ~ ε for the online network (line 11)
         reset_noise(target_net, noise)  # ξ' ~ ε for the target network (line 12), independently
     reward = batch.reward * config.reward_scale
-    y = td_target(target_net, reward, batch.next_obs, batch.terminated, config.gamma)          # (B,)
+    y = td_target(target_net, reward, batch.next_obs, batch.terminated, config.gamma,
+                  q_net if config.double else None)                                             # (B,)
     q = q_net(batch.obs).gather(1, batch.action[:, None]).squeeze(1)                           # (B,)
     loss = F.mse_loss(q, y)
     optimizer.zero_grad()
@@ -280,7 +305,8 @@ def learn(q_net: QNetwork, target_net: QNetwork, optimizer: torch.optim.Optimize
 
 def q_network(config: TrainConfig) -> QNetwork:
     """The Q-network of Fig. 3 for a run's settings (V from its env_config), freshly initialised."""
-    return QNetwork(config.env_config.get("vehicles_count", 5), noisy=config.algo == "noisynet", sigma0=config.sigma0)
+    return QNetwork(config.env_config.get("vehicles_count", 5), noisy=config.algo == "noisynet", sigma0=config.sigma0,
+                    dueling=config.dueling)
 
 
 def untrained_network(config: TrainConfig) -> QNetwork:
@@ -424,7 +450,7 @@ def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
         raise CheckpointError(f"{path} is not a platoon training checkpoint")
     if config is not None:
         ours = {k: v for k, v in asdict(config).items() if k != "episodes"}
-        theirs = {k: v for k, v in state["config"].items() if k != "episodes"}
+        theirs = {k: v for k, v in with_defaults(state["config"]).items() if k != "episodes"}
         diff = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
         if diff:
             detail = ", ".join(f"{k}: checkpoint {theirs.get(k)!r} vs now {ours.get(k)!r}" for k in diff)

@@ -43,7 +43,7 @@ import torch
 from platoon.env import make_env
 from platoon.madqn import (DEFAULT_ENV_CONFIG, EVAL_FIELDS, EVAL_METRICS, REFERENCE_POLICIES,  # noqa: F401
                            TrainConfig, evaluate, greedy_policy, load_network, merge, play, reference_policy,
-                           summarise_episodes, train, untrained_network)
+                           summarise_episodes, train, untrained_network, with_defaults)
 
 FINAL_EVAL_SEEDS = tuple(range(200, 220))  # held out: not training seeds, not the default periodic eval_seeds
 RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt", "untrained_eval.json")
@@ -81,7 +81,7 @@ def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict 
             make_env(config.density, **config.env_config)  # unknown env keys or values raise here, not mid-sweep
             run = Run(name, seed, config, out / name / f"seed{seed}")
             saved = run.folder / "config.json"
-            if saved.exists() and _comparable(json.loads(saved.read_text())) != _comparable(asdict(config)):
+            if saved.exists() and _comparable(with_defaults(json.loads(saved.read_text()))) != _comparable(asdict(config)):
                 raise ValueError(f"{run.folder} holds a run of other settings; use another --out folder, or "
                                  "delete that run to start it over")
             runs.append(run)
@@ -285,6 +285,10 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": DEFAULT_ENV_C
 STUDY_CELLS |= {f"default+gamma-{g}+target-period-{n}": {"episodes": 200, "env_config": DEFAULT_ENV_CONFIG,
                                                           "gamma": g, "target_period": n}
                 for g in (0.8, 0.9, 0.95, 0.99) for n in (50, 100, 500) if (g, n) != (0.99, 500)}
+# Issue 14, Rainbow's parts beside NoisyNet (README deviations 19-20): double DQN targets, a dueling head, both.
+STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": DEFAULT_ENV_CONFIG, **values} for name, values in {
+    "double": {"double": True}, "dueling": {"dueling": True}, "double+dueling": {"double": True, "dueling": True},
+}.items()}
 METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "own_lane_overtake_rate", "mean_own_lane_overtakes",
            "cohesion", "mean_speed", "mean_return")
 # The table headings of the pass counts, named for what they count (`summarise_episodes`).

@@ -1,6 +1,7 @@
 """Step 5: the Q-network, Alg. 1's pieces checked by hand, and the training loop's run/stop/resume behaviour."""
 import csv
 import json
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -625,3 +626,53 @@ def test_training_logs_the_diagnostics_without_changing_the_run(monkeypatch):
     silent = train(cfg, progress=False)["episodes"]
     keep = lambda log: [{k: v for k, v in r.items() if k not in ("action_gap", "q_noise", "wall_s")} for r in log]  # noqa: E731
     assert json.dumps(keep(logged)) == json.dumps(keep(silent))
+
+
+def bias_only(bias, dueling_value=None) -> QNetwork:
+    """A plain network whose output layer (and, with `dueling_value`, value stream) is a bias only."""
+    net = QNetwork(noisy=False, dueling=dueling_value is not None)
+    with torch.no_grad():
+        net.out.weight.zero_()
+        net.out.bias.copy_(torch.tensor(bias, dtype=torch.float32))
+        if dueling_value is not None:
+            net.value.weight.zero_()
+            net.value.bias.fill_(dueling_value)
+    return net
+
+
+def test_double_dqn_target_by_hand():
+    """Target Q(s', ·) = (1, 5, 2, 0, 0), online Q(s', ·) = (0, 0, 3, 0, 0): plain DQN bootstraps from max = 5,
+    double DQN from the target's value of the online argmax (action 2): 2. A terminal s' gives r either way."""
+    target, online = bias_only([1.0, 5.0, 2.0, 0.0, 0.0]), bias_only([0.0, 0.0, 3.0, 0.0, 0.0])
+    reward, terminated, next_obs = torch.tensor([1.0, 1.0]), torch.tensor([0.0, 1.0]), torch.rand(2, 5, 5)
+    assert td_target(target, reward, next_obs, terminated, 0.9).tolist() == pytest.approx([1 + 0.9 * 5, 1.0])
+    assert td_target(target, reward, next_obs, terminated, 0.9, online).tolist() == pytest.approx([1 + 0.9 * 2, 1.0])
+
+
+def test_dueling_head_by_hand():
+    """V = 10 and A = (1, 2, 3, 4, 5) (mean 3): Q = 10 + A - 3 = (8, 9, 10, 11, 12); noisy layers with per-row noise
+    and σ = 0 give the same; the config option builds it, and off it is Fig. 3's network."""
+    q = bias_only([1.0, 2.0, 3.0, 4.0, 5.0], dueling_value=10.0)(torch.rand(3, 5, 5))
+    assert q.tolist() == [[8.0, 9.0, 10.0, 11.0, 12.0]] * 3
+    noisy = QNetwork(noisy=True, sigma0=0.0, dueling=True)
+    x = torch.rand(4, 5, 5)
+    torch.testing.assert_close(noisy(x, noise_per_row=torch.Generator().manual_seed(0)), noisy.eval()(x))
+    assert hasattr(madqn.q_network(TrainConfig(dueling=True)), "value")
+    assert not hasattr(madqn.q_network(TrainConfig()), "value")
+
+
+def test_double_and_dueling_train_and_older_configs_read_as_off(tmp_path):
+    """A run with both options trains; a config.json written before the options existed compares equal to one with
+    them off (so committed runs still plan and resume), and not to one with them on."""
+    from platoon import study
+
+    result = train(TrainConfig(**{**TINY, "double": True, "dueling": True}), progress=False)
+    assert any(np.isfinite(r["mean_loss"]) for r in result["episodes"]) and result["q_net"].dueling
+    runs = study.plan({"a": {}}, [0], tmp_path, TINY)
+    runs[0].folder.mkdir(parents=True)
+    old = {k: v for k, v in json.loads(json.dumps(asdict(runs[0].config))).items()
+           if k not in ("double", "dueling")}
+    (runs[0].folder / "config.json").write_text(json.dumps(old))
+    assert study.plan({"a": {}}, [0], tmp_path, TINY)
+    with pytest.raises(ValueError, match="other settings"):
+        study.plan({"a": {}}, [0], tmp_path, {**TINY, "dueling": True})
