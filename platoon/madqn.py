@@ -103,7 +103,11 @@ class TrainConfig:
     sigma0: float = 0.5
     """σ0 of the factorised noisy layers [fortunato2018]."""
     per_agent_noise: str = "batched"
-    """NoisyNet acting, each agent on its own noise sample: "batched" (one pass) or "loop" (one per agent) [ours]."""
+    """NoisyNet acting, each agent on its own noise sample: "batched" (one pass) or "loop" (one per agent); or
+    "shared", one sample for the whole platoon (a deviation; issue 14) [ours]."""
+    noise_hold: int = 1
+    """NoisyNet acting: steps each acting sample is held (1: a new one every step, Alg. 1 line 6; 100: one per
+    episode; > 1 is a deviation; issue 14) [ours]."""
     eps_start: float = 1.0
     """MADQN: ε at step 0 [ours]."""
     eps_end: float = 0.05
@@ -144,8 +148,9 @@ class TrainConfig:
             (self.warmup_steps >= 0, f"warmup_steps must be >= 0, got {self.warmup_steps}"),
             (self.target_period > 0, f"target_period must be > 0, got {self.target_period}"),
             (self.sigma0 >= 0, f"sigma0 must be >= 0, got {self.sigma0}"),
-            (self.per_agent_noise in ("batched", "loop"),
-             f"per_agent_noise must be 'batched' or 'loop', got {self.per_agent_noise!r}"),
+            (self.per_agent_noise in ("batched", "loop", "shared"),
+             f"per_agent_noise must be 'batched', 'loop' or 'shared', got {self.per_agent_noise!r}"),
+            (self.noise_hold >= 1, f"noise_hold must be >= 1, got {self.noise_hold}"),
             (0 <= self.eps_end <= self.eps_start <= 1, f"need 0 <= eps_end <= eps_start <= 1, got "
                                                        f"{self.eps_end}, {self.eps_start}"),
             (self.eps_decay_episodes > 0, f"eps_decay_episodes must be > 0, got {self.eps_decay_episodes}"),
@@ -237,6 +242,9 @@ def act(q_net: QNetwork, obs: np.ndarray, config: TrainConfig, episode: int, rng
     if q_net.noisy and config.per_agent_noise == "batched":
         # ξ_i ~ ε: each agent acts on its own noise sample of the shared network, all agents in one pass
         return q_net(x, noise_per_row=noise).argmax(dim=1).numpy()
+    if q_net.noisy and config.per_agent_noise == "shared":
+        reset_noise(q_net, noise)  # one ξ ~ ε for the whole platoon (a deviation: Alg. 1 gives each agent its own)
+        return q_net(x).argmax(dim=1).numpy()
     if q_net.noisy:
         actions = []
         for i in range(len(obs)):  # the same, agent by agent: resample the layers' ε, then one forward pass
@@ -246,6 +254,18 @@ def act(q_net: QNetwork, obs: np.ndarray, config: TrainConfig, episode: int, rng
     greedy = q_net(x).argmax(dim=1).numpy()
     explore = rng.random(len(obs)) < epsilon(config, episode)  # each agent draws its own ε-greedy choice
     return np.where(explore, rng.integers(0, len(ACTIONS), len(obs)), greedy).astype(np.int64)
+
+
+def held_noise(noise: torch.Generator, step: int, hold: int, held: dict) -> torch.Generator:
+    """The generator to act with at `step` (0, 1, ... within an episode) when each acting noise sample is held for
+    `hold` steps: `noise` itself at the start of each period (its state is kept in `held`), then a replay of that
+    state, which draws the same samples again."""
+    if hold == 1:
+        return noise
+    if step % hold == 0:
+        held["state"] = noise.get_state()
+        return noise
+    return torch.Generator().set_state(held["state"])
 
 
 @torch.no_grad()
@@ -557,13 +577,14 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
                unit="ep", file=sys.stderr)
     while counters["episode"] < config.episodes:
         obs, info = env.reset(seed=seeds[counters["episode"]])
-        ret, local, losses, steps, gaps, spreads = 0.0, np.zeros(n_agents), [], 0, [], []
+        ret, local, losses, steps, gaps, spreads, held = 0.0, np.zeros(n_agents), [], 0, [], [], {}
         while True:
             gap, spread = q_diagnostics(q_net, obs, probe)  # outside the timed parts
             gaps.append(gap)
             spreads.append(spread)
             t0 = clock()
-            action = act(q_net, obs, config, counters["episode"], rng, noise)
+            acting_noise = held_noise(noise, steps, config.noise_hold, held)
+            action = act(q_net, obs, config, counters["episode"], rng, acting_noise)
             t1 = clock()
             next_obs, reward, terminated, truncated, info = env.step(action)
             t2 = clock()

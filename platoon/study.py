@@ -289,6 +289,13 @@ STUDY_CELLS |= {f"default+gamma-{g}+target-period-{n}": {"episodes": 200, "env_c
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": DEFAULT_ENV_CONFIG, **values} for name, values in {
     "double": {"double": True}, "dueling": {"dueling": True}, "double+dueling": {"double": True, "dueling": True},
 }.items()}
+# Issue 14, exploration that commits (README deviations 22-23 where they leave Alg. 1): more noise (σ0 1 and 2), each
+# acting sample held for 10 steps or a whole episode, one sample shared by the whole platoon.
+STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": DEFAULT_ENV_CONFIG, "algo": "noisynet", **values}
+                for name, values in {
+    "sigma0-1": {"sigma0": 1.0}, "sigma0-2": {"sigma0": 2.0}, "noise-hold-10": {"noise_hold": 10},
+    "noise-hold-100": {"noise_hold": 100}, "shared-noise": {"per_agent_noise": "shared"},
+}.items()}
 METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "own_lane_overtake_rate", "mean_own_lane_overtakes",
            "cohesion", "mean_speed", "mean_return")
 # The table headings of the pass counts, named for what they count (`summarise_episodes`).

@@ -676,3 +676,37 @@ def test_double_and_dueling_train_and_older_configs_read_as_off(tmp_path):
     assert study.plan({"a": {}}, [0], tmp_path, TINY)
     with pytest.raises(ValueError, match="other settings"):
         study.plan({"a": {}}, [0], tmp_path, {**TINY, "dueling": True})
+
+
+def test_held_noise_repeats_each_sample_for_its_period_and_advances_once_per_period():
+    """hold = 3: the per-agent Q-values of steps 0-2 are equal, step 3 draws anew; after 6 steps the generator has
+    drawn exactly two samples (oracle: a generator of the same seed that drew twice)."""
+    torch.manual_seed(0)
+    net, x = QNetwork(noisy=True), torch.rand(4, 5, 5)
+    noise, held = torch.Generator().manual_seed(5), {}
+    with torch.no_grad():
+        qs = [net(x, noise_per_row=madqn.held_noise(noise, t, 3, held)) for t in range(6)]
+        reference = torch.Generator().manual_seed(5)
+        first, second = net(x, noise_per_row=reference), net(x, noise_per_row=reference)
+    assert all(torch.equal(q, first) for q in qs[:3]) and all(torch.equal(q, second) for q in qs[3:])
+    assert not torch.equal(first, second)
+    assert torch.equal(noise.get_state(), reference.get_state())
+    assert madqn.held_noise(noise, 4, 1, held) is noise  # hold = 1: Alg. 1 line 6, a new sample every step
+
+
+def test_shared_noise_gives_the_whole_platoon_one_sample():
+    """Oracle: the layers' ε resampled once from a generator in the same state, then one pass for all agents;
+    four agents that see the same state then act alike."""
+    torch.manual_seed(1)
+    net = QNetwork(noisy=True, sigma0=2.0)
+    obs = np.repeat(np.random.default_rng(0).random((1, 5, 5)).astype(np.float32), 4, axis=0)
+    got = madqn.act(net, obs, TrainConfig(per_agent_noise="shared"), 0, None, torch.Generator().manual_seed(9))
+    reset_noise(net, torch.Generator().manual_seed(9))
+    with torch.no_grad():
+        assert got.tolist() == net(torch.as_tensor(obs)).argmax(dim=1).tolist()
+    assert len(set(got.tolist())) == 1
+    result = train(TrainConfig(**{**TINY, "per_agent_noise": "shared", "noise_hold": 5, "eval_every": 0}),
+                   progress=False)
+    assert len(result["episodes"]) == TINY["episodes"]
+    with pytest.raises(ValueError, match="noise_hold must be >= 1"):
+        TrainConfig(noise_hold=0)
