@@ -35,6 +35,18 @@ def parse_seeds(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"seeds must look like 100-119 or 1,5,9; got {text!r}") from None
 
 
+def workers_count(text: str) -> int:
+    """--workers N: a whole number of parallel runs, at least 1."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--workers takes a number of parallel runs >= 1 (leave it out for one per "
+                                         f"core), got {text!r}")
+    return n
+
+
 def parse_set(parser: Parser, items: list[str], valid: list[str] | None = None) -> dict:
     """--set KEY=VALUE items -> dict; VALUE is JSON where it parses (numbers, true, {"duration": 20}), else text."""
     values = {}
@@ -186,7 +198,7 @@ def sweep_parser(prog: str, description: str, seeds: str, out: str) -> Parser:
     parser.add_argument("--episodes", type=int, default=None, help="training episodes of every run")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="TrainConfig fields applied to every run; an env_config merges into each run's")
-    parser.add_argument("--workers", type=int, default=None, help="parallel runs (default: one per core)")
+    parser.add_argument("--workers", type=workers_count, default=None, help="parallel runs (default: one per core)")
     parser.add_argument("--backend", choices=BACKENDS, default="process")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
     parser.add_argument("--out", type=Path, default=None, help=f"results folder (default {out})")

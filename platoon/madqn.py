@@ -135,6 +135,9 @@ class TrainConfig:
 
     def __post_init__(self):
         self.eval_seeds = tuple(int(s) for s in self.eval_seeds)
+        if not isinstance(self.env_config, dict):
+            raise ValueError(f"env_config must be a JSON object of platoon.env keys such as {{\"duration\": 20}}, "
+                             f"got {self.env_config!r}")
         checks = [
             (self.algo in ALGOS, f"algo must be one of {ALGOS}, got {self.algo!r}"),
             (self.density in DENSITIES, f"density must be one of {list(DENSITIES)}, got {self.density!r}"),

@@ -241,7 +241,8 @@ def test_compare_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_resul
 def test_compare_cli_errors_are_one_line_and_write_nothing(tmp_path):
     for extra, message in ((["--densities", "rush"], "unknown density"), (["--preset", "fast"], "invalid choice"),
                            (["--set", "lr=-1"], "lr must be > 0"), (["--report"], "no finished runs"),
-                           (["--algos", "ppo"], "unknown algo")):
+                           (["--algos", "ppo"], "unknown algo"), (["--workers", "0"], "parallel runs >= 1"),
+                           (["--set", "env_config=[1,2]"], "env_config must be a JSON object")):
         proc = subprocess.run([sys.executable, "-m", "platoon", "compare", "--out", str(tmp_path / "o"),
                                "--figures", str(tmp_path / "f"), *extra],
                               cwd=ROOT, capture_output=True, text=True, timeout=120)

@@ -710,3 +710,11 @@ def test_shared_noise_gives_the_whole_platoon_one_sample():
     assert len(result["episodes"]) == TINY["episodes"]
     with pytest.raises(ValueError, match="noise_hold must be >= 1"):
         TrainConfig(noise_hold=0)
+
+
+def test_env_config_must_be_a_mapping(tmp_path, capsys):
+    with pytest.raises(ValueError, match="env_config must be a JSON object"):
+        TrainConfig(env_config=[1, 2])
+    assert "env_config must be a JSON object" in one_line_error(
+        capsys, ["train", "--out", str(tmp_path / "run"), "--set", "env_config=[1,2]"])
+    assert not (tmp_path / "run").exists()

@@ -125,7 +125,10 @@ def test_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_pa
 
 def test_study_cli_errors_are_one_line_before_any_work(tmp_path):
     for extra, message in ((["--densities", "rush"], "unknown density"), (["--cells", "nope"], "unknown cell"),
-                           (["--set", "lr=-1"], "lr must be > 0"), (["--seeds", "5-1"], "seeds must look like")):
+                           (["--set", "lr=-1"], "lr must be > 0"), (["--seeds", "5-1"], "seeds must look like"),
+                           (["--workers", "-1"], "--workers takes a number of parallel runs >= 1"),
+                           (["--workers", "0"], "--workers takes a number of parallel runs >= 1"),
+                           (["--set", "env_config=[1,2]"], "env_config must be a JSON object")):
         proc = subprocess.run([sys.executable, "-m", "platoon", "study", "--out", str(tmp_path / "o"), *extra],
                               cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, \
