@@ -224,15 +224,29 @@ def main_study(argv: list[str] | None = None) -> int:
     parser = sweep_parser("python -m platoon study", "Step 6: train every study cell for every seed (resumable: "
                           "run it again to go on), then summarise the held-out evaluations.", "0-2", "results/study")
     parser.add_argument("--cells", default=None, help="comma-separated, of " + ", ".join(study.STUDY_CELLS))
+    parser.add_argument("--learner", choices=["platoon", "sb3-dqn"], default="platoon",
+                        help="platoon: this repo's (NoisyNet-)MADQN; sb3-dqn: Stable-Baselines3's DQN on the same "
+                             "scene (pip install -r requirements-sb3.txt), its runs in cells <density>-sb3-dqn-<cell>")
     args = parser.parse_args(argv)
     out = args.out or Path("results/study")
     names = pick(parser, args.cells, study.STUDY_CELLS, "cell(s)", study.STUDY_CELLS)
+    sb3 = args.learner == "sb3-dqn"
+    if sb3 and args.algos is not None and args.algos != "madqn":
+        parser.error("the sb3-dqn learner is ε-greedy DQN: give --algos madqn or leave it out")
+    if sb3:
+        try:
+            import stable_baselines3  # noqa: F401
+            import supersuit  # noqa: F401
+        except ImportError:
+            parser.error("the sb3-dqn learner needs Stable-Baselines3 and SuperSuit: pip install -r requirements-sb3.txt")
     grid = study.grid({name: study.STUDY_CELLS[name] for name in names},
                       pick(parser, args.densities, DENSITIES, "density", ["low"]),
-                      pick(parser, args.algos, ALGOS, "algo", ["noisynet"]))
+                      pick(parser, args.algos, ALGOS, "algo", ["madqn"] if sb3 else ["noisynet"]))
+    if sb3:  # SB3's DQN is ε-greedy: the madqn cells, named for their learner
+        grid = {name.replace("-madqn-", "-sb3-dqn-", 1): v for name, v in grid.items() if v["algo"] == "madqn"}
     overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes else {})
     try:
-        runs = study.plan(grid, args.seeds, out, overrides)
+        runs = study.plan(grid, args.seeds, out, overrides, args.learner)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
     if args.report and not out.is_dir():
@@ -252,8 +266,12 @@ def main_study(argv: list[str] | None = None) -> int:
         "eval_seeds; mean over the evaluations of the last 40 episodes before each budget; median over seeds):\n\n" \
         + study.format_budget(study.budget(runs))
     print(text)
-    (out / "summary.md").write_text(f"Held-out evaluation on env seeds {study.FINAL_EVAL_SEEDS[0]}-"
-                                    f"{study.FINAL_EVAL_SEEDS[-1]}: median [95% bootstrap CI] over seeds.\n\n{text}\n")
+    summary = out / ("summary.md" if not sb3 else "summary-sb3-dqn.md")
+    if args.cells is None and args.densities is None and args.algos is None:  # the whole study, not a selection
+        summary.write_text(f"Held-out evaluation on env seeds {study.FINAL_EVAL_SEEDS[0]}-"
+                           f"{study.FINAL_EVAL_SEEDS[-1]}: median [95% bootstrap CI] over seeds.\n\n{text}\n")
+    else:
+        print(f"\n(a selection of the study: {summary} is written only for the whole of it)")
     return 0
 
 

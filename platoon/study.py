@@ -58,14 +58,19 @@ class Run:
     seed: int
     config: TrainConfig
     folder: Path
+    learner: str = "platoon"
+    """"platoon" (this repo's `train`) or "sb3-dqn" (Stable-Baselines3's DQN, `platoon.sb3_learner`)."""
 
 
 def _comparable(config: dict) -> dict:
     return {k: v for k, v in json.loads(json.dumps(config)).items() if k != "episodes"}
 
 
-def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict | None = None) -> list[Run]:
+def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict | None = None,
+         learner: str = "platoon") -> list[Run]:
     """Every (cell, seed) run, every input checked first; raise ValueError/KeyError with a one-line message."""
+    if learner not in ("platoon", "sb3-dqn"):
+        raise ValueError(f"unknown learner {learner!r}; valid: platoon, sb3-dqn")
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("no seeds given; give at least one, e.g. --seeds 0-4")
@@ -79,7 +84,9 @@ def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict 
                 raise ValueError(f"cell {name!r}: eval_seeds overlap the held-out FINAL_EVAL_SEEDS "
                                  f"{FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]}")
             make_env(config.density, **config.env_config)  # unknown env keys or values raise here, not mid-sweep
-            run = Run(name, seed, config, out / name / f"seed{seed}")
+            if learner == "sb3-dqn" and config.algo != "madqn":
+                raise ValueError(f"cell {name!r}: the sb3-dqn learner is ε-greedy DQN; give algo madqn")
+            run = Run(name, seed, config, out / name / f"seed{seed}", learner)
             saved = run.folder / "config.json"
             if saved.exists() and _comparable(with_defaults(json.loads(saved.read_text()))) != _comparable(asdict(config)):
                 raise ValueError(f"{run.folder} holds a run of other settings; use another --out folder, or "
@@ -149,6 +156,12 @@ def _play(job: Job) -> list[dict]:
         policy = greedy_policy(untrained_network(TrainConfig.from_dict(job.config)))
     elif job.policy == "network":
         policy = greedy_policy(load_network(job.path)[0])
+    elif job.policy == "sb3":
+        from stable_baselines3 import DQN
+
+        from platoon.sb3_learner import policy_of
+
+        policy = policy_of(DQN.load(job.path, device="cpu"))
     else:
         policy = reference_policy(job.policy)
     return play(policy, job.density, job.seeds, job.env_config)
@@ -181,8 +194,9 @@ def complete(runs: list[Run], workers: int | None = None, progress: bool = True)
             jobs.append(Job("untrained", run.config.density, run.config.env_config, seeds, asdict(run.config)))
             todo.append((run, "untrained_eval.json", {"eval_seeds": list(seeds)}))
         if not current <= set(final):
-            jobs.append(Job("network", run.config.density, run.config.env_config, seeds,
-                            path=str(run.folder / "network.pt")))
+            sb3 = run.learner == "sb3-dqn"
+            jobs.append(Job("sb3" if sb3 else "network", run.config.density, run.config.env_config, seeds,
+                            path=str(run.folder / ("sb3_model.zip" if sb3 else "network.pt"))))
             todo.append((run, "final_eval.json", final))
     for (run, name, base), rows in zip(todo, play_all(jobs, workers, progress)):
         metrics = summarise_episodes(rows)
@@ -206,8 +220,18 @@ def _run_and_return_files(run: Run) -> dict[str, bytes]:
 
     key = hashlib.sha256(str(run.folder.resolve()).encode()).hexdigest()[:16]
     scratch = replace(run, folder=Path(tempfile.gettempdir()) / "platoon-ray" / key)
-    run_one(scratch)
-    return {name: (scratch.folder / name).read_bytes() for name in RUN_FILES if (scratch.folder / name).exists()}
+    runner(scratch)(scratch)
+    return {name: (scratch.folder / name).read_bytes() for name in (*RUN_FILES, "sb3_model.zip")
+            if (scratch.folder / name).exists()}
+
+
+def runner(run: Run):
+    """The function that trains and evaluates a run: `run_one`, or `sb3_learner.run_sb3` for the SB3 learner."""
+    if run.learner == "sb3-dqn":
+        from platoon.sb3_learner import run_sb3
+
+        return run_sb3
+    return run_one
 
 
 def sweep(runs: list[Run], workers: int | None = None, backend: str = "process", address: str | None = None,
@@ -227,7 +251,7 @@ def sweep(runs: list[Run], workers: int | None = None, backend: str = "process",
 
             pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=get_context("spawn"))
             try:
-                for future in as_completed([pool.submit(run_one, r) for r in todo]):
+                for future in as_completed([pool.submit(runner(r), r) for r in todo]):
                     future.result()
                     bar.update(1)
             except BaseException:  # Ctrl-C or a failed run: start nothing new; runs resume from their checkpoints
@@ -360,7 +384,7 @@ def budget(runs: list[Run], budgets=(200, 400, 600), window: int = 40) -> list[d
     logged = [m for m in METRICS if m in EVAL_FIELDS]  # evals.csv has no own-lane counts
     rows = []
     for cell in dict.fromkeys(r.cell for r in runs):
-        done = [r for r in runs if r.cell == cell and is_done(r)]
+        done = [r for r in runs if r.cell == cell and is_done(r) and (r.folder / "evals.csv").exists()]  # not SB3's
         for b in budgets:
             per_seed = []
             for run in done:

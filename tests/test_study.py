@@ -280,3 +280,50 @@ def test_complete_adds_the_untrained_evaluation_and_refreshes_old_final_evals(tm
     (folder / "final_eval.json").write_text(json.dumps(old | {"mean_return": old["mean_return"] + 1}))
     with pytest.raises(RuntimeError, match="no longer gives its final_eval.json .*mean_return"):
         study.complete(runs, workers=1, progress=False)
+
+
+def test_a_selection_prints_its_summary_without_rewriting_summary_md(tmp_path):
+    """`study --cells X --report` must not replace the whole study's summary.md with X's rows."""
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "summary.md").write_text("the whole study\n")
+    proc = subprocess.run([sys.executable, "-m", "platoon", "study", "--cells", "today", "--seeds", "0", "--out",
+                           str(out), "--report", *TINY_ARGS], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "is written only for the whole of it" in proc.stdout
+    assert (out / "summary.md").read_text() == "the whole study\n"
+
+
+def test_sb3_dqn_learner_writes_a_run_in_the_study_layout(tmp_path):
+    """A real tiny SB3 DQN run (like the Ray backend's test). Oracles: evaluate() of the saved model reloaded, and of
+    a fresh model built with the same seed for the untrained evaluation; the same run again gives the same result."""
+    pytest.importorskip("stable_baselines3", reason="optional: pip install -r requirements-sb3.txt")
+    from stable_baselines3 import DQN
+
+    from platoon import sb3_learner
+
+    tiny = {**TINY, "algo": "madqn", "episodes": 3}
+    runs = study.plan({"a": {}}, [0], tmp_path / "one", tiny, learner="sb3-dqn")
+    (final,) = study.sweep(runs, workers=1, progress=False)
+    folder = runs[0].folder
+    assert {p.name for p in folder.iterdir()} == {"config.json", "episodes.csv", "final_eval.json", "untrained_eval.json",
+                                                   "sb3_model.zip"}
+    model = DQN.load(folder / "sb3_model.zip", device="cpu")
+    config = runs[0].config
+    again = evaluate(sb3_learner.policy_of(model), config.density, study.FINAL_EVAL_SEEDS, config.env_config)
+    assert same({k: final[k] for k in again}, again) and final["learner"] == "sb3-dqn"
+    fresh, _ = sb3_learner.build(config)
+    start = evaluate(sb3_learner.policy_of(fresh), config.density, study.FINAL_EVAL_SEEDS, config.env_config)
+    assert same({k: study.untrained_eval(runs[0])[k] for k in start}, start)
+    rows = (folder / "episodes.csv").read_text().splitlines()
+    assert rows[0] == "episode,return,steps,wall_s" and len(rows) >= 4  # at least the budget's 3 full episodes
+    twin = study.plan({"a": {}}, [0], tmp_path / "two", tiny, learner="sb3-dqn")
+    assert same({k: v for k, v in study.sweep(twin, workers=1, progress=False)[0].items() if "wall" not in k},
+                {k: v for k, v in final.items() if "wall" not in k})
+    (row,) = [study.learned_row(runs, {p: {"mean_return": 0.0} for p in study.REFERENCE_POLICIES})]
+    assert row["seeds"] == 1
+    with pytest.raises(ValueError, match="sb3-dqn learner is ε-greedy DQN"):
+        study.plan({"a": {}}, [0], tmp_path / "x", TINY, learner="sb3-dqn")  # algo noisynet
+    with pytest.raises(ValueError, match="unknown learner"):
+        study.plan({"a": {}}, [0], tmp_path / "x", tiny, learner="ppo")
+    assert not (tmp_path / "x").exists()
