@@ -238,7 +238,8 @@ def main_study(argv: list[str] | None = None) -> int:
             import stable_baselines3  # noqa: F401
             import supersuit  # noqa: F401
         except ImportError:
-            parser.error("the sb3-dqn learner needs Stable-Baselines3 and SuperSuit: pip install -r requirements-sb3.txt")
+            parser.error("the sb3-dqn learner needs Stable-Baselines3 and SuperSuit: "
+                         "pip install -r requirements-sb3.txt")
     grid = study.grid({name: study.STUDY_CELLS[name] for name in names},
                       pick(parser, args.densities, DENSITIES, "density", ["low"]),
                       pick(parser, args.algos, ALGOS, "algo", ["madqn"] if sb3 else ["noisynet"]))

@@ -88,7 +88,8 @@ def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict 
                 raise ValueError(f"cell {name!r}: the sb3-dqn learner is ε-greedy DQN; give algo madqn")
             run = Run(name, seed, config, out / name / f"seed{seed}", learner)
             saved = run.folder / "config.json"
-            if saved.exists() and _comparable(with_defaults(json.loads(saved.read_text()))) != _comparable(asdict(config)):
+            before = _comparable(with_defaults(json.loads(saved.read_text()))) if saved.exists() else None
+            if before is not None and before != _comparable(asdict(config)):
                 raise ValueError(f"{run.folder} holds a run of other settings; use another --out folder, or "
                                  "delete that run to start it over")
             runs.append(run)

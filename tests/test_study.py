@@ -306,8 +306,8 @@ def test_sb3_dqn_learner_writes_a_run_in_the_study_layout(tmp_path):
     runs = study.plan({"a": {}}, [0], tmp_path / "one", tiny, learner="sb3-dqn")
     (final,) = study.sweep(runs, workers=1, progress=False)
     folder = runs[0].folder
-    assert {p.name for p in folder.iterdir()} == {"config.json", "episodes.csv", "final_eval.json", "untrained_eval.json",
-                                                   "sb3_model.zip"}
+    assert {p.name for p in folder.iterdir()} == {"config.json", "episodes.csv", "final_eval.json",
+                                                   "untrained_eval.json", "sb3_model.zip"}
     model = DQN.load(folder / "sb3_model.zip", device="cpu")
     config = runs[0].config
     again = evaluate(sb3_learner.policy_of(model), config.density, study.FINAL_EVAL_SEEDS, config.env_config)
