@@ -132,6 +132,14 @@ class TrainConfig:
     """Double DQN targets: the online network picks a', the target network values it [deviation; issue 14]."""
     dueling: bool = False
     """A dueling head, Q = V + A - mean(A), on Fig. 3's 128 hidden units [deviation; issue 14]."""
+    loss: str = "mse"
+    """"mse" (Eq. 8) or "huber" (SB3's DQN loss) [deviation when huber; issue 14]."""
+    network: str = "fig3"
+    """"fig3" (Fig. 3's three branches) or "flat" (one MLP of 192 and 128 units on the flattened V x 5
+    observation, as SB3's) [deviation when flat; issue 14]."""
+    eps_decay_steps: int = 0
+    """MADQN: if > 0, ε falls over this many env steps (SB3's schedule) instead of eps_decay_episodes [deviation;
+    issue 14]."""
 
     def __post_init__(self):
         self.eval_seeds = tuple(int(s) for s in self.eval_seeds)
@@ -154,6 +162,9 @@ class TrainConfig:
             (self.per_agent_noise in ("batched", "loop", "shared"),
              f"per_agent_noise must be 'batched', 'loop' or 'shared', got {self.per_agent_noise!r}"),
             (self.noise_hold >= 1, f"noise_hold must be >= 1, got {self.noise_hold}"),
+            (self.loss in ("mse", "huber"), f"loss must be 'mse' or 'huber', got {self.loss!r}"),
+            (self.network in ("fig3", "flat"), f"network must be 'fig3' or 'flat', got {self.network!r}"),
+            (self.eps_decay_steps >= 0, f"eps_decay_steps must be >= 0, got {self.eps_decay_steps}"),
             (0 <= self.eps_end <= self.eps_start <= 1, f"need 0 <= eps_end <= eps_start <= 1, got "
                                                        f"{self.eps_end}, {self.eps_start}"),
             (self.eps_decay_episodes > 0, f"eps_decay_episodes must be > 0, got {self.eps_decay_episodes}"),
@@ -195,13 +206,16 @@ class QNetwork(nn.Module):
     """obs (B, V, 5) -> Q (B, 5). Branches: presence (column 0), position (1-2), velocity (3-4), 64 units each."""
 
     def __init__(self, vehicles: int = 5, n_actions: int = len(ACTIONS), noisy: bool = True, sigma0: float = 0.5,
-                 dueling: bool = False):
+                 dueling: bool = False, flat: bool = False):
         super().__init__()
         linear = (lambda p, q: NoisyLinear(p, q, sigma0)) if noisy else nn.Linear
-        self.vehicles, self.noisy, self.dueling = vehicles, noisy, dueling
-        self.presence = linear(vehicles, 64)
-        self.position = linear(2 * vehicles, 64)
-        self.velocity = linear(2 * vehicles, 64)
+        self.vehicles, self.noisy, self.dueling, self.flat = vehicles, noisy, dueling, flat
+        if flat:  # SB3's MlpPolicy shape: the flattened V x 5 observation -> 192 -> 128 (a deviation from Fig. 3)
+            self.first = linear(5 * vehicles, 3 * 64)
+        else:
+            self.presence = linear(vehicles, 64)
+            self.position = linear(2 * vehicles, 64)
+            self.velocity = linear(2 * vehicles, 64)
         self.hidden = linear(3 * 64, 128)
         self.out = linear(128, n_actions)  # Q(s, ·); with dueling, the advantage stream A(s, ·)
         if dueling:
@@ -217,10 +231,13 @@ class QNetwork(nn.Module):
         else:
             layer = lambda module, x: module(x)  # noqa: E731
         b = obs.shape[0]
-        presence = F.relu(layer(self.presence, obs[:, :, 0]))                   # (B, V) -> (B, 64)
-        position = F.relu(layer(self.position, obs[:, :, 1:3].reshape(b, -1)))  # (B, 2V) -> (B, 64)
-        velocity = F.relu(layer(self.velocity, obs[:, :, 3:5].reshape(b, -1)))  # (B, 2V) -> (B, 64)
-        h = F.relu(layer(self.hidden, torch.cat([presence, position, velocity], dim=1)))  # (B, 192) -> (B, 128)
+        if self.flat:
+            h = F.relu(layer(self.hidden, F.relu(layer(self.first, obs.reshape(b, -1)))))  # (B, 5V) -> 192 -> 128
+        else:
+            presence = F.relu(layer(self.presence, obs[:, :, 0]))                   # (B, V) -> (B, 64)
+            position = F.relu(layer(self.position, obs[:, :, 1:3].reshape(b, -1)))  # (B, 2V) -> (B, 64)
+            velocity = F.relu(layer(self.velocity, obs[:, :, 3:5].reshape(b, -1)))  # (B, 2V) -> (B, 64)
+            h = F.relu(layer(self.hidden, torch.cat([presence, position, velocity], dim=1)))  # (B, 192) -> (B, 128)
         q = layer(self.out, h)                                                   # (B, 5)
         if self.dueling:
             # Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a')  (Wang et al., ICML 2016, Eq. 9)
@@ -228,18 +245,22 @@ class QNetwork(nn.Module):
         return q
 
 
-def epsilon(config: TrainConfig, episode: int) -> float:
-    """MADQN's ε in episode 0, 1, ...: linear from eps_start to eps_end over eps_decay_episodes, then flat.
+def epsilon(config: TrainConfig, episode: int, step: int = 0) -> float:
+    """MADQN's ε in episode 0, 1, ... (at env step `step` of the run): linear from eps_start to eps_end over
+    eps_decay_episodes, then flat; or, with eps_decay_steps > 0, over that many env steps (SB3's schedule).
 
-    Counted in episodes, not steps: early MADQN episodes end in a crash after ~15 steps, so a step-based
-    schedule sized for 100-step episodes would leave ε near 1 for most of a 200-episode run."""
-    frac = min(episode / config.eps_decay_episodes, 1.0)
+    Counted in episodes by default, not steps: early MADQN episodes end in a crash after ~15 steps, so a
+    step-based schedule sized for 100-step episodes would leave ε near 1 for most of a 200-episode run."""
+    if config.eps_decay_steps:
+        frac = min(step / config.eps_decay_steps, 1.0)
+    else:
+        frac = min(episode / config.eps_decay_episodes, 1.0)
     return config.eps_start + frac * (config.eps_end - config.eps_start)
 
 
 @torch.no_grad()
 def act(q_net: QNetwork, obs: np.ndarray, config: TrainConfig, episode: int, rng: np.random.Generator,
-        noise: torch.Generator) -> np.ndarray:
+        noise: torch.Generator, step: int = 0) -> np.ndarray:
     """Alg. 1 lines 6-7: one action per agent. obs (n_agents, V, 5) -> (n_agents,) int64."""
     x = torch.as_tensor(obs)
     if q_net.noisy and config.per_agent_noise == "batched":
@@ -255,7 +276,7 @@ def act(q_net: QNetwork, obs: np.ndarray, config: TrainConfig, episode: int, rng
             actions.append(int(q_net(x[i : i + 1]).argmax()))
         return np.array(actions, dtype=np.int64)
     greedy = q_net(x).argmax(dim=1).numpy()
-    explore = rng.random(len(obs)) < epsilon(config, episode)  # each agent draws its own ε-greedy choice
+    explore = rng.random(len(obs)) < epsilon(config, episode, step)  # each agent draws its own ε-greedy choice
     return np.where(explore, rng.integers(0, len(ACTIONS), len(obs)), greedy).astype(np.int64)
 
 
@@ -319,6 +340,8 @@ def learn(q_net: QNetwork, target_net: QNetwork, optimizer: torch.optim.Optimize
                   q_net if config.double else None)                                             # (B,)
     q = q_net(batch.obs).gather(1, batch.action[:, None]).squeeze(1)                           # (B,)
     loss = F.mse_loss(q, y)
+    if config.loss == "huber":  # SB3's DQN loss, a deviation from Eq. 8
+        loss = F.smooth_l1_loss(q, y)
     optimizer.zero_grad()
     loss.backward()
     nn.utils.clip_grad_norm_(q_net.parameters(), config.grad_clip)
@@ -329,7 +352,7 @@ def learn(q_net: QNetwork, target_net: QNetwork, optimizer: torch.optim.Optimize
 def q_network(config: TrainConfig) -> QNetwork:
     """The Q-network of Fig. 3 for a run's settings (V from its env_config), freshly initialised."""
     return QNetwork(config.env_config.get("vehicles_count", 5), noisy=config.algo == "noisynet", sigma0=config.sigma0,
-                    dueling=config.dueling)
+                    dueling=config.dueling, flat=config.network == "flat")
 
 
 def untrained_network(config: TrainConfig) -> QNetwork:
@@ -587,7 +610,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
             spreads.append(spread)
             t0 = clock()
             acting_noise = held_noise(noise, steps, config.noise_hold, held)
-            action = act(q_net, obs, config, counters["episode"], rng, acting_noise)
+            action = act(q_net, obs, config, counters["episode"], rng, acting_noise, counters["step"])
             t1 = clock()
             next_obs, reward, terminated, truncated, info = env.step(action)
             t2 = clock()
@@ -616,7 +639,8 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
                "crashed": int(info["crashed"]), "overtakes": info["overtakes"], "mean_speed": info["mean_speed"],
                "cohesion": info["cohesion"], "steps": steps,
                "mean_loss": float(np.mean(losses)) if losses else math.nan,
-               "exploration": mean_abs_sigma(q_net) if noisy else epsilon(config, counters["episode"] - 1),
+               "exploration": mean_abs_sigma(q_net) if noisy else epsilon(config, counters["episode"] - 1,
+                                                                           counters["step"]),
                "action_gap": float(np.median(gaps)), "q_noise": float(np.mean(spreads)),
                "wall_s": round(time.perf_counter() - wall0, 3)}
         episodes_log.append(row)

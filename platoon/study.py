@@ -321,6 +321,13 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": DEFAULT_ENV_C
     "sigma0-1": {"sigma0": 1.0}, "sigma0-2": {"sigma0": 2.0}, "noise-hold-10": {"noise_hold": 10},
     "noise-hold-100": {"noise_hold": 100}, "shared-noise": {"per_agent_noise": "shared"},
 }.items()}
+# Issue 14, our MADQN moved toward SB3's DQN one difference at a time (README deviations 24-26), and all together.
+SB3_SETTINGS = {"loss": "huber", "reward_scale": 1.0, "network": "flat", "eps_decay_steps": 10_000}
+STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": DEFAULT_ENV_CONFIG, "algo": "madqn", **values}
+                for name, values in {
+    "huber": {"loss": "huber"}, "reward-scale-1": {"reward_scale": 1.0}, "flat-mlp": {"network": "flat"},
+    "eps-steps": {"eps_decay_steps": 10_000}, "sb3-settings": SB3_SETTINGS,
+}.items()}
 METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "own_lane_overtake_rate", "mean_own_lane_overtakes",
            "cohesion", "mean_speed", "mean_return")
 # The table headings of the pass counts, named for what they count (`summarise_episodes`).

@@ -718,3 +718,45 @@ def test_env_config_must_be_a_mapping(tmp_path, capsys):
     assert "env_config must be a JSON object" in one_line_error(
         capsys, ["train", "--out", str(tmp_path / "run"), "--set", "env_config=[1,2]"])
     assert not (tmp_path / "run").exists()
+
+
+def test_huber_loss_by_hand():
+    """Zero networks, terminal transitions with rewards 3 and 0.5 (reward_scale 1): TD errors 3 and 0.5. Eq. 8's
+    squared loss is (9 + 0.25) / 2; the Huber loss (|d| - 1/2 above 1, d²/2 below) is (2.5 + 0.125) / 2."""
+    def zero():
+        net = QNetwork(noisy=False)
+        with torch.no_grad():
+            for p in net.parameters():
+                p.zero_()
+        return net
+
+    batch = Batch(torch.rand(2, 5, 5), torch.tensor([0, 1]), torch.tensor([3.0, 0.5]), torch.rand(2, 5, 5),
+                  torch.ones(2))
+    for loss, expected in (("mse", 4.625), ("huber", 1.3125)):
+        q_net = zero()
+        cfg = TrainConfig(algo="madqn", reward_scale=1.0, loss=loss)
+        got = madqn.learn(q_net, zero(), torch.optim.SGD(q_net.parameters(), lr=0.0), batch, cfg, None)
+        assert got == pytest.approx(expected)
+
+
+def test_flat_network_and_step_counted_epsilon():
+    """The flat MLP reads the flattened observation: 5V -> 192 -> 128 -> 5, and every input column matters; ε
+    counted in env steps reaches its floor after eps_decay_steps whatever the episode."""
+    net = madqn.q_network(TrainConfig(network="flat", algo="madqn"))
+    assert [tuple(m.weight.shape) for m in (net.first, net.hidden, net.out)] == [(192, 25), (128, 192), (5, 128)]
+    assert not hasattr(net, "presence")
+    x = torch.zeros(1, 5, 5)
+    moved = x.clone()
+    moved[0, 4, 4] = 1.0  # the last vehicle's vy alone
+    assert not torch.equal(net(x), net(moved))
+    cfg = TrainConfig(algo="madqn", eps_decay_steps=1000)
+    assert epsilon(cfg, 0, 0) == 1.0 and epsilon(cfg, 0, 500) == pytest.approx(0.525)
+    assert epsilon(cfg, 0, 1000) == pytest.approx(0.05) and epsilon(cfg, 150, 2000) == pytest.approx(0.05)
+    assert epsilon(TrainConfig(algo="madqn"), 50, 10**6) == pytest.approx(0.525)  # default: counted in episodes
+    result = train(TrainConfig(**{**TINY, "algo": "madqn", "network": "flat", "loss": "huber",
+                                  "eps_decay_steps": 20, "eval_every": 0}), progress=False)
+    assert result["episodes"][-1]["exploration"] == pytest.approx(0.05)  # 40 steps > 20
+    for bad, match in (({"loss": "l1"}, "loss must be"), ({"network": "mlp"}, "network must be"),
+                       ({"eps_decay_steps": -1}, "eps_decay_steps must be")):
+        with pytest.raises(ValueError, match=match):
+            TrainConfig(**bad)
