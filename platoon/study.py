@@ -392,7 +392,8 @@ def budget(runs: list[Run], budgets=(200, 400, 600), window: int = 40) -> list[d
     logged = [m for m in METRICS if m in EVAL_FIELDS]  # evals.csv has no own-lane counts
     rows = []
     for cell in dict.fromkeys(r.cell for r in runs):
-        done = [r for r in runs if r.cell == cell and is_done(r) and (r.folder / "evals.csv").exists()]  # not SB3's
+        done = [r for r in runs if r.cell == cell and is_done(r)]
+        done = [r for r in done if (r.folder / "evals.csv").exists()]  # SB3's runs have no periodic evaluations
         for b in budgets:
             per_seed = []
             for run in done:

@@ -20,6 +20,12 @@ TINY_ARGS = ["--episodes", "5", "--set", "warmup_steps=5", "batch_size=8", "eval
              'env_config={"duration": 4}']
 
 
+def default_sigint() -> None:
+    """In the child, before exec: SIGINT's default action, which a terminal's foreground job has even when this
+    test session was started in the background (where the shell ignores SIGINT for it and its children)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def files(folder: Path) -> dict:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
@@ -210,7 +216,8 @@ def compare_cli(out: Path, *extra: str) -> subprocess.Popen:
                              "--seeds", "0-1", "--workers", "1", "--out", str(out / "results"), "--figures",
                              str(out / "figures"), "--no-gif", *TINY_ARGS, *extra],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True,  # its own process group, as a terminal's foreground job
+                            preexec_fn=default_sigint)
 
 
 def test_compare_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_path):

@@ -25,6 +25,12 @@ def same(a, b) -> bool:
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
 
+def default_sigint() -> None:
+    """In the child, before exec: SIGINT's default action, which a terminal's foreground job has even when this
+    test session was started in the background (where the shell ignores SIGINT for it and its children)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def files(folder: Path) -> dict:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
@@ -90,7 +96,8 @@ def run_study(out: Path, *extra: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "platoon", "study", "--cells", "today", "--seeds", "0-1",
                              "--workers", "1", "--out", str(out), *TINY_ARGS, *extra],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)  # its own process group, as a terminal's foreground job
+                            start_new_session=True,  # its own process group, as a terminal's foreground job
+                            preexec_fn=default_sigint)
 
 
 def test_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_path):
