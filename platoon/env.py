@@ -63,10 +63,12 @@ class FastKinematicObservation(ObservationType):
     ``KinematicObservation`` would give, stacked.
     """
 
-    def __init__(self, env: "PlatoonOvertakingEnv", vehicles_count: int, features_range: dict, perception: float):
+    def __init__(self, env: "PlatoonOvertakingEnv", vehicles_count: int, features_range: dict, perception: float,
+                 av_flags: bool = False):
         super().__init__(env)
         self.vehicles_count = vehicles_count
         self.perception = perception
+        self.av_flags = av_flags  # presence -1 for an observed AV, 1 for an HDV (a deviation; issue 14)
         # (4,) lows and spans of x, y, vx, vy, as utils.lmap(v, [lo, hi], [-1, 1]) uses them
         self.lo = np.array([features_range[k][0] for k in ("x", "y", "vx", "vy")])
         self.hi = np.array([features_range[k][1] for k in ("x", "y", "vx", "vy")])
@@ -91,9 +93,10 @@ class FastKinematicObservation(ObservationType):
             seen = np.flatnonzero(visible[a])
             # nearest first by |longitudinal distance|, ties in road order (Python's sorted is stable)
             seen = seen[np.argsort(np.abs(rel[a, seen, 0]), kind="stable")][: self.vehicles_count - 1]
-            obs[a, 1 : 1 + len(seen), 0] = 1.0
+            is_av = np.isin(seen, index)  # (seen,) which observed vehicles are AVs
+            obs[a, 1 : 1 + len(seen), 0] = np.where(is_av, -1.0, 1.0) if self.av_flags else 1.0
             obs[a, 1 : 1 + len(seen), 1:] = rel[a, seen]
-        present = obs[..., 0:1] > 0  # (A, V, 1): padding rows stay exactly zero, as in highway-env
+        present = obs[..., 0:1] != 0  # (A, V, 1): padding rows stay exactly zero, as in highway-env
         # x -> -1 + (x - lo) * 2 / (hi - lo), clipped to [-1, 1] (utils.lmap, then np.clip)
         scaled = np.clip(-1.0 + (obs[..., 1:] - self.lo) * 2.0 / (self.hi - self.lo), -1, 1)
         obs[..., 1:] = np.where(present, scaled, 0.0)
@@ -212,6 +215,8 @@ class PlatoonOvertakingEnv(AbstractEnv):
                 "fast_observation": True,  # numpy observation (True) or highway-env's KinematicObservation (False)
                 "terminate_on_crash": True,  # end the episode when any AV crashes
                 "av_gap_keeping": False,  # AVs cap their acceleration at IDM's toward the vehicle ahead (a deviation)
+                "av_flags": False,  # presence column -1 for observed AVs, 1 for HDVs (a deviation; issue 14)
+                "team_reward": False,  # every AV gets the mean of all AVs' r_i, not Eq. 1's local reward (deviation)
                 "reward": RewardConfig(),  # step-2 constants and weights: a RewardConfig or a dict of its fields
             }
         )
@@ -264,7 +269,9 @@ class PlatoonOvertakingEnv(AbstractEnv):
         self.action_type = action_factory(self, self.config["action"])
         if self.config["fast_observation"]:
             self.observation_type = FastKinematicObservation(
-                self, kin["vehicles_count"], kin["features_range"], self.PERCEPTION_DISTANCE)
+                self, kin["vehicles_count"], kin["features_range"], self.PERCEPTION_DISTANCE, self.config["av_flags"])
+        elif self.config["av_flags"]:
+            raise ValueError("av_flags needs fast_observation=True (highway-env's observation has no AV flag)")
         else:
             self.observation_type = HighwayKinematicObservation(self, kin)
         n = self.config["controlled_vehicles"]
@@ -363,7 +370,10 @@ class PlatoonOvertakingEnv(AbstractEnv):
         dx_pred = np.concatenate([[np.inf], s["av_x"][:-1] - s["av_x"][1:]])
         same_lane = np.concatenate([[False], s["av_lane"][:-1] == s["av_lane"][1:]])
         r = agent_rewards(s["av_speed"], s["av_crashed"], d_headway, dx_pred, same_lane, rc)
-        r["local"] = local_reward(r["total"], self.close_neighbours(x, lane, n_av))
+        if self.config["team_reward"]:  # the platoon's mean reward for every AV (a deviation from Eq. 1)
+            r["local"] = np.full(n_av, float(np.mean(r["total"])))
+        else:
+            r["local"] = local_reward(r["total"], self.close_neighbours(x, lane, n_av))
         r["d_headway"] = d_headway
         return r
 

@@ -328,6 +328,10 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": DEFAULT_ENV_C
     "huber": {"loss": "huber"}, "reward-scale-1": {"reward_scale": 1.0}, "flat-mlp": {"network": "flat"},
     "eps-steps": {"eps_decay_steps": 10_000}, "sb3-settings": SB3_SETTINGS,
 }.items()}
+# Issue 14, what an agent sees and what it is paid (README deviations 27-28): which observed vehicles are AVs; the
+# team reward (the mean over all AVs) instead of Eq. 1's local reward.
+STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": {**DEFAULT_ENV_CONFIG, key: True}}
+                for name, key in {"av-flags": "av_flags", "team-reward": "team_reward"}.items()}
 METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "own_lane_overtake_rate", "mean_own_lane_overtakes",
            "cohesion", "mean_speed", "mean_return")
 # The table headings of the pass counts, named for what they count (`summarise_episodes`).

@@ -682,3 +682,29 @@ def test_mark_start_counts_from_the_placed_scene():
           [(400.0, 1, 20.0), (50.0, 0, 20.0)]).mark_start()
     _, _, _, _, info = env.step([IDLE] * 4)
     assert (info["hdvs_to_pass"], info["own_lane_to_pass"]) == (1, 1)
+
+
+def test_av_flags_mark_the_observed_avs_in_the_presence_column():
+    """By hand: the leader sees its follower 45 m behind (an AV: -1) and the HDV 50 m ahead (1); every other
+    column is the observation without flags (highway-env's, tested above)."""
+    avs, hdvs = [(250.0, 1, 20.0), (205.0, 1, 20.0), (160.0, 1, 20.0), (115.0, 1, 20.0)], [(300.0, 1, 15.0)]
+    flagged = scene(make_env("low", av_flags=True), avs, hdvs).observation_type.observe()
+    plain = scene(make_env("low"), avs, hdvs).observation_type.observe()
+    assert flagged[0, :4, 0].tolist() == [1.0, -1.0, 1.0, -1.0]  # ego, AV1, the HDV, AV2
+    assert plain[0, :4, 0].tolist() == [1.0, 1.0, 1.0, 1.0]
+    np.testing.assert_array_equal(flagged[..., 1:], plain[..., 1:])
+    np.testing.assert_array_equal(np.abs(flagged[..., 0]), plain[..., 0])
+    with pytest.raises(ValueError, match="av_flags needs fast_observation"):
+        make_env("low", av_flags=True, fast_observation=False)
+
+
+def test_team_reward_gives_every_av_the_platoons_mean():
+    """Oracle: the same placed scene without it, whose per-AV totals r_i (Eq. 13) the team reward averages."""
+    avs, hdvs = [(400.0, 0, 25.0), (350.0, 1, 25.0), (300.0, 1, 25.0), (150.0, 1, 25.0)], [(420.0, 0, 20.0)]
+    env = scene(make_env("low"), avs, hdvs)
+    _, _, _, _, local = env.step([IDLE] * 4)
+    team_env = scene(make_env("low", team_reward=True), avs, hdvs)
+    _, reward, _, _, team = team_env.step([IDLE] * 4)
+    mean = float(np.mean(local["rewards"]["total"]))
+    assert team["agents_rewards"] == pytest.approx((mean,) * 4) and reward == pytest.approx(mean)
+    assert len(set(np.round(local["agents_rewards"], 9))) > 1  # Eq. 1's local rewards differ here
