@@ -332,6 +332,9 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": DEFAULT_ENV_C
 # team reward (the mean over all AVs) instead of Eq. 1's local reward.
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": {**DEFAULT_ENV_CONFIG, key: True}}
                 for name, key in {"av-flags": "av_flags", "team-reward": "team_reward"}.items()}
+# Issue 14, V = 8 observed vehicles (the ego and its 7 nearest), and longer budgets from the default setting.
+STUDY_CELLS |= {"default+vehicles-8": {"episodes": 200, "env_config": {**DEFAULT_ENV_CONFIG, "vehicles_count": 8}}}
+STUDY_CELLS |= {f"default+episodes-{n}": {"episodes": n, "env_config": DEFAULT_ENV_CONFIG} for n in (500, 1000, 2000)}
 METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "own_lane_overtake_rate", "mean_own_lane_overtakes",
            "cohesion", "mean_speed", "mean_return")
 # The table headings of the pass counts, named for what they count (`summarise_episodes`).
