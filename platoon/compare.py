@@ -39,8 +39,8 @@ import numpy as np
 
 from platoon.env import DENSITIES
 from platoon.madqn import ALGOS, EVAL_METRICS, PRESETS, merge, summarise_episodes, training_seeds
-from platoon.study import (FINAL_EVAL_SEEDS, LABELS, Job, Run, best_constant, complete, final_eval, is_done,
-                           learned_row, plan, play_all, references, untrained_eval)
+from platoon.study import (FINAL_EVAL_SEEDS, LABELS, Job, Run, _write_json, best_constant, complete, final_eval,
+                           is_done, learned_row, plan, play_all, references, untrained_eval)
 
 ALGO_NAMES = {"noisynet": "NoisyNet-MADQN", "madqn": "MADQN"}
 # The paper's Table 2 (training reward per 40-episode interval; 2 seeds; its own reward scale).
@@ -197,8 +197,7 @@ def training_references(runs: list[Run], refs: dict[str, dict], out: str | os.Pa
             saved[density]["returns"][key] = [r["return"] for r in rows]
     if todo:
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.with_suffix(".tmp").write_text(json.dumps(saved, indent=2))
-        os.replace(path.with_suffix(".tmp"), path)
+        _write_json(path, saved)
     return saved
 
 
