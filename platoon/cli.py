@@ -265,7 +265,9 @@ def main_study(argv: list[str] | None = None) -> int:
         "the per-seed paired differences (learned: both CIs above 0):\n\n" + study.format_learned(learned) + \
         "\n\nShorter budgets, from the periodic greedy evaluations (evals.csv, " \
         "eval_seeds; mean over the evaluations of the last 40 episodes before each budget; median over seeds):\n\n" \
-        + study.format_budget(study.budget(runs))
+        + study.format_budget(study.budget(runs)) + "\n\nIssue 14's target for a learner (study.LearnerTarget; " \
+        "medians over seeds), per cell: the frontier, the cells that meet the most clauses first\n\n" + \
+        study.format_target_check(study.frontier(runs, refs))
     print(text)
     summary = out / ("summary.md" if not sb3 else "summary-sb3-dqn.md")
     if args.cells is None and args.densities is None and args.algos is None:  # the whole study, not a selection

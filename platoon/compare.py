@@ -279,27 +279,14 @@ def format_metrics(runs: list[Run], refs: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def format_target(runs: list[Run]) -> str:
-    """Step 6's target for the default setting, per density and algorithm: medians over seeds of the held-out
-    evaluation against `study.TARGET` (at high density the overtake target is 0.4), and the median wall time."""
-    from platoon.study import TARGET, shortfalls
+def format_target(runs: list[Run], refs: dict[str, dict]) -> str:
+    """Issue 14's target (`study.LearnerTarget`) per density and algorithm with finished runs: each clause's median
+    over seeds of the held-out evaluation against the density's reference platoons, and whether it is met."""
+    from platoon.study import format_target_check, target_check
 
     groups = finished(runs)
-    lines = ["| density | method | seeds | collision rate | overtake rate | cohesion | target met | training s per run |",
-             "|---|---|---|---|---|---|---|---|"]
-    for density in DENSITIES:
-        target = TARGET | ({"overtake_rate": (">=", 0.4)} if density == "high" else {})
-        for algo in ALGOS:
-            if (density, algo) not in groups:
-                continue
-            evals = final_evals(groups[(density, algo)])
-            row = {k: float(np.median([e[k] for e in evals])) for k in target}
-            missed = [k for k, v in shortfalls(row, target).items() if v > 0]
-            wall = np.median([e["train_wall_s"] for e in evals])
-            lines.append(f"| {density} | {ALGO_NAMES[algo]} | {len(evals)} | {row['collision_rate']:.2f} | "
-                         f"{row['overtake_rate']:.2f} | {row['cohesion']:.2f} | "
-                         f"{'yes' if not missed else 'no: ' + ', '.join(missed)} | {wall:.0f} |")
-    return "\n".join(lines)
+    return format_target_check({f"{d} / {ALGO_NAMES[a]}": (len(groups[(d, a)]), target_check(
+        final_evals(groups[(d, a)]), refs[d], d)) for d in DENSITIES for a in ALGOS if (d, a) in groups and d in refs})
 
 
 def learned(runs: list[Run], refs: dict[str, dict]) -> dict[tuple[str, str], dict]:
@@ -409,11 +396,11 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
                 ax.scatter(i - 0.3 + 0.15 * k, untrained, marker="o", facecolors="none", edgecolors=colour, s=40,
                            label=f"untrained {ALGO_NAMES[algo]} (mean)" if i == 0 else None)
         best = {d: best_constant(refs[d]) for d in DENSITIES if d in refs}
-        for policy, marker in (("scripted", "x"), ("random", "+"), ("best constant", "s")):
+        for policy, marker in (("scripted", "x"), ("random", "+"), ("two-phase", "^"), ("best constant", "s")):
             ys = [refs.get(d, {}).get(best.get(d) if policy == "best constant" else policy, {}).get(metric, np.nan)
                   for d in DENSITIES]
             ax.scatter(x + 0.25, ys, marker=marker, color="tab:blue" if policy != "best constant" else "tab:red",
-                       label=policy, facecolors="none" if marker == "s" else None)
+                       label=policy, facecolors="none" if marker in "s^" else None)
         ax.set(title=LABELS.get(metric, metric), xticks=x, xticklabels=DENSITIES)
     fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="lower center", ncol=7, fontsize=8, frameon=False)
     fig.suptitle(f"Held-out greedy evaluation (env seeds {FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]}): learners "
@@ -532,8 +519,9 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
                       "in either lane; own-lane overtakes: only the HDVs that started in the platoon's lane (a pass "
                       "that takes a lane change); own-lane overtake rate: the share of the episodes with such an HDV "
                       "in which the platoon passed them all\n\n" + format_metrics(runs, refs)
-                      + "\n\nStep 6's target (collision rate <= 0.10, full-platoon overtake rate >= 0.6 at low and "
-                        ">= 0.4 at high density, cohesion >= 0.5), medians over seeds\n\n" + format_target(runs),
+                      + "\n\nIssue 14's target for a learner (`study.LearnerTarget`), medians over seeds; the scripted "
+                        "platoon and the two-phase plan (LANE_LEFT once, then FASTER) are in the table above\n\n"
+                      + format_target(runs, refs),
         "verdict.md": "Has each learner learned? Its held-out return against the best constant platoon of its scene "
                       "and against its own training seeds' untrained networks (means over seeds; 95% bootstrap CIs "
                       "of the per-seed paired differences; learned: both CIs above 0)\n\n" + format_learned(tests)

@@ -471,17 +471,26 @@ def constant_policy(action: int | str):
     return lambda env, obs: np.full(len(obs), int(index), dtype=np.int64)
 
 
-# The reference platoons every learner is read against: the scripted platoon, uniform random actions, and each
-# constant platoon (issue 13). A learner that does not beat the best constant one has not learned to drive.
-REFERENCE_POLICIES = ("scripted", "random", *(f"constant:{a}" for a in ACTIONS))
+def two_phase_policy(env, obs):
+    """An open-loop plan of two phases (issue 14): every AV LANE_LEFT at the first step, FASTER at every later one."""
+    return np.full(len(obs), ACTIONS.index("LANE_LEFT" if env.unwrapped.steps == 0 else "FASTER"), dtype=np.int64)
+
+
+# The reference platoons every learner is read against: the scripted platoon, uniform random actions, each
+# constant platoon (issue 13), and the two-phase plan (issue 14). A learner that does not beat the best constant
+# one has not learned to drive.
+REFERENCE_POLICIES = ("scripted", "random", *(f"constant:{a}" for a in ACTIONS), "two-phase")
 
 
 def reference_policy(name: str):
-    """"scripted", "random" (seed 0) or "constant:<ACTION>" -> the policy; anything else raises, naming the valid."""
+    """"scripted", "random" (seed 0), "constant:<ACTION>" or "two-phase" -> the policy; anything else raises,
+    naming the valid."""
     if name == "scripted":
         return scripted_policy
     if name == "random":
         return random_policy(0)
+    if name == "two-phase":
+        return two_phase_policy
     if name.startswith("constant:") and name.split(":", 1)[1] in ACTIONS:
         return constant_policy(name.split(":", 1)[1])
     raise ValueError(f"unknown reference policy {name!r}; valid: {', '.join(REFERENCE_POLICIES)}")

@@ -335,9 +335,8 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": SCREEN_SCENE,
 # team reward (the mean over all AVs) instead of Eq. 1's local reward.
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": {**SCREEN_SCENE, key: True}}
                 for name, key in {"av-flags": "av_flags", "team-reward": "team_reward"}.items()}
-# Issue 14, V = 8 observed vehicles (the ego and its 7 nearest), and longer budgets from the default setting.
+# Issue 14, V = 8 observed vehicles (the ego and its 7 nearest).
 STUDY_CELLS |= {"default+vehicles-8": {"episodes": 200, "env_config": {**SCREEN_SCENE, "vehicles_count": 8}}}
-STUDY_CELLS |= {f"default+episodes-{n}": {"episodes": n, "env_config": SCREEN_SCENE} for n in (500, 1000, 2000)}
 # Issue 14, a lateral safety supervisor after [chen2021]'s (docs/deviations.md deviation 29), and learning from demonstrations,
 # DQfD (Hester et al. 2018; docs/deviations.md deviation 30): 20 scripted-platoon episodes kept in replay, a large-margin loss
 # and 5,000 pre-training steps; alone, with the supervisor, with the AV flags, and with both.
@@ -350,6 +349,9 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, **values} for name, values 
     "dqfd+av-flags": {"env_config": {**SCREEN_SCENE, "av_flags": True}, **DQFD},
     "dqfd+av-flags+supervisor": {"env_config": {**SUPERVISOR, "av_flags": True}, **DQFD},
 }.items()}
+# Issue 14, the budget: the one cell that learned (now the default setting) trained for 500 and 1000 episodes.
+STUDY_CELLS |= {f"default+dqfd+av-flags+supervisor+episodes-{n}": {
+    **STUDY_CELLS["default+dqfd+av-flags+supervisor"], "episodes": n} for n in (500, 1000)}
 # Issue 14, the reference learner: SB3's DQN (`--learner sb3-dqn`) beside ours, in the scene the screen started from
 # (the default before issue 14's choice), 200 episodes.
 STUDY_CELLS |= {"reference-learner": {"episodes": 200, "algo": "madqn", "env_config": SCREEN_SCENE}}
@@ -577,3 +579,108 @@ def choose(rows: list[dict], target: dict = TARGET) -> tuple[dict, bool]:
         return min(met, key=lambda r: (r["episodes"], r["deviations"])), True
     return min(rows, key=lambda r: (sum(v > 0 for v in shortfalls(r, target).values()),
                                     round(sum(shortfalls(r, target).values()), 9), r["episodes"], r["deviations"])), False
+
+
+# ----- issue 14's target for a learner, and the frontier of the cells that miss it ---------------------------------
+@dataclass(frozen=True)
+class LearnerTarget:
+    """Issue 14's target for a learner, stated before its screen: medians over training seeds of the held-out
+    evaluation, at low and high density."""
+
+    over_best_constant: float = 30.0
+    """return - the best constant platoon's return, at least, with the paired 95% CI of the mean above 0"""
+    collision_rate: float = 0.05
+    """at most"""
+    own_lane_overtake_rate: tuple[tuple[str, float], ...] = (("low", 0.5), ("high", 0.3))
+    """at least, per density; the target sets none at middle density"""
+    cohesion: float = 0.5
+    """at least"""
+    of_scripted: float = 0.85
+    """return / the scripted platoon's return, at least (and the return above the two-phase plan's)"""
+    train_wall_s: float = 900.0
+    """the slowest run's training time in seconds, at most (15 min on one core)"""
+
+
+CLAUSES = ("return - best constant", "collision rate", "own-lane overtake rate", "cohesion", "return / scripted",
+           "return - two-phase plan", "slowest run s")
+
+
+def target_check(evals: list[dict], policies: dict[str, dict], density: str,
+                 target: LearnerTarget = LearnerTarget()) -> dict[str, tuple[float, bool | None]]:
+    """Issue 14's target for one cell: its runs' held-out evaluations (final_eval.json, one per training seed)
+    against its scene's reference platoons -> {clause: (value, met)}, in the order of CLAUSES; met is None where
+    the target sets no bound (the own-lane overtake rate at middle density)."""
+    import numpy as np
+
+    median = lambda key: float(np.median([e[key] for e in evals]))  # noqa: E731
+    returns = np.array([e["mean_return"] for e in evals], dtype=float)
+    ret, constant = float(np.median(returns)), policies[best_constant(policies)]["mean_return"]
+    ci_low = paired_ci(returns - constant)[1]  # nan with one seed: not met
+    lane = dict(target.own_lane_overtake_rate).get(density)
+    wall = max(e["train_wall_s"] for e in evals)
+    return {"return - best constant": (ret - constant, ret - constant >= target.over_best_constant and ci_low > 0),
+            "collision rate": (median("collision_rate"), median("collision_rate") <= target.collision_rate),
+            "own-lane overtake rate": (median("own_lane_overtake_rate"),
+                                       None if lane is None else median("own_lane_overtake_rate") >= lane),
+            "cohesion": (median("cohesion"), median("cohesion") >= target.cohesion),
+            "return / scripted": (ret / policies["scripted"]["mean_return"],
+                                  ret >= target.of_scripted * policies["scripted"]["mean_return"]),
+            "return - two-phase plan": (ret - policies["two-phase"]["mean_return"],
+                                        ret > policies["two-phase"]["mean_return"]),
+            "slowest run s": (wall, wall <= target.train_wall_s)}
+
+
+def format_target_check(checks: dict[str, dict], target: LearnerTarget = LearnerTarget()) -> str:
+    """{name: (seeds, target_check)} -> a markdown table, one row per name, each clause's value and yes/no."""
+    lanes = ", ".join(f"{b} {d}" for d, b in target.own_lane_overtake_rate)
+    bounds = (f">= +{target.over_best_constant:.0f}, CI > 0", f"<= {target.collision_rate}", f">= {lanes}",
+              f">= {target.cohesion}", f">= {target.of_scripted}", "> 0", f"<= {target.train_wall_s:.0f}")
+    lines = ["| cell | seeds | " + " | ".join(f"{c} ({b})" for c, b in zip(CLAUSES, bounds)) + " | clauses met |",
+             "|" + "---|" * (len(CLAUSES) + 3)]
+    formats = ("{:+.1f}", "{:.2f}", "{:.2f}", "{:.2f}", "{:.2f}", "{:+.1f}", "{:.0f}")
+    for name, (seeds, check) in checks.items():
+        cells = [fmt.format(check[c][0]) + ("" if check[c][1] is None else " yes" if check[c][1] else " no")
+                 for c, fmt in zip(CLAUSES, formats)]
+        met = [v[1] for v in check.values() if v[1] is not None]
+        lines.append(f"| {name} | {seeds} | " + " | ".join(cells) + f" | {sum(met)} of {len(met)} |")
+    return "\n".join(lines)
+
+
+def frontier(runs: list[Run], refs: dict[str, dict]) -> dict[str, tuple[int, dict]]:
+    """Issue 14's target for every finished cell with reference platoons -> {cell: (seeds, target_check)}, the
+    cells that meet the most clauses first, then by return over the best constant platoon."""
+    checks = {}
+    for cell in dict.fromkeys(r.cell for r in runs):
+        group = [r for r in runs if r.cell == cell and is_done(r)]
+        if group and cell in refs:
+            checks[cell] = (len(group), target_check([final_eval(r) for r in group], refs[cell],
+                                                     group[0].config.density))
+    met = lambda check: sum(bool(v[1]) for v in check.values())  # noqa: E731
+    return dict(sorted(checks.items(), key=lambda kv: (-met(kv[1][1]), -kv[1][1]["return - best constant"][0])))
+
+
+def plot_frontier(checks: dict[str, tuple[int, dict]], path: str | os.PathLike, title: str = "",
+                  target: LearnerTarget = LearnerTarget()) -> None:
+    """The frontier as a scatter: per cell, cohesion against return - the best constant platoon's, coloured by
+    the clauses it meets; the target's corner shaded."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 6))
+    ys = [c["return - best constant"][0] for _, c in checks.values()] or [0.0]
+    top = max(max(ys), target.over_best_constant) + 10
+    ax.fill_between([target.cohesion, 1.05], target.over_best_constant, top, color="tab:green", alpha=0.12,
+                    label="target: cohesion and return clauses")
+    ax.axhline(0, color="grey", lw=0.8)
+    met = [sum(bool(v[1]) for v in c.values()) for _, c in checks.values()]
+    points = ax.scatter([c["cohesion"][0] for _, c in checks.values()], ys[:len(met)], c=met, cmap="viridis",
+                        vmin=0, vmax=len(CLAUSES), s=50, zorder=3)
+    for name, (_, check) in checks.items():
+        ax.annotate(name.split("-default+", 1)[-1], (check["cohesion"][0], check["return - best constant"][0]),
+                    fontsize=7, xytext=(4, 3), textcoords="offset points")
+    fig.colorbar(points, ax=ax, label="clauses of the target met")
+    ax.set(xlim=(-0.05, 1.05), ylim=(min(ys) - 10, top), xlabel="cohesion (median over seeds)",
+           ylabel="return - best constant platoon's (median over seeds)", title=title)
+    ax.legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -258,22 +258,24 @@ def test_compare_cli_errors_are_one_line_and_write_nothing(tmp_path):
     assert not (tmp_path / "o").exists() and not (tmp_path / "f").exists()
 
 
-def test_target_table_uses_medians_and_the_high_density_overtake_bound(tmp_path):
+def test_target_table_has_one_row_per_density_and_algorithm_with_its_own_references(tmp_path):
+    """By hand: low returns 180, 200, 190 against its best constant 150 -> +40; high 100, 120, 110 against 150
+    -> -40; each density is read against its own reference platoons."""
     runs = compare.comparison("default", ("low", "high"), ("noisynet",), [0, 1, 2], tmp_path)
-    values = {"low": [(0.0, 0.7, 0.6), (0.0, 0.5, 0.9), (0.2, 0.6, 0.5)],   # medians 0.0, 0.6, 0.6: met
-              "high": [(0.1, 0.5, 0.1), (0.0, 0.4, 0.6), (0.3, 0.3, 0.7)]}  # medians 0.1, 0.4, 0.6: met at 0.4
     for run in runs:
-        coll, ovt, coh = values[run.config.density][run.seed]
         run.folder.mkdir(parents=True)
-        (run.folder / "final_eval.json").write_text(json.dumps({"collision_rate": coll, "overtake_rate": ovt,
-                                                                "cohesion": coh, "train_wall_s": 100.0 + run.seed}))
-    lines = compare.format_target(runs).splitlines()[2:]
-    assert lines == ["| low | NoisyNet-MADQN | 3 | 0.00 | 0.60 | 0.60 | yes | 101 |",
-                     "| high | NoisyNet-MADQN | 3 | 0.10 | 0.40 | 0.60 | yes | 101 |"]
-    (runs[3].folder / "final_eval.json").write_text(json.dumps({"collision_rate": 0.5, "overtake_rate": 0.0,
-                                                                "cohesion": 0.0, "train_wall_s": 1.0}))
-    assert compare.format_target(runs).splitlines()[3] == \
-        "| high | NoisyNet-MADQN | 3 | 0.30 | 0.30 | 0.60 | no: collision_rate, overtake_rate | 101 |"
+        ret = {"low": 180.0, "high": 100.0}[run.config.density] + [0, 20, 10][run.seed]
+        (run.folder / "final_eval.json").write_text(json.dumps({
+            "mean_return": ret, "collision_rate": 0.0, "own_lane_overtake_rate": 0.6, "cohesion": 0.6,
+            "train_wall_s": 100.0 + run.seed}))
+    refs = {d: {p: {"mean_return": 0.0} for p in study.REFERENCE_POLICIES} for d in ("low", "high")}
+    for d, scripted in (("low", 200.0), ("high", 120.0)):
+        refs[d]["constant:IDLE"]["mean_return"], refs[d]["scripted"]["mean_return"] = 150.0, scripted
+    lines = compare.format_target(runs, refs).splitlines()[2:]
+    assert lines == ["| low / NoisyNet-MADQN | 3 | +40.0 yes | 0.00 yes | 0.60 yes | 0.60 yes | 0.95 yes | +190.0 yes "
+                     "| 102 yes | 7 of 7 |",
+                     "| high / NoisyNet-MADQN | 3 | -40.0 no | 0.00 yes | 0.60 yes | 0.60 yes | 0.92 yes | +110.0 yes "
+                     "| 102 yes | 6 of 7 |"]
 
 
 def test_training_reference_returns_are_the_constant_platoon_on_the_training_seeds(tiny):

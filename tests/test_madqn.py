@@ -540,9 +540,31 @@ def test_constant_policy_gives_every_agent_the_same_action_and_rejects_bad_ones(
     for bad in ("FAST", 5, -1, 1.0):
         with pytest.raises(ValueError, match="unknown action .* valid: LANE_LEFT, IDLE"):
             madqn.constant_policy(bad)
-    assert madqn.REFERENCE_POLICIES[2:] == tuple(f"constant:{a}" for a in madqn.ACTIONS)
+    assert madqn.REFERENCE_POLICIES[2:-1] == tuple(f"constant:{a}" for a in madqn.ACTIONS)
     with pytest.raises(ValueError, match="unknown reference policy 'constant:UP'; valid: scripted, random"):
         madqn.reference_policy("constant:UP")
+
+
+def test_two_phase_plan_changes_to_the_left_lane_once_then_presses_faster():
+    """Oracle: the same episode stepped by hand with highway-env's own action indices, and the AVs' target lanes."""
+    from highway_env.envs.common.action import DiscreteMetaAction
+
+    index = {name: k for k, name in DiscreteMetaAction.ACTIONS_ALL.items()}
+    left, faster = index["LANE_LEFT"], index["FASTER"]
+    scene = {"hdv_target_speed": [15.0, 20.0]}
+    (row,) = madqn.play(madqn.reference_policy("two-phase"), "low", [200], scene)
+    env = madqn.make_env("low", **scene)
+    obs, _ = env.reset(seed=200)
+    by_hand, step = 0.0, 0
+    while True:
+        obs, reward, terminated, truncated, info = env.step(np.full(len(obs), left if step == 0 else faster))
+        if step == 0:  # every AV heads for the left lane (lane 0) and keeps it
+            assert [av.target_lane_index[2] for av in env.unwrapped.controlled_vehicles] == [0] * len(obs)
+        by_hand, step = by_hand + reward, step + 1
+        if terminated or truncated:
+            break
+    assert (row["return"], row["steps"]) == (by_hand, step) and step > 1
+    assert [av.lane_index[2] for av in env.unwrapped.controlled_vehicles] == [0] * len(obs)
 
 
 def test_untrained_network_is_the_one_train_starts_from():

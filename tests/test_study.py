@@ -192,6 +192,60 @@ def test_choice_rule_picks_the_cheapest_cell_meeting_the_target_else_the_nearest
         study.choose([])
 
 
+def target_refs(best=150.0, scripted=200.0, two_phase=185.0):
+    """A scene's reference platoons by hand: the best constant is FASTER at `best`."""
+    refs = {p: {"mean_return": 0.0} for p in study.REFERENCE_POLICIES}
+    refs["constant:FASTER"]["mean_return"], refs["scripted"]["mean_return"] = best, scripted
+    refs["two-phase"]["mean_return"] = two_phase
+    return refs
+
+
+def evals_of(*rows):
+    keys = ("mean_return", "collision_rate", "own_lane_overtake_rate", "cohesion", "train_wall_s")
+    return [dict(zip(keys, row)) for row in rows]
+
+
+def test_learner_target_clauses_by_hand():
+    """Medians over seeds, by hand: returns 180, 200, 190 -> 190 = best constant 150 + 40 (the paired differences
+    30, 50, 40 are all above 0, so their CI is); 190 / 200 = 0.95; 190 - 185 = +5; the slowest run 800 s."""
+    evals = evals_of((180, 0.00, 0.6, 0.5, 700), (200, 0.10, 0.4, 0.7, 800), (190, 0.05, 0.5, 0.6, 600))
+    check = study.target_check(evals, target_refs(), "low")
+    assert list(check) == list(study.CLAUSES)
+    assert check == {"return - best constant": (40.0, True), "collision rate": (0.05, True),
+                     "own-lane overtake rate": (0.5, True), "cohesion": (0.6, True),
+                     "return / scripted": (0.95, True), "return - two-phase plan": (5.0, True),
+                     "slowest run s": (800, True)}
+    high = study.target_check(evals, target_refs(), "high")["own-lane overtake rate"]
+    assert high == (0.5, True) and study.target_check(evals, target_refs(), "middle")["own-lane overtake rate"] == \
+        (0.5, None)  # no bound at middle density
+    # each clause missed in turn, just past its bound
+    missed = study.target_check(evals_of((180, 0.06, 0.45, 0.49, 901), (181, 0.06, 0.45, 0.49, 10),
+                                         (182, 0.06, 0.45, 0.49, 10)), target_refs(151.1, 214.2, 181.0), "low")
+    assert [met for _, met in missed.values()] == [False] * len(study.CLAUSES)
+    assert missed["return - best constant"][0] == pytest.approx(29.9)
+    # +30 on the median but one seed below the constant: the paired CI includes 0
+    mixed = study.target_check(evals_of((300, 0, 1, 1, 1), (140, 0, 1, 1, 1), (180, 0, 1, 1, 1)), target_refs(), "low")
+    assert mixed["return - best constant"] == (30.0, False)
+    one = study.target_check(evals_of((300, 0, 1, 1, 1)), target_refs(), "low")  # one seed: no CI, not met
+    assert one["return - best constant"] == (150.0, False)
+
+
+def test_frontier_ranks_by_clauses_met_then_return_and_formats_each_clause(tmp_path):
+    runs = study.plan({"a": {}, "b": {}, "c": {}}, [0], tmp_path, TINY)
+    values = {"a": (160, 0.0, 0.6, 0.6, 10), "b": (250, 0.5, 0.0, 0.0, 10), "c": (170, 0.0, 0.6, 0.6, 10)}
+    for run in runs:
+        run.folder.mkdir(parents=True)
+        (run.folder / "final_eval.json").write_text(json.dumps(evals_of(values[run.cell])[0]))
+    refs = {cell: target_refs() for cell in ("a", "b", "c")}
+    checks = study.frontier(runs, refs)
+    assert list(checks) == ["c", "a", "b"]  # c meets 5 clauses (170 / 200 = 0.85 of the scripted), a 4, b 3
+    table = study.format_target_check(checks).splitlines()
+    assert table[0].startswith("| cell | seeds | return - best constant (>= +30, CI > 0) | collision rate (<= 0.05)")
+    assert table[2] == "| c | 1 | +20.0 no | 0.00 yes | 0.60 yes | 0.60 yes | 0.85 yes | -15.0 no | 10 yes | 5 of 7 |"
+    assert table[3].endswith("| 4 of 7 |") and table[4] == \
+        "| b | 1 | +100.0 no | 0.50 no | 0.00 no | 0.00 no | 1.25 yes | +65.0 yes | 10 yes | 3 of 7 |"
+
+
 def test_budget_reads_the_periodic_evaluations_before_each_budget(tmp_path):
     """Hand-made evals.csv: evaluations every 20 episodes with collision rate = episode / 1000; at budget 40 the
     window (0, 40] holds episodes 20 and 40 -> 0.03; a budget beyond the run is skipped; the median over seeds."""
