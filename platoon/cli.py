@@ -226,11 +226,13 @@ def main_study(argv: list[str] | None = None) -> int:
     parser.add_argument("--cells", default=None, help="comma-separated, of " + ", ".join(study.STUDY_CELLS))
     parser.add_argument("--learner", choices=["platoon", "sb3-dqn"], default="platoon",
                         help="platoon: this repo's (NoisyNet-)MADQN; sb3-dqn: Stable-Baselines3's DQN on the same "
-                             "scene (pip install -r requirements-sb3.txt), its runs in cells <density>-sb3-dqn-<cell>")
+                             "scene (pip install -r requirements-sb3.txt), its runs in cells <density>-sb3-dqn-<cell>; "
+                             "without --cells, the reference-learner cell")
     args = parser.parse_args(argv)
     out = args.out or Path("results/study")
-    names = pick(parser, args.cells, study.STUDY_CELLS, "cell(s)", study.STUDY_CELLS)
     sb3 = args.learner == "sb3-dqn"
+    # the whole study of a learner: every cell for ours, the reference-learner cell for SB3's
+    names = pick(parser, args.cells, study.STUDY_CELLS, "cell(s)", ["reference-learner"] if sb3 else study.STUDY_CELLS)
     if sb3 and args.algos is not None and args.algos != "madqn":
         parser.error("the sb3-dqn learner is ε-greedy DQN: give --algos madqn or leave it out")
     if sb3:

@@ -355,6 +355,19 @@ def test_a_selection_prints_its_summary_without_rewriting_summary_md(tmp_path):
     assert (out / "summary.md").read_text() == "the whole study\n"
 
 
+def test_the_whole_study_of_the_sb3_learner_is_its_reference_learner_cell(tmp_path):
+    """Without --cells, `--learner sb3-dqn` means the reference-learner cell alone, and writes its own summary."""
+    pytest.importorskip("stable_baselines3", reason="optional: pip install -r requirements-sb3.txt")
+    out = tmp_path / "o"
+    out.mkdir()
+    proc = subprocess.run([sys.executable, "-m", "platoon", "study", "--learner", "sb3-dqn", "--seeds", "0", "--out",
+                           str(out), "--report", *TINY_ARGS], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    cells = [line.split(" | ")[0] for line in (out / "summary-sb3-dqn.md").read_text().splitlines()
+             if line.startswith("| low-")]
+    assert set(cells) == {"| low-sb3-dqn-reference-learner"} and not (out / "summary.md").exists()
+
+
 def test_sb3_dqn_learner_writes_a_run_in_the_study_layout(tmp_path):
     """A real tiny SB3 DQN run (like the Ray backend's test). Oracles: evaluate() of the saved model reloaded, and of
     a fresh model built with the same seed for the untrained evaluation; the same run again gives the same result."""
