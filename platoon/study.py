@@ -349,9 +349,15 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, **values} for name, values 
     "dqfd+av-flags": {"env_config": {**SCREEN_SCENE, "av_flags": True}, **DQFD},
     "dqfd+av-flags+supervisor": {"env_config": {**SUPERVISOR, "av_flags": True}, **DQFD},
 }.items()}
-# Issue 14, the budget: the one cell that learned (now the default setting) trained for 500 and 1000 episodes.
-STUDY_CELLS |= {f"default+dqfd+av-flags+supervisor+episodes-{n}": {
-    **STUDY_CELLS["default+dqfd+av-flags+supervisor"], "episodes": n} for n in (500, 1000)}
+# After the choice: the one cell of the screen that learned (now the default setting, `FINALIST`), trained for 500
+# and 1000 episodes (the budget), with r_f's weight w_f x 4 (cohesion), and with more of the demonstrations: half
+# of every minibatch, or 50 demonstration episodes instead of 20.
+FINALIST = "default+dqfd+av-flags+supervisor"
+STUDY_CELLS |= {f"{FINALIST}+{name}": merge(STUDY_CELLS[FINALIST], values) for name, values in {
+    "episodes-500": {"episodes": 500}, "episodes-1000": {"episodes": 1000},
+    "rf-x4": {"env_config": {"reward": {"penalty_only": True, "weights": [200.0, 1.0, 4.0, 20.0]}}},
+    "demo-fraction-0.5": {"demo_fraction": 0.5}, "demos-50": {"demo_episodes": 50},
+}.items()}
 # Issue 14, the reference learner: SB3's DQN (`--learner sb3-dqn`) beside ours, in the scene the screen started from
 # (the default before issue 14's choice), 200 episodes.
 STUDY_CELLS |= {"reference-learner": {"episodes": 200, "algo": "madqn", "env_config": SCREEN_SCENE}}
@@ -659,27 +665,47 @@ def frontier(runs: list[Run], refs: dict[str, dict]) -> dict[str, tuple[int, dic
     return dict(sorted(checks.items(), key=lambda kv: (-met(kv[1][1]), -kv[1][1]["return - best constant"][0])))
 
 
+def pareto(checks: dict[str, tuple[int, dict]]) -> list[str]:
+    """The cells no other cell beats on both cohesion and return - best constant (at least as good on both, better
+    on one), by cohesion."""
+    point = {c: (check["cohesion"][0], check["return - best constant"][0]) for c, (_, check) in checks.items()}
+    beaten = lambda a, b: b[0] >= a[0] and b[1] >= a[1] and b != a  # noqa: E731
+    return sorted((c for c in point if not any(beaten(point[c], point[o]) for o in point)), key=lambda c: point[c])
+
+
 def plot_frontier(checks: dict[str, tuple[int, dict]], path: str | os.PathLike, title: str = "",
-                  target: LearnerTarget = LearnerTarget()) -> None:
+                  references: dict[str, dict] | None = None, target: LearnerTarget = LearnerTarget()) -> None:
     """The frontier as a scatter: per cell, cohesion against return - the best constant platoon's, coloured by
-    the clauses it meets; the target's corner shaded."""
+    the clauses of the target it meets, the Pareto front joined and named; the target's corner shaded; with
+    `references` (a scene's reference platoons), the scripted platoon and the two-phase plan marked."""
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 6))
-    ys = [c["return - best constant"][0] for _, c in checks.values()] or [0.0]
+    point = {c: (check["cohesion"][0], check["return - best constant"][0]) for c, (_, check) in checks.items()}
+    marks = {}
+    if references:
+        constant = references[best_constant(references)]["mean_return"]
+        marks = {p: (references[p]["cohesion"], references[p]["mean_return"] - constant)
+                 for p in ("scripted", "two-phase")}
+    ys = [y for _, y in [*point.values(), *marks.values()]] or [0.0]
     top = max(max(ys), target.over_best_constant) + 10
+    fig, ax = plt.subplots(figsize=(9, 6))
     ax.fill_between([target.cohesion, 1.05], target.over_best_constant, top, color="tab:green", alpha=0.12,
-                    label="target: cohesion and return clauses")
+                    label="the target's cohesion and return clauses")
     ax.axhline(0, color="grey", lw=0.8)
-    met = [sum(bool(v[1]) for v in c.values()) for _, c in checks.values()]
-    points = ax.scatter([c["cohesion"][0] for _, c in checks.values()], ys[:len(met)], c=met, cmap="viridis",
-                        vmin=0, vmax=len(CLAUSES), s=50, zorder=3)
-    for name, (_, check) in checks.items():
-        ax.annotate(name.split("-default+", 1)[-1], (check["cohesion"][0], check["return - best constant"][0]),
-                    fontsize=7, xytext=(4, 3), textcoords="offset points")
-    fig.colorbar(points, ax=ax, label="clauses of the target met")
+    met = [sum(bool(v[1]) for v in check.values()) for _, check in checks.values()]
+    dots = ax.scatter([x for x, _ in point.values()], [y for _, y in point.values()], c=met, cmap="viridis", vmin=0,
+                      vmax=len(CLAUSES), s=40, zorder=3)
+    front = pareto(checks)
+    ax.plot([point[c][0] for c in front], [point[c][1] for c in front], "--", color="tab:red", lw=1,
+            label="Pareto front of the cells")
+    for c in front:
+        ax.annotate(c.split("-default+", 1)[-1], point[c], fontsize=7, xytext=(4, 3), textcoords="offset points")
+    for (name, (x, y)), marker in zip(marks.items(), ("x", "^")):
+        ax.scatter(x, y, marker=marker, color="tab:blue", s=60, zorder=4,
+                   label={"scripted": "the scripted platoon", "two-phase": "the two-phase plan"}[name])
+    fig.colorbar(dots, ax=ax, label="clauses of the target met")
     ax.set(xlim=(-0.05, 1.05), ylim=(min(ys) - 10, top), xlabel="cohesion (median over seeds)",
-           ylabel="return - best constant platoon's (median over seeds)", title=title)
+           ylabel="return - the best constant platoon's (median over seeds)", title=title)
     ax.legend(loc="lower left", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

@@ -324,10 +324,12 @@ WINNER = "low-noisynet-default+dqfd+av-flags+supervisor"  # the one cell of issu
 
 
 def committed_screen():
-    """The committed second screen (cells `default+...`): {cell: (finished runs, study.learned_row)}."""
+    """The committed second screen (cells `default+...`, without the finalist's cells after the choice):
+    {cell: (finished runs, study.learned_row)}."""
     from platoon import study
 
-    cells = {name: values for name, values in study.grid(study.STUDY_CELLS).items() if "-default+" in name}
+    cells = {name: values for name, values in study.grid(study.STUDY_CELLS).items()
+             if "-default+" in name and f"-{study.FINALIST}+" not in name}  # the screen, not what came after it
     runs = study.plan(cells, [0, 1, 2], STUDY)
     refs = study.read_references(STUDY)
     screen = {}

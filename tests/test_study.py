@@ -246,6 +246,23 @@ def test_frontier_ranks_by_clauses_met_then_return_and_formats_each_clause(tmp_p
         "| b | 1 | +100.0 no | 0.50 no | 0.00 no | 0.00 no | 1.25 yes | +65.0 yes | 10 yes | 3 of 7 |"
 
 
+def test_pareto_front_by_hand_and_the_frontier_figure_is_drawn(tmp_path):
+    """(cohesion, return - best constant): a (0.2, 20) and d (0.9, -10) are beaten by no cell; b (0.1, 10) is beaten
+    by a on both, c (0.5, -20) by d; a tie on one axis and worse on the other is beaten too (e (0.9, -30))."""
+    point = lambda x, y: (3, {"cohesion": (x, True), "return - best constant": (y, False)})  # noqa: E731
+    checks = {"a": point(0.2, 20), "b": point(0.1, 10), "c": point(0.5, -20), "d": point(0.9, -10),
+              "e": point(0.9, -30)}
+    assert study.pareto(checks) == ["a", "d"]
+    from PIL import Image
+
+    refs = target_refs() | {"scripted": {"mean_return": 200.0, "cohesion": 0.75},
+                            "two-phase": {"mean_return": 185.0, "cohesion": 0.8}}
+    full = {c: (n, {k: check.get(k, (0.0, False)) for k in study.CLAUSES}) for c, (n, check) in checks.items()}
+    study.plot_frontier(full, tmp_path / "f.png", "t", refs)
+    pixels = np.asarray(Image.open(tmp_path / "f.png").convert("L"))
+    assert pixels.std() > 10  # not blank
+
+
 def test_budget_reads_the_periodic_evaluations_before_each_budget(tmp_path):
     """Hand-made evals.csv: evaluations every 20 episodes with collision rate = episode / 1000; at budget 40 the
     window (0, 40] holds episodes 20 and 40 -> 0.03; a budget beyond the run is skipped; the median over seeds."""
