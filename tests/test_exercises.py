@@ -403,6 +403,43 @@ def test_06_finalist_by_the_rule():
     assert [cell for cell, (_, t) in screen.items() if t["learned"]] == [WINNER] == [answer]
 
 
+def same_check(mine: dict, theirs: dict) -> bool:
+    """The same clauses in the same order, the same verdicts, the values equal to rounding."""
+    return list(mine) == list(theirs) and all(
+        mine[k][1] == theirs[k][1] and mine[k][0] == pytest.approx(theirs[k][0], rel=1e-9) for k in mine)
+
+
+def test_06_target_by_hand_against_study_target_check():
+    """Oracle: study.target_check on every committed cell of the default scene (the screen and the cells after
+    the choice), and hand-made runs where each clause sits just past its bound."""
+    from platoon import study
+
+    cells = {name: values for name, values in study.grid(study.STUDY_CELLS).items() if "-default+" in name}
+    runs, refs = study.plan(cells, [0, 1, 2], STUDY), study.read_references(STUDY)
+    checked = 0
+    for cell in cells:
+        evals = [study.final_eval(r) for r in runs if r.cell == cell and study.is_done(r)]
+        if len(evals) == 3 and "two-phase" in refs.get(cell, {}):
+            assert same_check(step06.target_by_hand(evals, refs[cell], "low"),
+                              study.target_check(evals, refs[cell], "low")), cell
+            checked += 1
+    assert checked >= 30
+    keys = ("mean_return", "collision_rate", "own_lane_overtake_rate", "cohesion", "train_wall_s")
+    evals = [dict(zip(keys, v)) for v in ((181.0, 0.06, 0.29, 0.49, 901), (182.0, 0.0, 0.5, 0.6, 1), (183.0, 0.1, 0.2, 0.3, 1))]
+    refs = {p: {"mean_return": 0.0} for p in study.REFERENCE_POLICIES}
+    refs["constant:IDLE"]["mean_return"], refs["scripted"]["mean_return"], refs["two-phase"]["mean_return"] = \
+        152.1, 214.2, 182.0
+    for density in ("low", "middle", "high"):
+        mine, theirs = step06.target_by_hand(evals, refs, density), study.target_check(evals, refs, density)
+        assert same_check(mine, theirs), density
+    assert [met for _, met in step06.target_by_hand(evals, refs, "high").values()] == [False] * 7
+    # every clause exactly at its bound is met: +30 (every seed above the constant), 0.05, 0.5, 0.5, 900 s
+    at = [dict(zip(keys, v)) for v in ((180.0, 0.0, 0.4, 0.4, 10), (183.0, 0.05, 0.5, 0.5, 900), (190.0, 0.1, 0.6, 0.6, 1))]
+    refs["constant:IDLE"]["mean_return"], refs["scripted"]["mean_return"] = 153.0, 200.0
+    assert [met for _, met in step06.target_by_hand(at, refs, "low").values()] == [True] * 7
+    assert same_check(step06.target_by_hand(at, refs, "low"), study.target_check(at, refs, "low"))
+
+
 # ----- step 7: the comparison's statistics ----------------------------------------------------------------------------
 COMPARE_PAPER = ROOT / "results" / "compare-paper"
 

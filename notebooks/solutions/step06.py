@@ -66,3 +66,30 @@ def finalist(rows: list[dict]) -> str:
     top = max(r["vs_constant"][1] for r in pool)
     tied = [r for r in pool if top - r["vs_constant"][1] <= 1]
     return min(tied, key=lambda r: (r["episodes"], r["deviations"], -r["vs_constant"][1]))["cell"]
+
+
+# ----- Exercise 4: issue 14's target, clause by clause ----------------------------------------------------------------
+def target_by_hand(evals: list[dict], refs: dict[str, dict], density: str) -> dict[str, tuple[float, bool | None]]:
+    """Issue 14's target for one cell, from its runs' final_eval.json dicts and its scene's reference platoons
+    ({policy: metrics}): {clause: (value, met)}, met None where the issue sets no bound. The bounds are the issue's:
+    medians over seeds; return >= the best constant platoon's + 30 with the paired CI above 0 (exercise 1's exact
+    bootstrap: with 3 seeds, every seed above the constant); collisions <= 0.05; own-lane overtake rate >= 0.5 at
+    low and >= 0.3 at high density (none at middle); cohesion >= 0.5; return >= 85% of the scripted platoon's and
+    above the two-phase plan's; the slowest run trains in <= 900 s. Count, over the committed cells, how many
+    miss each clause, and look at cohesion among the cells whose return clause is closest to met."""
+    median = lambda key: float(np.median([e[key] for e in evals]))  # noqa: E731
+    R = np.array([e["mean_return"] for e in evals], dtype=float)
+    best = max(m["mean_return"] for p, m in refs.items() if p.startswith("constant:"))
+    ret = float(np.median(R))
+    low = exact_bootstrap_ci(R - best)[1] if len(R) > 1 else float("nan")
+    lane = {"low": 0.5, "high": 0.3}.get(density)
+    scripted, plan = refs["scripted"]["mean_return"], refs["two-phase"]["mean_return"]
+    wall = max(e["train_wall_s"] for e in evals)
+    return {"return - best constant": (ret - best, ret - best >= 30 and low > 0),
+            "collision rate": (median("collision_rate"), median("collision_rate") <= 0.05),
+            "own-lane overtake rate": (median("own_lane_overtake_rate"),
+                                       None if lane is None else median("own_lane_overtake_rate") >= lane),
+            "cohesion": (median("cohesion"), median("cohesion") >= 0.5),
+            "return / scripted": (ret / scripted, ret >= 0.85 * scripted),
+            "return - two-phase plan": (ret - plan, ret > plan),
+            "slowest run s": (wall, wall <= 900)}
