@@ -351,13 +351,15 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, **values} for name, values 
 }.items()}
 # After the choice: the one cell of the screen that learned (now the default setting, `FINALIST`), trained for 500
 # and 1000 episodes (the budget), with r_f's weight w_f x 4 (cohesion), and with more of the demonstrations: half
-# or three quarters of every minibatch, 50 demonstration episodes instead of 20, or both.
+# or three quarters of every minibatch, 50 or 100 demonstration episodes instead of 20, or both.
 FINALIST = "default+dqfd+av-flags+supervisor"
 STUDY_CELLS |= {f"{FINALIST}+{name}": merge(STUDY_CELLS[FINALIST], values) for name, values in {
     "episodes-500": {"episodes": 500}, "episodes-1000": {"episodes": 1000},
     "rf-x4": {"env_config": {"reward": {"penalty_only": True, "weights": [200.0, 1.0, 4.0, 20.0]}}},
     "demo-fraction-0.5": {"demo_fraction": 0.5}, "demos-50": {"demo_episodes": 50},
     "demo-fraction-0.75": {"demo_fraction": 0.75}, "demos-50+demo-fraction-0.5": {"demo_episodes": 50, "demo_fraction": 0.5},
+    "demos-50+demo-fraction-0.75": {"demo_episodes": 50, "demo_fraction": 0.75},
+    "demos-100+demo-fraction-0.5": {"demo_episodes": 100, "demo_fraction": 0.5},
 }.items()}
 # Issue 14, the reference learner: SB3's DQN (`--learner sb3-dqn`) beside ours, in the scene the screen started from
 # (the default before issue 14's choice), 200 episodes.
