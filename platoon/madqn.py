@@ -23,9 +23,9 @@ Decisions and deviations (docs/deviations.md; docs/paper.md §2, §6):
 - MADQN's ε decays with the episode count (linearly, 1 -> 0.05 over 100 episodes); each agent draws its own
   ε-greedy choice. None of the bugs of [chen2021]'s code (docs/paper.md §6) are copied.
 - Greedy evaluation uses the mean network (NoisyNet) or ε = 0 (MADQN), on seeds never used for training.
-- Beyond the paper, on by default since issue 14 (docs/deviations.md 30): DQfD. Before Alg. 1 starts, 20 episodes
+- Beyond the paper, on by default since issue 14 (docs/deviations.md 30): DQfD. Before Alg. 1 starts, 100 episodes
   of the scripted platoon fill a demonstration buffer, and `demo_pretrain_steps` gradient steps learn from them
-  alone; afterwards a quarter of every minibatch is demonstrations, whose rows add the large-margin loss
+  alone; afterwards half of every minibatch is demonstrations, whose rows add the large-margin loss
   J_E = max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E). `demo_episodes=0` (the paper preset) is Alg. 1 as written.
 """
 from __future__ import annotations
@@ -58,9 +58,11 @@ DEMO_SEED_OFFSET = 5_000  # demonstration episode k of seed s uses env seed 1e6 
 # own defaults stay the paper's, so every run's config.json names each deviation.
 # Named settings, as TrainConfig fields on top of the defaults. "paper": the paper-literal setting (its scene, the
 # literal r_h, no AV safety layer, 200 episodes), spelled out so that it stays reproducible when defaults change.
+# "dqfd-20": the default of issue 14's first choice (20 demonstration episodes, a quarter of each minibatch).
 PRESETS = {
     "default": {},
     "paper": {"episodes": 200, "demo_episodes": 0, "env_config": PAPER_ENV_CONFIG},
+    "dqfd-20": {"demo_episodes": 20, "demo_fraction": 0.25},
 }
 
 
@@ -143,18 +145,18 @@ class TrainConfig:
     eps_decay_steps: int = 0
     """MADQN: if > 0, ε falls over this many env steps (SB3's schedule) instead of eps_decay_episodes [deviation;
     issue 14]."""
-    demo_episodes: int = 20
+    demo_episodes: int = 100
     """DQfD (Hester et al., AAAI 2018), beyond the paper: scripted-platoon episodes played before training on seeds
     of their own (`demo_seeds`), kept in a demonstration buffer for the whole run; 0: none (Alg. 1) [deviation 30;
-    on by default since issue 14's choice]."""
+    on by default since issue 14's choice, 100 since its second]."""
     demo_pretrain_steps: int = 5_000
     """DQfD: gradient steps on the demonstrations alone before the first env step [ours; DQfD: 750,000]."""
     demo_margin: float = 0.05
     """DQfD: the margin l(a_E, a) of the large-margin loss J_E, in reward_scale units [ours; DQfD: 0.8 on
     Atari's Q-values, about 50 times ours]."""
-    demo_fraction: float = 0.25
-    """DQfD: share of each minibatch drawn from the demonstrations after pre-training [ours; DQfD: prioritised
-    replay with a bonus for demonstrations]."""
+    demo_fraction: float = 0.5
+    """DQfD: share of each minibatch drawn from the demonstrations after pre-training [ours, issue 14's second
+    choice; DQfD: prioritised replay with a bonus for demonstrations]."""
 
     def __post_init__(self):
         self.eval_seeds = tuple(int(s) for s in self.eval_seeds)
@@ -212,8 +214,8 @@ class TrainConfig:
         return cls(**values)
 
 
-# What a field that a saved config lacks meant when it was written: fields whose default is now on (issue 14's choice).
-ABSENT_MEANS = {"demo_episodes": 0}
+# What a field that a saved config lacks meant when it was written: fields whose default changed (issue 14's choices).
+ABSENT_MEANS = {"demo_episodes": 0, "demo_fraction": 0.25}
 
 
 def with_defaults(values: dict) -> dict:

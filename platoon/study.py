@@ -63,7 +63,10 @@ class Run:
 
 
 def _comparable(config: dict) -> dict:
-    return {k: v for k, v in json.loads(json.dumps(config)).items() if k != "episodes"}
+    """The settings that make two runs the same run: all but the budget, and the DQfD fields of a run without
+    demonstrations (they do nothing there)."""
+    unused = {k for k in config if k.startswith("demo_") and k != "demo_episodes"} if not config["demo_episodes"] else set()
+    return {k: v for k, v in json.loads(json.dumps(config)).items() if k != "episodes" and k not in unused}
 
 
 def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict | None = None,
@@ -341,7 +344,7 @@ STUDY_CELLS |= {"default+vehicles-8": {"episodes": 200, "env_config": {**SCREEN_
 # DQfD (Hester et al. 2018; docs/deviations.md deviation 30): 20 scripted-platoon episodes kept in replay, a large-margin loss
 # and 5,000 pre-training steps; alone, with the supervisor, with the AV flags, and with both.
 SUPERVISOR = {**SCREEN_SCENE, "safety_supervisor": True}
-DQFD = {"demo_episodes": 20, "demo_pretrain_steps": 5_000}
+DQFD = {"demo_episodes": 20, "demo_pretrain_steps": 5_000, "demo_fraction": 0.25}
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, **values} for name, values in {
     "supervisor": {"env_config": SUPERVISOR},
     "dqfd": {"env_config": SCREEN_SCENE, **DQFD},
@@ -349,7 +352,7 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, **values} for name, values 
     "dqfd+av-flags": {"env_config": {**SCREEN_SCENE, "av_flags": True}, **DQFD},
     "dqfd+av-flags+supervisor": {"env_config": {**SUPERVISOR, "av_flags": True}, **DQFD},
 }.items()}
-# After the choice: the one cell of the screen that learned (now the default setting, `FINALIST`), trained for 500
+# After the choice: the one cell of the screen that learned (the default setting until `CHOSEN`), trained for 500
 # and 1000 episodes (the budget), with r_f's weight w_f x 4 (cohesion), and with more of the demonstrations: half
 # or three quarters of every minibatch, 50 or 100 demonstration episodes instead of 20, or both.
 FINALIST = "default+dqfd+av-flags+supervisor"
@@ -361,6 +364,9 @@ STUDY_CELLS |= {f"{FINALIST}+{name}": merge(STUDY_CELLS[FINALIST], values) for n
     "demos-50+demo-fraction-0.75": {"demo_episodes": 50, "demo_fraction": 0.75},
     "demos-100+demo-fraction-0.5": {"demo_episodes": 100, "demo_fraction": 0.5},
 }.items()}
+# Issue 14's second choice, the default setting since (TrainConfig's demo_episodes and demo_fraction): no cell met the
+# whole target, and this one learns the most (docs/results.md, "The second choice").
+CHOSEN = f"{FINALIST}+demos-100+demo-fraction-0.5"
 # Issue 14, the reference learner: SB3's DQN (`--learner sb3-dqn`) beside ours, in the scene the screen started from
 # (the default before issue 14's choice), 200 episodes.
 STUDY_CELLS |= {"reference-learner": {"episodes": 200, "algo": "madqn", "env_config": SCREEN_SCENE}}
