@@ -214,8 +214,8 @@ class TrainConfig:
         return cls(**values)
 
 
-# What a field that a saved config lacks meant when it was written: fields whose default changed (issue 14's choices).
-ABSENT_MEANS = {"demo_episodes": 0, "demo_fraction": 0.25}
+# What a field that a saved config lacks meant when it was written: fields whose default is now on (issue 14's choice).
+ABSENT_MEANS = {"demo_episodes": 0}
 
 
 def with_defaults(values: dict) -> dict:

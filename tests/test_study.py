@@ -5,18 +5,19 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from platoon import study
-from platoon.madqn import DEFAULT_ENV_CONFIG, evaluate, greedy_policy
+from platoon import compare, study
+from platoon.madqn import DEFAULT_ENV_CONFIG, PRESETS, TrainConfig, evaluate, greedy_policy
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = dict(demo_pretrain_steps=2, episodes=3, warmup_steps=5, batch_size=8, eval_every=0, checkpoint_every=1,
+TINY = dict(demo_episodes=20, demo_pretrain_steps=2, episodes=3, warmup_steps=5, batch_size=8, eval_every=0, checkpoint_every=1,
             env_config={"duration": 4})
-TINY_ARGS = ["--episodes", "3", "--set", "warmup_steps=5", "batch_size=8", "eval_every=0", "checkpoint_every=1",
+TINY_ARGS = ["--episodes", "3", "--set", "demo_episodes=20", "warmup_steps=5", "batch_size=8", "eval_every=0", "checkpoint_every=1",
              'env_config={"duration": 4}']
 
 
@@ -90,6 +91,43 @@ def test_sweep_writes_small_files_skips_finished_runs_and_refuses_other_settings
     with pytest.raises(ValueError, match="other settings"):
         study.plan({"a": {}}, [0], tmp_path, {**TINY, "lr": 0.1})
     assert files(tmp_path) == before
+
+
+def test_a_run_without_demonstrations_is_the_same_run_whatever_its_dqfd_fields(tmp_path):
+    """The DQfD fields do nothing without demonstrations, so a run saved before a DQfD default changed (e.g. a
+    paper-preset run, demo_fraction 0.25) stays the same run; with demonstrations a changed field is another run."""
+    def saved(values: dict) -> Path:
+        folder = tmp_path / values["name"] / "seed0"
+        folder.mkdir(parents=True)
+        config = TrainConfig.from_dict({k: v for k, v in values.items() if k != "name"})
+        (folder / "config.json").write_text(json.dumps({**asdict(config), "demo_fraction": 0.3, "demo_margin": 9.0}))
+        return folder
+    saved({"name": "none", "demo_episodes": 0})
+    saved({"name": "some", "demo_episodes": 20})
+    assert len(study.plan({"none": {"demo_episodes": 0}}, [0], tmp_path)) == 1
+    with pytest.raises(ValueError, match="other settings"):
+        study.plan({"some": {"demo_episodes": 20}}, [0], tmp_path)
+    with pytest.raises(ValueError, match="other settings"):  # demonstrations on: another run
+        study.plan({"none": {"demo_episodes": 5}}, [0], tmp_path)
+
+
+def test_the_default_setting_is_the_second_choice_and_every_committed_run_keeps_its_settings():
+    """Issue 14's second choice: TrainConfig's defaults are the cell `study.CHOSEN` (100 demonstration episodes,
+    half of each minibatch), so its study runs and the comparison's are the same runs; the previous default is the
+    preset dqfd-20. Every committed study cell and comparison plans against its saved config.json unchanged."""
+    chosen = TrainConfig.from_dict(study.merge(study.STUDY_CELLS[study.CHOSEN], {}))
+    assert study._comparable(asdict(chosen)) == study._comparable(asdict(TrainConfig()))
+    assert (TrainConfig().demo_episodes, TrainConfig().demo_fraction) == (100, 0.5)
+    assert PRESETS["dqfd-20"] == {"demo_episodes": 20, "demo_fraction": 0.25}
+    assert study.STUDY_CELLS[study.FINALIST]["demo_fraction"] == 0.25  # frozen at the value it was trained with
+    results = ROOT / "results"
+    cells = {name: values for name, values in study.grid(study.STUDY_CELLS, ("low", "middle", "high"),
+                                                          ("noisynet", "madqn")).items()
+             if (results / "study" / name).is_dir()}
+    assert len(cells) > 50
+    study.plan(cells, range(5), results / "study")  # raises "other settings" on a mismatch
+    for preset in PRESETS:
+        assert len(compare.comparison(preset, out=ROOT / compare.default_out(preset))) == 30
 
 
 def run_study(out: Path, *extra: str) -> subprocess.Popen:

@@ -64,18 +64,19 @@ def target_copies(pretrain_steps: int = 5000, target_period: int = 500, env_step
 
 
 # ----- Exercise 4: counting demonstration transitions ---------------------------------------------------------------
-def demo_counts(demo_episodes: int = 20, duration: int = 100, n_agents: int = 4, batch_size: int = 128,
-                demo_fraction: float = 0.25, pretrain_steps: int = 5000, env_steps: int = 20_000,
+def demo_counts(demo_episodes: int = 100, duration: int = 100, n_agents: int = 4, batch_size: int = 128,
+                demo_fraction: float = 0.5, pretrain_steps: int = 5000, env_steps: int = 20_000,
                 warmup_steps: int = 1000) -> dict:
     """What the demonstration buffer holds and how often its transitions are drawn, if no scripted episode crashes
     (every episode then lasts `duration` steps, and each step stores one transition per agent).
 
-    - transitions: 20 x 100 x 4 = 8,000 (the buffer's capacity is exactly this, so nothing is overwritten);
-    - a mixed minibatch takes its last round(0.25 x 128) = 32 rows from the demonstrations, 96 from the replay;
-    - pre-training draws 5,000 x 128 = 640,000 rows, 80 per demonstration transition on average;
+    - transitions: 100 x 100 x 4 = 40,000 (the buffer's capacity is exactly this, so nothing is overwritten);
+    - a mixed minibatch takes its last round(0.5 x 128) = 64 rows from the demonstrations, 64 from the replay;
+    - pre-training draws 5,000 x 128 = 640,000 rows, 16 per demonstration transition on average;
     - after the warm-up every env step makes one gradient step (from step warmup + 1 on, if the replay holds a
-      minibatch), each with 32 demonstration rows: (20,000 - 1,000) x 32 / 8,000 = 76 more per transition in a
-      run of 20,000 env steps. Every demonstration is seen about 150 times: the buffer is small and never changes.
+      minibatch), each with 64 demonstration rows: (20,000 - 1,000) x 64 / 40,000 = 30.4 more per transition in a
+      run of 20,000 env steps. Every demonstration is seen about 46 times. (The previous default, preset dqfd-20:
+      20 episodes, a quarter of each minibatch: 8,000 transitions, 32 rows, 80 + 76 = about 156 draws each.)
     """
     transitions = demo_episodes * duration * n_agents
     demo_rows = round(demo_fraction * batch_size)
