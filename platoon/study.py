@@ -354,7 +354,8 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, **values} for name, values 
 }.items()}
 # After the choice: the one cell of the screen that learned (the default setting until `CHOSEN`), trained for 500
 # and 1000 episodes (the budget), with r_f's weight w_f x 4 (cohesion), and with more of the demonstrations: half
-# or three quarters of every minibatch, 50 or 100 demonstration episodes instead of 20, or both.
+# or three quarters of every minibatch, 50 or 100 demonstration episodes instead of 20, or both; at high density,
+# where the second choice does not learn, 100 episodes with three quarters (does more imitation get there?).
 FINALIST = "default+dqfd+av-flags+supervisor"
 STUDY_CELLS |= {f"{FINALIST}+{name}": merge(STUDY_CELLS[FINALIST], values) for name, values in {
     "episodes-500": {"episodes": 500}, "episodes-1000": {"episodes": 1000},
@@ -363,6 +364,7 @@ STUDY_CELLS |= {f"{FINALIST}+{name}": merge(STUDY_CELLS[FINALIST], values) for n
     "demo-fraction-0.75": {"demo_fraction": 0.75}, "demos-50+demo-fraction-0.5": {"demo_episodes": 50, "demo_fraction": 0.5},
     "demos-50+demo-fraction-0.75": {"demo_episodes": 50, "demo_fraction": 0.75},
     "demos-100+demo-fraction-0.5": {"demo_episodes": 100, "demo_fraction": 0.5},
+    "demos-100+demo-fraction-0.75": {"demo_episodes": 100, "demo_fraction": 0.75},  # a high-density probe
 }.items()}
 # Issue 14's second choice, the default setting since (TrainConfig's demo_episodes and demo_fraction): no cell met the
 # whole target, and this one learns the most (docs/results.md, "The second choice").
