@@ -611,7 +611,7 @@ def test_05_demo_counts_against_the_buffers_and_a_run(monkeypatch):
                             env_config={**madqn.DEFAULT_ENV_CONFIG, "duration": 15})
     demos = madqn.demonstrations(cfg)
     assert not demos.terminated.any()  # the exercise's premise: no scripted episode crashed
-    counts = step05.demo_counts(2, 15, 4, 128, 0.25)
+    counts = step05.demo_counts(2, 15, 4, 128, cfg.demo_fraction)
     assert counts["transitions"] == len(demos) == demos.capacity
     _, is_demo = madqn.mixed_batch(demos, demos, madqn.TrainConfig(batch_size=128))
     assert (counts["demo_rows"], counts["replay_rows"]) == (int(is_demo.sum()), int((~is_demo).sum()))
@@ -628,8 +628,12 @@ def test_05_demo_counts_against_the_buffers_and_a_run(monkeypatch):
     monkeypatch.setattr(madqn, "demonstrations", counting)
     result = madqn.train(cfg, progress=False)
     steps = sum(r["steps"] for r in result["episodes"])
-    counts = step05.demo_counts(2, 15, 4, 16, 0.25, 7, steps, 10)
+    counts = step05.demo_counts(2, 15, 4, 16, cfg.demo_fraction, 7, steps, 10)
     assert sum(drawn[:7]) / len(demos) == pytest.approx(counts["pretrain_draws_per_transition"])
     assert sum(drawn[7:]) / len(demos) == pytest.approx(counts["training_draws_per_transition"]) and steps > 10
-    assert step05.demo_counts() == {"transitions": 8000, "demo_rows": 32, "replay_rows": 96,
-                                    "pretrain_draws_per_transition": 80.0, "training_draws_per_transition": 76.0}
+    # by hand, the default: 100 x 100 x 4; round(0.5 x 128); 5,000 x 128 / 40,000; (20,000 - 1,000) x 64 / 40,000
+    assert step05.demo_counts() == {"transitions": 40_000, "demo_rows": 64, "replay_rows": 64,
+                                    "pretrain_draws_per_transition": 16.0, "training_draws_per_transition": 30.4}
+    assert step05.demo_counts(20, demo_fraction=0.25) == {  # the previous default (preset dqfd-20)
+        "transitions": 8000, "demo_rows": 32, "replay_rows": 96, "pretrain_draws_per_transition": 80.0,
+        "training_draws_per_transition": 76.0}
