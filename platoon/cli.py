@@ -242,9 +242,12 @@ def main_study(argv: list[str] | None = None) -> int:
         except ImportError:
             parser.error("the sb3-dqn learner needs Stable-Baselines3 and SuperSuit: "
                          "pip install -r requirements-sb3.txt")
-    grid = study.grid({name: study.STUDY_CELLS[name] for name in names},
-                      pick(parser, args.densities, DENSITIES, "density", ["low"]),
-                      pick(parser, args.algos, ALGOS, "algo", ["madqn"] if sb3 else ["noisynet"]))
+    algos = pick(parser, args.algos, ALGOS, "algo", ["madqn"] if sb3 else ["noisynet"])
+    if args.densities is None and not sb3:  # low density, and every other density a cell has runs of
+        grid = study.whole_study({name: study.STUDY_CELLS[name] for name in names}, out, algos)
+    else:
+        grid = study.grid({name: study.STUDY_CELLS[name] for name in names},
+                          pick(parser, args.densities, DENSITIES, "density", ["low"]), algos)
     if sb3:  # SB3's DQN is ε-greedy: the madqn cells, named for their learner
         grid = {name.replace("-madqn-", "-sb3-dqn-", 1): v for name, v in grid.items() if v["algo"] == "madqn"}
     overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes else {})

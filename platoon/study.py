@@ -40,7 +40,7 @@ from pathlib import Path
 
 import torch
 
-from platoon.env import make_env
+from platoon.env import DENSITIES, make_env
 from platoon.madqn import (DEFAULT_ENV_CONFIG, EVAL_FIELDS, EVAL_METRICS, REFERENCE_POLICIES,  # noqa: F401
                            TrainConfig, evaluate, greedy_policy, load_network, merge, play, reference_policy,
                            summarise_episodes, train, untrained_network, with_defaults)
@@ -387,6 +387,14 @@ def grid(cells: dict[str, dict], densities=("low",), algos=("noisynet",)) -> dic
     return {f"{d}-{a}-{name}": {**values, "density": d, "algo": a}
             for name, values in cells.items() for d in densities for a in ([values["algo"]] if "algo" in values
                                                                              else algos)}
+
+
+def whole_study(cells: dict[str, dict], out: str | os.PathLike, algos=("noisynet",)) -> dict[str, dict]:
+    """The whole study's grid: every cell at low density (the screen's), and at every other density where the cell
+    has a run folder in `out` (the finalists at high density, a probe there)."""
+    grid_ = grid(cells, tuple(DENSITIES), algos)
+    return {name: values for name, values in grid_.items()
+            if values["density"] == "low" or (Path(out) / name).is_dir()}
 
 
 def summarise(runs: list[Run]) -> list[dict]:

@@ -410,6 +410,18 @@ def test_a_selection_prints_its_summary_without_rewriting_summary_md(tmp_path):
     assert (out / "summary.md").read_text() == "the whole study\n"
 
 
+def test_the_whole_study_is_every_cell_at_low_density_and_elsewhere_where_it_has_runs(tmp_path):
+    """summary.md covers the high-density finalists: a cell appears at another density once its folder exists."""
+    cells = {"a": {}, "b": {"algo": "madqn"}}
+    (tmp_path / "high-noisynet-a").mkdir()
+    (tmp_path / "middle-madqn-b").mkdir()
+    (tmp_path / "high-madqn-a").mkdir()  # an algo outside the study's: left out
+    assert sorted(study.whole_study(cells, tmp_path)) == ["high-noisynet-a", "low-madqn-b", "low-noisynet-a",
+                                                          "middle-madqn-b"]
+    assert study.whole_study(cells, tmp_path)["high-noisynet-a"] == {"density": "high", "algo": "noisynet"}
+    assert sorted(study.whole_study(cells, tmp_path / "none")) == ["low-madqn-b", "low-noisynet-a"]
+
+
 def test_the_whole_study_of_the_sb3_learner_is_its_reference_learner_cell(tmp_path):
     """Without --cells, `--learner sb3-dqn` means the reference-learner cell alone, and writes its own summary."""
     pytest.importorskip("stable_baselines3", reason="optional: pip install -r requirements-sb3.txt")
