@@ -194,7 +194,9 @@ def sweep_parser(prog: str, description: str, seeds: str, out: str) -> Parser:
     parser = Parser(prog=prog, description=description)
     parser.add_argument("--densities", default=None, help="comma-separated, of " + ", ".join(DENSITIES))
     parser.add_argument("--algos", default=None, help="comma-separated, of " + ", ".join(ALGOS))
-    parser.add_argument("--seeds", type=parse_seeds, default=parse_seeds(seeds), help=f"training seeds (default {seeds})")
+    parser.add_argument("--seeds", type=parse_seeds, default=None, help=f"training seeds (default {seeds}; study "
+                        "--report: every seed on disk)")
+    parser.set_defaults(default_seeds=parse_seeds(seeds))
     parser.add_argument("--episodes", type=int, default=None, help="training episodes of every run")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="TrainConfig fields applied to every run; an env_config merges into each run's")
@@ -252,6 +254,8 @@ def main_study(argv: list[str] | None = None) -> int:
         grid = {name.replace("-madqn-", "-sb3-dqn-", 1): v for name, v in grid.items() if v["algo"] == "madqn"}
     overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes else {})
     try:
+        if args.seeds is None:  # a sweep trains the default seeds; the report reads every seed on disk
+            args.seeds = (args.report and study.seeds_on_disk(grid, out)) or args.default_seeds
         runs = study.plan(grid, args.seeds, out, overrides, args.learner)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
@@ -291,7 +295,8 @@ def main_compare(argv: list[str] | None = None) -> int:
                           "(resumable: run it again to go on), then the report: Table 2, Fig. 4, the held-out "
                           "metrics, the verdict, Fig. 5.", "0-4", "results/compare[-<preset>]")
     parser.add_argument("--preset", choices=list(PRESETS), default="default",
-                        help="the setting compared (paper: the paper-literal one)")
+                        help="the setting compared (paper: the paper-literal one; dqfd-20: the default before "
+                             "issue 14's second choice)")
     parser.add_argument("--figures", type=Path, default=None,
                         help="where the report goes (default figures/, or figures/<preset>/)")
     parser.add_argument("--no-gif", action="store_true", help="skip the animated Fig. 5 (faster report)")
@@ -301,7 +306,8 @@ def main_compare(argv: list[str] | None = None) -> int:
     overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes else {})
     try:
         runs = compare.comparison(args.preset, pick(parser, args.densities, DENSITIES, "density", DENSITIES),
-                                  pick(parser, args.algos, ALGOS, "algo", ALGOS), args.seeds, out, overrides)
+                                  pick(parser, args.algos, ALGOS, "algo", ALGOS),
+                                  args.default_seeds if args.seeds is None else args.seeds, out, overrides)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
     if args.report and not any(study.is_done(r) for r in runs):

@@ -397,6 +397,12 @@ def whole_study(cells: dict[str, dict], out: str | os.PathLike, algos=("noisynet
             if values["density"] == "low" or (Path(out) / name).is_dir()}
 
 
+def seeds_on_disk(cells: dict[str, dict], out: str | os.PathLike) -> list[int]:
+    """Every training seed with a run folder (`<out>/<cell>/seed<k>/`) of any of the cells, in order."""
+    found = {int(p.name[4:]) for name in cells for p in (Path(out) / name).glob("seed*") if p.name[4:].isdigit()}
+    return sorted(found)
+
+
 def summarise(runs: list[Run]) -> list[dict]:
     """Per cell, over its finished seeds: median and 95% percentile-bootstrap CI of each metric, wall time."""
     import numpy as np

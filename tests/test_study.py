@@ -422,6 +422,26 @@ def test_the_whole_study_is_every_cell_at_low_density_and_elsewhere_where_it_has
     assert sorted(study.whole_study(cells, tmp_path / "none")) == ["low-madqn-b", "low-noisynet-a"]
 
 
+def test_the_report_reads_every_seed_on_disk_unless_told_which(tmp_path):
+    """`study --report` without --seeds summarises every finished seed (the finalists' 5, the screen's 3); a sweep
+    without --seeds trains the default seeds 0-2."""
+    (tmp_path / "low-noisynet-a" / "seed4").mkdir(parents=True)
+    (tmp_path / "low-noisynet-a" / "seed1").mkdir()
+    (tmp_path / "high-noisynet-a" / "seed7").mkdir(parents=True)  # a cell outside the grid: not counted
+    (tmp_path / "low-noisynet-a" / "seedling").mkdir()
+    assert study.seeds_on_disk({"low-noisynet-a": {}, "low-noisynet-b": {}}, tmp_path) == [1, 4]
+    assert study.seeds_on_disk({"low-noisynet-b": {}}, tmp_path) == []
+    out = tmp_path / "o"
+    command = [sys.executable, "-m", "platoon", "study", "--cells", "today", "--out", str(out), "--workers", "1"]
+    trained = subprocess.run(command + ["--seeds", "3", *TINY_ARGS], cwd=ROOT, capture_output=True, text=True,
+                             timeout=300)
+    assert trained.returncode == 0, trained.stderr
+    proc = subprocess.run(command + ["--report", *TINY_ARGS], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert any(line.startswith("| low-noisynet-today | 1 |") for line in proc.stdout.splitlines())  # seed 3's run
+    assert sorted(p.name for p in (out / "low-noisynet-today").iterdir()) == ["seed3"]  # nothing else trained
+
+
 def test_the_whole_study_of_the_sb3_learner_is_its_reference_learner_cell(tmp_path):
     """Without --cells, `--learner sb3-dqn` means the reference-learner cell alone, and writes its own summary."""
     pytest.importorskip("stable_baselines3", reason="optional: pip install -r requirements-sb3.txt")
