@@ -65,8 +65,9 @@ class Run:
 def _comparable(config: dict) -> dict:
     """The settings that make two runs the same run: all but the budget, and the DQfD fields of a run without
     demonstrations (they do nothing there)."""
-    unused = {k for k in config if k.startswith("demo_") and k != "demo_episodes"} if not config["demo_episodes"] else set()
-    return {k: v for k, v in json.loads(json.dumps(config)).items() if k != "episodes" and k not in unused}
+    config = json.loads(json.dumps(config))
+    unused = set() if config["demo_episodes"] else {k for k in config if k.startswith("demo_")} - {"demo_episodes"}
+    return {k: v for k, v in config.items() if k != "episodes" and k not in unused}
 
 
 def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict | None = None,
@@ -361,7 +362,8 @@ STUDY_CELLS |= {f"{FINALIST}+{name}": merge(STUDY_CELLS[FINALIST], values) for n
     "episodes-500": {"episodes": 500}, "episodes-1000": {"episodes": 1000},
     "rf-x4": {"env_config": {"reward": {"penalty_only": True, "weights": [200.0, 1.0, 4.0, 20.0]}}},
     "demo-fraction-0.5": {"demo_fraction": 0.5}, "demos-50": {"demo_episodes": 50},
-    "demo-fraction-0.75": {"demo_fraction": 0.75}, "demos-50+demo-fraction-0.5": {"demo_episodes": 50, "demo_fraction": 0.5},
+    "demo-fraction-0.75": {"demo_fraction": 0.75},
+    "demos-50+demo-fraction-0.5": {"demo_episodes": 50, "demo_fraction": 0.5},
     "demos-50+demo-fraction-0.75": {"demo_episodes": 50, "demo_fraction": 0.75},
     "demos-100+demo-fraction-0.5": {"demo_episodes": 100, "demo_fraction": 0.5},
     "demos-100+demo-fraction-0.75": {"demo_episodes": 100, "demo_fraction": 0.75},  # a high-density probe
@@ -392,8 +394,7 @@ def grid(cells: dict[str, dict], densities=("low",), algos=("noisynet",)) -> dic
 def whole_study(cells: dict[str, dict], out: str | os.PathLike, algos=("noisynet",)) -> dict[str, dict]:
     """The whole study's grid: every cell at low density (the screen's), and at every other density where the cell
     has a run folder in `out` (the finalists at high density, a probe there)."""
-    grid_ = grid(cells, tuple(DENSITIES), algos)
-    return {name: values for name, values in grid_.items()
+    return {name: values for name, values in grid(cells, tuple(DENSITIES), algos).items()
             if values["density"] == "low" or (Path(out) / name).is_dir()}
 
 

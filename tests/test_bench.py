@@ -12,7 +12,8 @@ from platoon.noisy import NoisyLinear
 
 ROOT = Path(__file__).resolve().parents[1]
 ACTING_STUDY = ROOT / "results" / "acting-study"  # committed, run by the former loop of `bench acting --learning`
-TINY = dict(demo_episodes=20, demo_pretrain_steps=2, warmup_steps=5, batch_size=8, checkpoint_every=1, env_config={"duration": 4})  # as tests/test_study.py
+TINY = dict(demo_episodes=20, demo_pretrain_steps=2,
+            warmup_steps=5, batch_size=8, checkpoint_every=1, env_config={"duration": 4})  # as tests/test_study.py
 
 
 def files(folder: Path) -> dict:

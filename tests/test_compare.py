@@ -15,8 +15,10 @@ from platoon import compare, study
 from platoon.madqn import DEFAULT_ENV_CONFIG, PRESETS
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = dict(demo_episodes=20, demo_pretrain_steps=2, episodes=5, warmup_steps=5, batch_size=8, eval_every=1, checkpoint_every=1, env_config={"duration": 4})
-TINY_ARGS = ["--episodes", "5", "--set", "demo_episodes=20", "warmup_steps=5", "batch_size=8", "eval_every=1", "checkpoint_every=1",
+TINY = dict(demo_episodes=20, demo_pretrain_steps=2,
+            episodes=5, warmup_steps=5, batch_size=8, eval_every=1, checkpoint_every=1, env_config={"duration": 4})
+TINY_ARGS = ["--episodes", "5", "--set", "demo_episodes=20",
+             "warmup_steps=5", "batch_size=8", "eval_every=1", "checkpoint_every=1",
              'env_config={"duration": 4}']
 
 

@@ -13,7 +13,8 @@ from platoon.madqn import CheckpointError, QNetwork, TrainConfig, epsilon, td_ta
 from platoon.noisy import NoisyLinear, reset_noise
 from platoon.replay import Batch
 
-TINY = dict(demo_episodes=20, demo_pretrain_steps=2, episodes=4, warmup_steps=20, batch_size=16, buffer_capacity=1_000, target_period=7, eval_every=2,
+TINY = dict(demo_episodes=20, demo_pretrain_steps=2,
+            episodes=4, warmup_steps=20, batch_size=16, buffer_capacity=1_000, target_period=7, eval_every=2,
             eval_seeds=(100,), checkpoint_every=2, env_config={"duration": 10})
 
 
