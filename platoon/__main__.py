@@ -10,6 +10,7 @@ Each command is the `main(argv)` of the module that owns it, so every module sta
     evaluate        greedy evaluation of a checkpoint, the scripted platoon or a random policy (platoon.cli)
     study           step 6: train every study cell x seed in parallel (resumable), summarise (platoon.study)
     diagnose        step 6: a trained network's Q-values in canonical scenes, its action gaps (platoon.diagnostics)
+    explore         the exploration screen: sigma0 and the epsilon schedule, tuned equally (platoon.study)
     compare         step 7: NoisyNet-MADQN vs MADQN at three densities, then its report (platoon.compare)
 """
 from __future__ import annotations
@@ -25,6 +26,7 @@ COMMANDS = {
     "study": ("platoon.cli", "main_study"),
     "diagnose": ("platoon.cli", "main_diagnose"),
     "compare": ("platoon.cli", "main_compare"),
+    "explore": ("platoon.cli", "main_explore"),
 }
 
 

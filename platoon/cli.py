@@ -319,5 +319,26 @@ def main_compare(argv: list[str] | None = None) -> int:
     return 0
 
 
+def main_explore(argv: list[str] | None = None) -> int:
+    """``python -m platoon explore [--seeds 0-4] [--workers N] [--out DIR] [--report]``: the exploration screen."""
+    from platoon import study
+
+    parser = sweep_parser("python -m platoon explore", "The exploration screen: sigma0 for NoisyNet-MADQN and the "
+                          "epsilon schedule for MADQN, paper-literal and default setting, low and high density "
+                          "(resumable: run it again to go on), then the choice rule's scores.", "0-4",
+                          "results/exploration")
+    args = parser.parse_args(argv)
+    out = args.out or Path("results/exploration")
+    seeds = args.default_seeds if args.seeds is None else args.seeds
+    try:
+        runs = study.plan(study.exploration_cells(), seeds, out)
+    except (KeyError, ValueError, TypeError) as err:
+        parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
+    if not args.report:
+        study.sweep(runs, args.workers, args.backend, args.address)
+    print(study.format_exploration(study.choose_exploration(out, seeds)))
+    return 0
+
+
 if __name__ == "__main__":
     sys.exit(main_train())

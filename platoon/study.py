@@ -736,3 +736,98 @@ def plot_frontier(checks: dict[str, tuple[int, dict]], path: str | os.PathLike, 
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+# ----- the exploration screen: σ0 for NoisyNet-MADQN, the ε schedule for MADQN, tuned equally ------------------
+# Three values per algorithm, in the paper-literal and the default setting, at low and high density, training seeds
+# 0-4, held-out scenes FINAL_EVAL_SEEDS. The current value's runs are the committed comparisons' seeds 0-4
+# (results/compare, results/compare-paper), so they are not trained again. A screen only chooses: its runs are
+# never reported as results.
+SCREEN_SETTINGS = {"default": "results/compare", "paper": "results/compare-paper"}  # setting -> its comparison
+SCREEN_DENSITIES = ("low", "high")
+EXPLORATION = {  # algo -> {value name: TrainConfig fields}, from less exploration to more
+    "noisynet": {"sigma0-0.1": {"sigma0": 0.1}, "sigma0-0.25": {"sigma0": 0.25}, "sigma0-0.5": {"sigma0": 0.5}},
+    "madqn": {"eps-0.01-100": {"eps_end": 0.01, "eps_decay_episodes": 100},
+              "eps-0.05-100": {"eps_end": 0.05, "eps_decay_episodes": 100},
+              "eps-0.1-100": {"eps_end": 0.1, "eps_decay_episodes": 100}},
+}
+CURRENT = {"noisynet": "sigma0-0.5", "madqn": "eps-0.05-100"}  # TrainConfig's values, the comparisons' runs
+# If a choice is at an edge of its grid, both algorithms' grids of that setting grow one step past that side.
+EXTENSION = {"less": {"noisynet": ("sigma0-0.05", {"sigma0": 0.05}),
+                      "madqn": ("eps-0.005-100", {"eps_end": 0.005, "eps_decay_episodes": 100})},
+             "more": {"noisynet": ("sigma0-1", {"sigma0": 1.0}),
+                      "madqn": ("eps-0.2-100", {"eps_end": 0.2, "eps_decay_episodes": 100})}}
+
+
+def exploration_cells(values: dict[str, dict[str, dict]] = EXPLORATION) -> dict[str, dict]:
+    """The screen's cells to train, `<setting>/<density>/<algo>/<value>`, without the current values (their runs
+    are the comparisons')."""
+    from platoon.madqn import PRESETS
+
+    return {f"{s}/{d}/{a}/{name}": merge(PRESETS[s], {"density": d, "algo": a, **fields})
+            for s in SCREEN_SETTINGS for d in SCREEN_DENSITIES for a, grid_ in values.items()
+            for name, fields in grid_.items() if name != CURRENT[a]}
+
+
+def screen_folder(setting: str, density: str, algo: str, value: str, out: str | os.PathLike) -> Path:
+    """Where one screen value's seeds live: its comparison's folder for the current value, else `out`'s."""
+    if value == CURRENT[algo]:
+        return Path(SCREEN_SETTINGS[setting]) / density / algo
+    return Path(out) / setting / density / algo / value
+
+
+def choose_exploration(out: str | os.PathLike = "results/exploration", seeds=range(5),
+                       values: dict[str, dict[str, dict]] = EXPLORATION) -> dict[tuple[str, str], dict]:
+    """The screen's choice rule, stated before its runs. For each (setting, algo): the value with the highest mean,
+    over low and high density, of the per-seed mean over scenes of (learner - the best constant platoon of the
+    scene); a tie goes to the current value. -> {(setting, algo): {"scores": {value: score or None if a seed is
+    missing}, "chosen": value or None (not every score known), "edge": "less" | "more" | None}}; "edge" says the
+    chosen value is at that end of the grid, so both algorithms' grids of the setting grow one step (EXTENSION)."""
+    import numpy as np
+
+    choice = {}
+    for setting, compare_out in SCREEN_SETTINGS.items():
+        refs = read_references(compare_out)
+        for algo, grid_ in values.items():
+            scores = {}
+            for value in grid_:
+                per_density = []
+                for density in SCREEN_DENSITIES:
+                    folder = screen_folder(setting, density, algo, value, out)
+                    files = [folder / f"seed{k}" / "final_eval.json" for k in seeds]
+                    if density not in refs or not all(f.exists() for f in files):
+                        break
+                    constant = refs[density][best_constant(refs[density])]["mean_return"]
+                    per_density.append(np.mean([json.loads(f.read_text())["mean_return"] - constant for f in files]))
+                scores[value] = float(np.mean(per_density)) if len(per_density) == len(SCREEN_DENSITIES) else None
+            chosen = edge = None
+            if all(s is not None for s in scores.values()):
+                best = max(scores.values())
+                tied = [v for v, s in scores.items() if s == best]
+                chosen = CURRENT[algo] if CURRENT[algo] in tied else tied[0]
+                order = list(grid_)
+                edge = "less" if chosen == order[0] else "more" if chosen == order[-1] else None
+            choice[setting, algo] = {"scores": scores, "chosen": chosen, "edge": edge}
+    return choice
+
+
+def extended_exploration(choice: dict[tuple[str, str], dict], values=EXPLORATION) -> dict[str, dict]:
+    """The grids of every setting where a choice fell on an edge, grown by EXTENSION on that side for both
+    algorithms -> {setting: {algo: {value: fields}}} (settings with no edge choice are left out)."""
+    grown = {}
+    for (setting, _), c in choice.items():
+        if c["edge"]:
+            grids = grown.setdefault(setting, {a: dict(v) for a, v in values.items()})
+            for algo, (name, fields) in EXTENSION[c["edge"]].items():
+                grids[algo] = ({name: fields, **grids[algo]} if c["edge"] == "less" else {**grids[algo], name: fields})
+    return grown
+
+
+def format_exploration(choice: dict[tuple[str, str], dict]) -> str:
+    """The screen's scores as a markdown table: one row per (setting, algo), the chosen value marked."""
+    lines = ["| setting | algo | " + " | ".join(["value: mean over low, high of (learner - best constant)"]) +
+             " | chosen | at an edge |", "|---|---|---|---|---|"]
+    for (setting, algo), c in choice.items():
+        scores = ", ".join(f"{v} {'not run yet' if s is None else f'{s:+.1f}'}" for v, s in c["scores"].items())
+        lines.append(f"| {setting} | {algo} | {scores} | {c['chosen'] or 'not yet'} | {c['edge'] or 'no'} |")
+    return "\n".join(lines)

@@ -490,3 +490,49 @@ def test_sb3_dqn_learner_writes_a_run_in_the_study_layout(tmp_path):
     with pytest.raises(ValueError, match="unknown learner"):
         study.plan({"a": {}}, [0], tmp_path / "x", tiny, learner="ppo")
     assert not (tmp_path / "x").exists()
+
+
+def _screen_files(root: Path, returns: dict) -> None:
+    """final_eval.json files of a screen: {(folder, ...): [return per seed]} under `root`."""
+    for parts, values in returns.items():
+        for k, r in enumerate(values):
+            (root.joinpath(*parts) / f"seed{k}").mkdir(parents=True, exist_ok=True)
+            (root.joinpath(*parts) / f"seed{k}" / "final_eval.json").write_text(json.dumps({"mean_return": r}))
+
+
+def test_exploration_choice_rule_by_hand(tmp_path, monkeypatch):
+    compare_out, out = tmp_path / "compare", tmp_path / "exploration"
+    monkeypatch.setattr(study, "SCREEN_SETTINGS", {"default": str(compare_out)})
+    compare_out.mkdir()
+    (compare_out / "references.json").write_text(json.dumps({  # best constant: 20 at low, 5 at high
+        "low": {"policies": {"constant:IDLE": {"mean_return": 10.0}, "constant:FASTER": {"mean_return": 20.0},
+                             "scripted": {"mean_return": 99.0}}},
+        "high": {"policies": {"constant:IDLE": {"mean_return": 5.0}, "scripted": {"mean_return": 99.0}}}}))
+    _screen_files(compare_out, {("low", "noisynet"): [30, 32], ("high", "noisynet"): [15, 15],      # current: 10.5
+                                ("low", "madqn"): [20, 20], ("high", "madqn"): [5, 5]})             # current: 0
+    _screen_files(out / "default", {
+        ("low", "noisynet", "sigma0-0.25"): [40, 40], ("high", "noisynet", "sigma0-0.25"): [5, 6],   # (20 + 0.5) / 2
+        ("low", "noisynet", "sigma0-0.1"): [22, 24], ("high", "noisynet", "sigma0-0.1"): [6, 6],     # (3 + 1) / 2
+        ("low", "madqn", "eps-0.01-100"): [21, 19], ("high", "madqn", "eps-0.01-100"): [5, 5],       # 0: a tie
+        ("low", "madqn", "eps-0.1-100"): [18, 20], ("high", "madqn", "eps-0.1-100"): [4, 4]})        # -1
+    choice = study.choose_exploration(out, seeds=range(2))
+    assert choice["default", "noisynet"]["scores"] == {"sigma0-0.1": 2.0, "sigma0-0.25": 10.25, "sigma0-0.5": 10.5}
+    assert choice["default", "noisynet"]["chosen"] == "sigma0-0.5" and choice["default", "noisynet"]["edge"] == "more"
+    assert choice["default", "madqn"]["scores"] == {"eps-0.01-100": 0.0, "eps-0.05-100": 0.0, "eps-0.1-100": -1.0}
+    assert choice["default", "madqn"]["chosen"] == "eps-0.05-100" and choice["default", "madqn"]["edge"] is None
+    grown = study.extended_exploration(choice)["default"]  # an edge choice grows both grids on that side
+    assert list(grown["noisynet"]) == ["sigma0-0.1", "sigma0-0.25", "sigma0-0.5", "sigma0-1"]
+    assert list(grown["madqn"]) == ["eps-0.01-100", "eps-0.05-100", "eps-0.1-100", "eps-0.2-100"]
+    (out / "default" / "high" / "madqn" / "eps-0.1-100" / "seed1" / "final_eval.json").unlink()
+    choice = study.choose_exploration(out, seeds=range(2))
+    assert choice["default", "madqn"]["scores"]["eps-0.1-100"] is None and choice["default", "madqn"]["chosen"] is None
+    assert "not run yet" in study.format_exploration(choice)
+
+
+def test_the_exploration_screen_trains_only_the_values_that_are_not_the_comparisons():
+    cells = study.exploration_cells()
+    assert len(cells) == 2 * 2 * 2 * 2  # settings x densities x algos x the two new values
+    assert cells["paper/high/noisynet/sigma0-0.1"]["sigma0"] == 0.1
+    assert cells["paper/high/noisynet/sigma0-0.1"]["demo_episodes"] == 0
+    assert cells["default/low/madqn/eps-0.01-100"]["eps_end"] == 0.01
+    assert not any(name.endswith(("sigma0-0.5", "eps-0.05-100")) for name in cells)
