@@ -5,12 +5,10 @@
     noise   reset_noise() + forward, factorised vs independent noise (step 1; the paper's §2.2 reason for
             factorised noise)
     env     env steps/s with the numpy vs highway-env observation, and where a step's time goes (step 3)
-    train   a training run's wall time vs the same env steps with random actions, with the per-step breakdown
-            (step 5)
+    train   Alg. 1's loop vs the same env steps with random actions, with the per-step breakdown; the
+            demonstrations and pre-training (step 5b) reported apart (step 5)
     learn   a gradient step's parts, and what torch.compile or fewer tensor operations would save (step 5)
-    acting  each agent's own noise sample agent by agent or in one pass: the time of both, and with
-            --learning SEEDS whether the one pass learns as well (training runs of both on the sweep runner of
-            platoon.study, Fisher's exact test)
+    acting  each agent's own noise sample agent by agent or in one pass: the time of both (step 5)
 
 These machines are shared and noisy: every figure that is compared is measured inside one run (alternating
 where possible), and the minimum or best of several repeats is kept.
@@ -26,7 +24,6 @@ import pstats
 import sys
 import time
 import timeit
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -35,10 +32,11 @@ from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
-from platoon import study
-from platoon.cli import Parser, parse_seeds, workers_count
+from platoon.cli import Parser
 from platoon.env import ACTIONS, DENSITIES, FastKinematicObservation, PlatoonOvertakingEnv, make_env
-from platoon.madqn import ALGOS, TRAIN_SEED_BASE, QNetwork, TrainConfig, act, learn, td_target, train
+from platoon.evaluation import training_seeds
+from platoon.madqn import ALGOS, QNetwork, TrainConfig, act, learn, td_target, train
+from platoon.runs import PRESETS, merge
 from platoon.noisy import NoisyLinear, _check_size, reset_noise
 from platoon.replay import Batch
 
@@ -222,186 +220,88 @@ def bench_env(argv: list[str] | None = None) -> int:
 
 # ----- step 5: what training costs on top of the environment ------------------------------------------------
 def bench_train(argv: list[str] | None = None) -> int:
-    """``python -m platoon bench train``: a training run's wall time vs the same env steps with random actions."""
+    """``python -m platoon bench train``: Alg. 1's loop vs the same env steps with random actions; the
+    demonstrations and pre-training (DQfD, step 5b) and the periodic evaluations on lines of their own."""
     parser = argparse.ArgumentParser(prog="python -m platoon bench train", description=bench_train.__doc__)
     parser.add_argument("--algo", choices=ALGOS, default="noisynet")
     parser.add_argument("--density", choices=list(DENSITIES), default="low")
     parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--preset", choices=list(PRESETS), default="default")
     args = parser.parse_args(argv)
-    # env_config {}: make_env's own scene, the paper's, as when the figures of docs/benchmarks.md were measured
-    config = TrainConfig(algo=args.algo, density=args.density, episodes=args.episodes, eval_every=0, env_config={})
+    config = TrainConfig.from_dict(merge(PRESETS[args.preset], {"algo": args.algo, "density": args.density,
+                                                                "episodes": args.episodes}))
     start = time.perf_counter()
     result = train(config, out_dir=None, progress=False)
-    t_train = time.perf_counter() - start
-    steps = sum(row["steps"] for row in result["episodes"])
-    # the same number of env steps, same episode seeds, uniformly random actions, nothing learned
-    env, rng = make_env(config.density, **config.env_config), np.random.default_rng(0)
-    done_steps, start = 0, time.perf_counter()
-    for seed in range(10**9):
-        env.reset(seed=TRAIN_SEED_BASE + seed)
-        while done_steps < steps:
-            _, _, terminated, truncated, _ = env.step(rng.integers(0, len(ACTIONS), env.config["controlled_vehicles"]))
-            done_steps += 1
-            if terminated or truncated:
-                break
-        if done_steps >= steps:
-            break
-    t_env = time.perf_counter() - start
-    print(f"{args.algo}, density {args.density}, {args.episodes} episodes = {steps} env steps "
-          f"({result['episodes'][-1]['steps']} in the last episode), torch threads {config.torch_threads}")
-    print(f"  training run (act + replay + one gradient step per env step): {t_train:7.1f} s "
-          f"({steps / t_train:6.1f} steps/s)")
-    print(f"  the env alone, random actions, same number of steps:          {t_env:7.1f} s "
-          f"({steps / t_env:6.1f} steps/s)")
-    print(f"  ratio training / env alone: {t_train / t_env:.2f}x")
+    t_total = time.perf_counter() - start
     sec = result["seconds"]
-    rest = t_train - sum(sec.values())
-    print(f"  inside the training run, per env step (learning from step {config.warmup_steps}): " + ", ".join(
-        f"{k} {v / steps * 1e3:.2f} ms" for k, v in (*sec.items(), ("the rest", rest)) if k != "evaluate"))
+    t_loop = t_total - sec["demonstrations"] - sec["pretrain"] - sec["evaluate"]  # Alg. 1's loop alone
+    steps = sum(row["steps"] for row in result["episodes"])
+    # the same env steps (the same episode seeds, cut where the training episodes ended), random actions
+    env, rng = make_env(config.density, **config.env_config), np.random.default_rng(0)
+    start = time.perf_counter()
+    for seed, length in zip(training_seeds(config.seed, config.episodes), (r["steps"] for r in result["episodes"])):
+        env.reset(seed=seed)
+        for _ in range(length):
+            _, _, terminated, truncated, _ = env.step(rng.integers(0, len(ACTIONS), env.config["controlled_vehicles"]))
+            if terminated or truncated:
+                env.reset(seed=seed)
+    t_env = time.perf_counter() - start
+    print(f"{args.algo}, density {args.density}, preset {args.preset}, {args.episodes} episodes = {steps} env steps, "
+          f"torch threads {config.torch_threads}")
+    print(f"  Alg. 1's loop (act + env + replay + one gradient step per env step): {t_loop:7.1f} s "
+          f"({steps / t_loop:6.1f} steps/s)")
+    print(f"  the env alone, random actions, the same {steps} steps:                {t_env:7.1f} s "
+          f"({steps / t_env:6.1f} steps/s)")
+    print(f"  ratio loop / env alone: {t_loop / t_env:.2f}x (target: at most 1.6x)")
+    print(f"  before the loop: {config.demo_episodes} demonstration episodes {sec['demonstrations']:.1f} s, "
+          f"{config.demo_pretrain_steps if config.demo_episodes else 0} pre-training steps {sec['pretrain']:.1f} s; "
+          f"periodic evaluations {sec['evaluate']:.1f} s")
+    rest = t_loop - sum(sec[k] for k in ("act", "env", "learn", "diagnostics"))
+    print("  inside the loop, per env step: " + ", ".join(
+        f"{k} {v / steps * 1e3:.2f} ms" for k, v in (*((k, sec[k]) for k in ("act", "env", "learn", "diagnostics")),
+                                                     ("the rest", rest))))
     return 0
 
 
-# ----- step 5: acting agent by agent or in one pass, and does the one pass learn as well? -------------------
-VARIANTS = ("loop", "batched")
+# ----- step 5: acting agent by agent or in one pass ---------------------------------------------------------
+def act_agent_by_agent(q_net: QNetwork, obs: np.ndarray, noise: torch.Generator) -> np.ndarray:
+    """What `madqn.act` does for NoisyNet in one pass, agent by agent: resample the layers' ε, one forward pass
+    each. obs (n_agents, V, 5) -> (n_agents,) int64."""
+    x, actions = torch.as_tensor(obs), []
+    for i in range(len(obs)):
+        reset_noise(q_net, noise)
+        actions.append(int(q_net(x[i : i + 1]).argmax()))
+    return np.array(actions, dtype=np.int64)
 
 
 def time_acting(repeats: int = 7, calls: int = 300, seed: int = 0) -> dict:
-    """Seconds per `act` call (4 agents) of each per_agent_noise variant, alternating; min over repeats."""
-    q_net, noise = QNetwork(), torch.Generator().manual_seed(seed)
+    """Seconds per call for 4 agents, agent by agent ("loop") and `madqn.act` ("batched"), alternating; min over
+    repeats."""
+    q_net, noise, config = QNetwork(), torch.Generator().manual_seed(seed), TrainConfig()
     obs = np.random.default_rng(seed).random((4, 5, 5)).astype(np.float32)  # (n_agents, V, 5)
-    configs = {v: TrainConfig(per_agent_noise=v) for v in VARIANTS}
-    best = dict.fromkeys(VARIANTS, math.inf)
-    for _ in range(repeats):
-        for variant, config in configs.items():
-            start = time.perf_counter()
-            for _ in range(calls):
-                act(q_net, obs, config, 0, None, noise)
-            best[variant] = min(best[variant], (time.perf_counter() - start) / calls)
+    variants = {"loop": lambda: act_agent_by_agent(q_net, obs, noise),
+                "batched": lambda: act(q_net, obs, config, 0, None, noise)}
+    best = dict.fromkeys(variants, math.inf)
+    with torch.no_grad():
+        for _ in range(repeats):
+            for variant, fn in variants.items():
+                start = time.perf_counter()
+                for _ in range(calls):
+                    fn()
+                best[variant] = min(best[variant], (time.perf_counter() - start) / calls)
     return best
 
 
-# The acting study's runs are sweep-runner runs (platoon.study): one cell per variant, `<out>/<variant>/seed<k>/`.
-ACTING_CELL = {"eval_every": 0, "demo_episodes": 0, "env_config": {}}  # the paper's scene and Alg. 1, as results/acting-study was run
-
-
-def acting_runs(seeds, out: str | Path, episodes: int = 200, overrides: dict | None = None) -> list[study.Run]:
-    """Both variants on the same training seeds, planned by `study.plan` (every input checked, nothing written)."""
-    cells = {v: {**ACTING_CELL, "per_agent_noise": v, "episodes": episodes} for v in VARIANTS}
-    return study.plan(cells, seeds, out, overrides)
-
-
-def held_out_seeds(runs: list[study.Run]) -> list[int]:
-    """The env seeds every run is (or, unfinished, will be) evaluated on; one set for all, else ValueError.
-
-    The sweep runner evaluates on study.FINAL_EVAL_SEEDS; runs of the former loop of this bench (the committed
-    results/acting-study) were evaluated on 100-119 and are read back as they are, so the two must not mix."""
-    seen = {tuple(study.final_eval(r)["eval_seeds"]) if study.is_done(r) else study.FINAL_EVAL_SEEDS for r in runs}
-    if len(seen) > 1:
-        ranges = " and ".join(sorted(f"{s[0]}-{s[-1]}" for s in seen))
-        raise ValueError(f"{runs[0].folder.parent.parent} holds runs evaluated on other held-out seeds than new runs "
-                         f"get ({ranges}); use another --out folder")
-    return list(seen.pop())
-
-
-def acting_study(runs: list[study.Run], workers: int = 2, progress: bool = True, survive_crash_share: float = 0.8,
-                 survive_collision_rate: float = 0.2) -> dict:
-    """Train the unfinished runs of `acting_runs` (`study.sweep`: resumable, finished runs are read back), then the
-    share of runs that learn to survive per variant, by Fisher's exact test.
-
-    A run "learns to survive" in training when at most `survive_crash_share` of its episodes crash (160 of 200:
-    the criterion of the earlier 2-of-12 finding), and in evaluation when its greedy collision rate on the held-out
-    seeds is at most `survive_collision_rate`.
-    """
-    from scipy.stats import bootstrap, fisher_exact, mannwhitneyu
-
-    eval_seeds = held_out_seeds(runs)
-    study.sweep(runs, workers, progress=progress)
-    finals = [(run, study.final_eval(run)) for run in runs]
-    summary = {"eval_seeds": eval_seeds}
-    for variant in VARIANTS:
-        mine = [(run, r) for run, r in finals if run.cell == variant]
-        summary[variant] = {
-            "runs": len(mine),
-            "survive_training": sum(r["training_crashes"] <= survive_crash_share * run.config.episodes
-                                    for run, r in mine),
-            "survive_eval": sum(r["collision_rate"] <= survive_collision_rate for _, r in mine),
-            "collision_rate": float(np.mean([r["collision_rate"] for _, r in mine])),
-            "mean_return": float(np.mean([r["mean_return"] for _, r in mine])),
-        }
-    values = {v: {k: np.array([r[k] for run, r in finals if run.cell == v]) for k in ("collision_rate", "mean_return")}
-              for v in VARIANTS}
-    for v in VARIANTS:  # percentile bootstrap over runs of the mean
-        for k in ("collision_rate", "mean_return"):
-            ci = bootstrap((values[v][k],), np.mean, method="percentile", random_state=0).confidence_interval
-            summary[v][f"{k}_ci"] = (float(ci.low), float(ci.high))
-    diff = lambda a, b: np.mean(b) - np.mean(a)  # noqa: E731  (batched - loop)
-    ci = bootstrap((values["loop"]["collision_rate"], values["batched"]["collision_rate"]), diff,
-                   method="percentile", random_state=0).confidence_interval
-    summary["collision_rate_difference"] = {
-        "mean": float(diff(values["loop"]["collision_rate"], values["batched"]["collision_rate"])),
-        "ci": (float(ci.low), float(ci.high))}
-    crashes = {v: [r["training_crashes"] for run, r in finals if run.cell == v] for v in VARIANTS}
-    summary["training_crashes"] = {"median": {v: float(np.median(c)) for v, c in crashes.items()},
-                                   "mannwhitney_p": float(mannwhitneyu(crashes["loop"], crashes["batched"]).pvalue)}
-    for key in ("survive_training", "survive_eval"):
-        table = [[summary[v][key], summary[v]["runs"] - summary[v][key]] for v in VARIANTS]
-        summary[f"fisher_p_{key}"] = float(fisher_exact(table).pvalue)
-    summary["runs_detail"] = [r | {"variant": run.cell} for run, r in finals]
-    return summary
-
-
-def format_acting(s: dict, runs: list[study.Run]) -> str:
-    """The acting study's summary (acting_study) as its text: the table of both variants and the tests."""
-    config, seeds, held_out = runs[0].config, [r.seed for r in runs], s["eval_seeds"]
-    lines = [f"NoisyNet-MADQN, density {config.density}, "
-             f"{config.episodes} episodes, training seeds {seeds[0]}-{seeds[-1]}; greedy evaluation on held-out seeds "
-             f"{held_out[0]}-{held_out[-1]}", "",
-             "| acting | runs | survive training (<= 80% of episodes crash) | survive evaluation (collision rate "
-             "<= 0.2) | mean collision rate [95% CI] | mean return [95% CI] |", "|---|---|---|---|---|---|"]
-    for v in VARIANTS:
-        r = s[v]
-        lines.append(f"| {v} | {r['runs']} | {r['survive_training']} | {r['survive_eval']} | "
-                     f"{r['collision_rate']:.2f} [{r['collision_rate_ci'][0]:.2f}, {r['collision_rate_ci'][1]:.2f}] | "
-                     f"{r['mean_return']:.0f} [{r['mean_return_ci'][0]:.0f}, {r['mean_return_ci'][1]:.0f}] |")
-    d = s["collision_rate_difference"]
-    lines += ["", "Fisher's exact test (two-sided), loop vs batched: "
-              f"training p = {s['fisher_p_survive_training']:.3f}, evaluation p = {s['fisher_p_survive_eval']:.3f}; "
-              f"collision rate batched - loop: {d['mean']:+.2f}, "
-              f"95% bootstrap CI [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}]",
-              "training crashes per run, median: " + ", ".join(
-                  f"{v} {m:.1f}" for v, m in s["training_crashes"]["median"].items())
-              + f" (Mann-Whitney U, two-sided: p = {s['training_crashes']['mannwhitney_p']:.3f})"]
-    return "\n".join(lines)
-
-
 def bench_acting(argv: list[str] | None = None) -> int:
-    """``python -m platoon bench acting [--learning SEEDS]``: time both acting variants; optionally train both
-    (on the sweep runner: run the same command again to resume)."""
+    """``python -m platoon bench acting``: each agent's own noise sample, agent by agent vs in one pass."""
     parser = Parser(prog="python -m platoon bench acting", description=bench_acting.__doc__)
-    parser.add_argument("--learning", type=parse_seeds, default=None, metavar="SEEDS",
-                        help="also train both variants on these seeds (e.g. 0-15) and compare who learns")
-    parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--workers", type=workers_count, default=2)
-    parser.add_argument("--out", type=Path, default=Path("results/acting-study"))
-    args = parser.parse_args(argv)
-    runs = None
-    if args.learning is not None:  # every input checked before any work
-        try:
-            runs = acting_runs(args.learning, args.out, args.episodes)
-            held_out_seeds(runs)
-        except (KeyError, ValueError, TypeError) as err:
-            parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
+    parser.parse_args(argv)
     torch.set_num_threads(1)
     seconds = time_acting()
-    print("act() for 4 agents, NoisyNet, 1 thread, min of 7 x 300 calls, alternating:")
+    print("acting for 4 agents, NoisyNet, 1 thread, min of 7 x 300 calls, alternating:")
     for variant, value in seconds.items():
         print(f"  {variant:8s} {value * 1e3:6.3f} ms")
     print(f"  loop / batched: {seconds['loop'] / seconds['batched']:.1f}x")
-    if runs is None:
-        return 0
-    text = format_acting(acting_study(runs, args.workers), runs)
-    print(text)
-    (args.out / "summary.md").write_text(text + "\n")
     return 0
 
 

@@ -11,8 +11,9 @@ import sys
 from pathlib import Path
 
 from platoon.env import DENSITIES
-from platoon.madqn import (ALGOS, PRESETS, REFERENCE_POLICIES, CheckpointError, TrainConfig, evaluate, greedy_policy,
-                           load_network, merge, reference_policy, train, untrained_network)
+from platoon.evaluation import REFERENCE_POLICIES, evaluate, greedy_policy, reference_policy
+from platoon.madqn import ALGOS, TrainConfig, load_network, train, untrained_network
+from platoon.runs import PRESETS, CheckpointError, merge
 
 
 class Parser(argparse.ArgumentParser):
@@ -274,14 +275,14 @@ def main_study(argv: list[str] | None = None) -> int:
         "the per-seed paired differences (learned: both CIs above 0):\n\n" + study.format_learned(learned) + \
         "\n\nShorter budgets, from the periodic greedy evaluations (evals.csv, " \
         "eval_seeds; mean over the evaluations of the last 40 episodes before each budget; median over seeds):\n\n" \
-        + study.format_budget(study.budget(runs)) + "\n\nIssue 14's target for a learner (study.LearnerTarget; " \
+        + study.format_budget(study.budget(runs)) + "\n\nThe learner target (study.LearnerTarget; " \
         "medians over seeds), per cell: the frontier, the cells that meet the most clauses first\n\n" + \
         study.format_target_check(study.frontier(runs, refs))
     print(text)
     summary = out / ("summary.md" if not sb3 else "summary-sb3-dqn.md")
     if args.cells is None and args.densities is None and args.algos is None:  # the whole study, not a selection
-        summary.write_text(f"Held-out evaluation on env seeds {study.FINAL_EVAL_SEEDS[0]}-"
-                           f"{study.FINAL_EVAL_SEEDS[-1]}: median [95% bootstrap CI] over seeds.\n\n{text}\n")
+        summary.write_text(f"Held-out evaluation on env seeds {study.HELD_OUT_SEEDS[0]}-"
+                           f"{study.HELD_OUT_SEEDS[-1]}: median [95% bootstrap CI] over seeds.\n\n{text}\n")
     else:
         print(f"\n(a selection of the study: {summary} is written only for the whole of it)")
     return 0
@@ -296,7 +297,7 @@ def main_compare(argv: list[str] | None = None) -> int:
                           "metrics, the verdict, Fig. 5.", "0-4", "results/compare[-<preset>]")
     parser.add_argument("--preset", choices=list(PRESETS), default="default",
                         help="the setting compared (paper: the paper-literal one; dqfd-20: the default before "
-                             "issue 14's second choice)")
+                             "step 6's second choice)")
     parser.add_argument("--figures", type=Path, default=None,
                         help="where the report goes (default figures/, or figures/<preset>/)")
     parser.add_argument("--no-gif", action="store_true", help="skip the animated Fig. 5 (faster report)")
@@ -314,8 +315,8 @@ def main_compare(argv: list[str] | None = None) -> int:
         parser.error(f"no finished runs in {out}; run the comparison first (without --report) or give its --out")
     if not args.report:
         study.sweep(runs, args.workers, args.backend, args.address)
-    print(compare.report(runs, figures, gifs=not args.no_gif, workers=args.workers))
-    print(f"\nreport written to {figures}/")
+    compare.report(runs, figures, gifs=not args.no_gif, workers=args.workers)
+    print(compare.summary(figures))
     return 0
 
 

@@ -38,8 +38,10 @@ from pathlib import Path
 import numpy as np
 
 from platoon.env import DENSITIES
-from platoon.madqn import ALGOS, EVAL_METRICS, PRESETS, merge, summarise_episodes, training_seeds
-from platoon.study import (FINAL_EVAL_SEEDS, LABELS, Job, Run, _write_json, best_constant, complete, final_eval,
+from platoon.evaluation import EVAL_METRICS, HELD_OUT_SEEDS, summarise_episodes, training_seeds
+from platoon.madqn import ALGOS
+from platoon.runs import PRESETS, merge, write_json
+from platoon.study import (LABELS, Job, Run, best_constant, complete, final_eval,
                            is_done, learned_row, plan, play_all, references, untrained_eval)
 
 ALGO_NAMES = {"noisynet": "NoisyNet-MADQN", "madqn": "MADQN"}
@@ -186,7 +188,7 @@ def training_references(runs: list[Run], refs: dict[str, dict], out: str | os.Pa
             todo.append((density, "eval"))
         for run in group:
             key = str(run.seed)
-            seeds = tuple(training_seeds(run.config))
+            seeds = tuple(training_seeds(run.config.seed, run.config.episodes))
             if key not in entry["returns"] and (density, key) not in todo:
                 jobs.append(Job(policy, density, config.env_config, seeds))
                 todo.append((density, key))
@@ -197,7 +199,7 @@ def training_references(runs: list[Run], refs: dict[str, dict], out: str | os.Pa
             saved[density]["returns"][key] = [r["return"] for r in rows]
     if todo:
         path.parent.mkdir(parents=True, exist_ok=True)
-        _write_json(path, saved)
+        write_json(path, saved)
     return saved
 
 
@@ -280,7 +282,7 @@ def format_metrics(runs: list[Run], refs: dict[str, dict]) -> str:
 
 
 def format_target(runs: list[Run], refs: dict[str, dict]) -> str:
-    """Issue 14's target (`study.LearnerTarget`) per density and algorithm with finished runs: each clause's median
+    """The learner target (`study.LearnerTarget`) per density and algorithm with finished runs: each clause's median
     over seeds of the held-out evaluation against the density's reference platoons, and whether it is met."""
     from platoon.study import format_target_check, target_check
 
@@ -403,7 +405,7 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
                        label=policy, facecolors="none" if marker in "s^" else None)
         ax.set(title=LABELS.get(metric, metric), xticks=x, xticklabels=DENSITIES)
     fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="lower center", ncol=7, fontsize=8, frameon=False)
-    fig.suptitle(f"Held-out greedy evaluation (env seeds {FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]}): learners "
+    fig.suptitle(f"Held-out greedy evaluation (env seeds {HELD_OUT_SEEDS[0]}-{HELD_OUT_SEEDS[-1]}): learners "
                  "(mean, 95% CI, seeds as dots) beside their untrained networks and the reference platoons")
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(path, dpi=110)
@@ -430,7 +432,8 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
     from matplotlib import animation
 
     from platoon.env import make_env
-    from platoon.madqn import greedy_policy, load_network
+    from platoon.evaluation import greedy_policy
+    from platoon.madqn import load_network
 
     q_net, config = load_network(run.folder / "network.pt")
     policy = greedy_policy(q_net)
@@ -450,8 +453,8 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
 
     if seed is None:
         plain = make_env(config.density, **config.env_config)
-        infos = {s: episode(plain, s)[1] for s in FINAL_EVAL_SEEDS}
-        seed = max(FINAL_EVAL_SEEDS, key=lambda s: (not infos[s]["crashed"], infos[s]["own_lane_overtakes"],
+        infos = {s: episode(plain, s)[1] for s in HELD_OUT_SEEDS}
+        seed = max(HELD_OUT_SEEDS, key=lambda s: (not infos[s]["crashed"], infos[s]["own_lane_overtakes"],
                                                     infos[s]["overtakes"] == infos[s]["hdvs_to_pass"] > 0,
                                                     infos[s]["overtakes"], -s))
     env = make_env(config.density, render_mode="rgb_array", **VIEW, **config.env_config)
@@ -513,13 +516,13 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
                      + "\n\nGreedy evaluation return during training (evals.csv, the paper's Fig. 4 curves) per "
                        "interval; below each density the best constant platoon on the same eval seeds\n\n"
                      + format_table2(runs, "eval", training_refs),
-        "metrics.md": f"Held-out greedy evaluation (env seeds {FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]}), mean "
+        "metrics.md": f"Held-out greedy evaluation (env seeds {HELD_OUT_SEEDS[0]}-{HELD_OUT_SEEDS[-1]}), mean "
                       "[95% bootstrap CI] over seeds; the runs' untrained networks and the reference platoons on the "
                       "same seeds. Passed-all rate: every HDV that started ahead of the rear AV ends behind every AV, "
                       "in either lane; own-lane overtakes: only the HDVs that started in the platoon's lane (a pass "
                       "that takes a lane change); own-lane overtake rate: the share of the episodes with such an HDV "
                       "in which the platoon passed them all\n\n" + format_metrics(runs, refs)
-                      + "\n\nIssue 14's target for a learner (`study.LearnerTarget`), medians over seeds; the scripted "
+                      + "\n\nThe learner target (`study.LearnerTarget`), medians over seeds; the scripted "
                         "platoon and the two-phase plan (LANE_LEFT once, then FASTER) are in the table above\n\n"
                       + format_target(runs, refs),
         "verdict.md": "Has each learner learned? Its held-out return against the best constant platoon of its scene "
@@ -536,6 +539,39 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
     plot_metrics(runs, refs, figures / "metrics.png")
     for density in DENSITIES:
         if (density, "noisynet") in groups:
-            render_overtaking(best_run(groups[(density, "noisynet")]), figures / f"overtaking_{density}.png",
-                              figures / f"overtaking_{density}.gif" if gifs else None)
+            run = best_run(groups[(density, "noisynet")])
+            png, gif = figures / f"overtaking_{density}.png", figures / f"overtaking_{density}.gif"
+            stamp, key = figures / f"overtaking_{density}.json", render_key(run)
+            drawn = png.exists() and (gif.exists() or not gifs) and stamp.exists() and \
+                json.loads(stamp.read_text()) == key
+            if not drawn:  # the snapshots are redrawn only when what they show could differ
+                render_overtaking(run, png, gif if gifs else None)
+                stamp.write_text(json.dumps(key, indent=2) + "\n")
     return "\n\n".join(sections.values())
+
+
+def render_key(run: Run) -> dict:
+    """What Fig. 5 of a run depends on: the network's bytes, its settings, the view and the simulator's version.
+    Pixels of the same episode can differ across machines (fonts, SDL builds), so an unchanged key is not
+    redrawn, and a report run leaves the committed snapshots as they are."""
+    import hashlib
+    from importlib.metadata import version
+
+    return {"run": run.folder.as_posix(), "network_sha256": hashlib.sha256((run.folder / "network.pt").read_bytes())
+            .hexdigest(), "view": VIEW, "highway_env": version("highway-env")}
+
+
+def summary(figures: str | os.PathLike) -> str:
+    """The report in a few lines, read from `<figures>/verdict.md`: each cell's learned test and each held-out
+    comparison, and where the full report is."""
+    text = (Path(figures) / "verdict.md").read_text()
+    lines = []
+    for row in (line for line in text.splitlines() if line.startswith("| ") and not line.startswith("| cell")
+                and not line.startswith("| density")):
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        if len(cells) == 8:  # the learned test: cell, seeds, ..., learned?
+            lines.append(f"  {cells[0]}: learned: {cells[7]} (return {cells[2]}, - best constant {cells[5]})")
+        elif len(cells) == 9 and cells[1] == "held-out evaluation return":
+            lines.append(f"  {cells[0]}, held out: {cells[7]} (NoisyNet-MADQN - MADQN {cells[5]})")
+    return "\n".join(["Has each learner learned, and which is better held out (figures' verdict.md):", *lines,
+                      f"The full report (Table 2, metrics, verdict, Fig. 4, Fig. 5) is in {Path(figures)}/"])

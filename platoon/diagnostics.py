@@ -1,4 +1,4 @@
-"""Step 6, diagnostics: what a trained Q-network knows, read off its Q-values (issue 14).
+"""Step 6, diagnostics: what a trained Q-network knows, read off its Q-values.
 
 A learner that scores what a constant platoon scores (step 6's learned test) has either learned how good a state
 is but not which action is better in it, or has not learned the values at all. The Q-values tell which:
@@ -20,8 +20,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from platoon.env import ACTIONS, hand_scene, make_env, scripted_actions
-from platoon.madqn import DEFAULT_ENV_CONFIG, QNetwork, greedy_policy
+from platoon.env import ACTIONS, DEFAULT_ENV_CONFIG, hand_scene, make_env, scripted_actions
+from platoon.evaluation import greedy_policy
+from platoon.madqn import QNetwork
 
 # name -> (AVs leader first, HDVs), each vehicle (x [m], lane, speed [m/s]), and the agent the scene is about.
 # Lane 1 is the platoon's start lane (the right one), lane 0 the other; AVs 45 m apart, HDVs not placed park 5 km

@@ -46,6 +46,7 @@ gives one of them (by name, in ``SCENES``) with more keys on top.
 from __future__ import annotations
 
 import copy
+import os
 
 import numpy as np
 import gymnasium as gym
@@ -67,7 +68,7 @@ LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 TERMS = ("r_c", "r_os", "r_h", "r_f")  # collision, overtake/speed, time headway, following (step 2)
 # The named scenes: keys on top of make_env's own defaults, which are the paper's (module docstring, "Scenes").
 # The project's scene and reward (step 6's study, docs/deviations.md, deviation 17): HDVs slower than the AVs'
-# slowest speed, AVs that keep a gap to the vehicle ahead, and [chen2021]'s penalty-only r_h; since issue 14's choice
+# slowest speed, AVs that keep a gap to the vehicle ahead, and [chen2021]'s penalty-only r_h; since step 6's first choice
 # also the AVs flagged in the observation and the lateral safety supervisor (deviations 27, 29). Training's default.
 DEFAULT_ENV_CONFIG = {"hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True, "reward": {"penalty_only": True},
                       "av_flags": True, "safety_supervisor": True}
@@ -89,7 +90,7 @@ class FastKinematicObservation(ObservationType):
         super().__init__(env)
         self.vehicles_count = vehicles_count
         self.perception = perception
-        self.av_flags = av_flags  # presence -1 for an observed AV, 1 for an HDV (a deviation; issue 14)
+        self.av_flags = av_flags  # presence -1 for an observed AV, 1 for an HDV (a deviation, 27)
         # (4,) lows and spans of x, y, vx, vy, as utils.lmap(v, [lo, hi], [-1, 1]) uses them
         self.lo = np.array([features_range[k][0] for k in ("x", "y", "vx", "vy")])
         self.hi = np.array([features_range[k][1] for k in ("x", "y", "vx", "vy")])
@@ -236,7 +237,7 @@ class PlatoonOvertakingEnv(AbstractEnv):
                 "fast_observation": True,  # numpy observation (True) or highway-env's KinematicObservation (False)
                 "terminate_on_crash": True,  # end the episode when any AV crashes
                 "av_gap_keeping": False,  # AVs cap their acceleration at IDM's toward the vehicle ahead (a deviation)
-                "av_flags": False,  # presence column -1 for observed AVs, 1 for HDVs (a deviation; issue 14)
+                "av_flags": False,  # presence column -1 for observed AVs, 1 for HDVs (a deviation, 27)
                 "team_reward": False,  # every AV gets the mean of all AVs' r_i, not Eq. 1's local reward (deviation)
                 "safety_supervisor": False,  # unsafe lane changes become IDLE ([chen2021]'s supervisor; a deviation)
                 "reward": RewardConfig(),  # step-2 constants and weights: a RewardConfig or a dict of its fields
@@ -652,7 +653,11 @@ def scene_config(preset: str | None = "default", **config) -> dict:
 
 
 def make_env(density: str = "low", render_mode: str | None = None, **config) -> PlatoonOvertakingEnv:
-    """The short way: ``make_env("middle", fast_observation=False)``; keys are those of ``default_config``."""
+    """The short way: ``make_env("middle", fast_observation=False)``; keys are those of ``default_config``.
+    With render_mode "rgb_array" pygame draws offscreen; SDL's offscreen video driver (unless one is set) keeps it from
+    probing for a display, which would print "error: XDG_RUNTIME_DIR is invalid" on a headless machine."""
+    if render_mode == "rgb_array":
+        os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
     return gym.make(ENV_ID, config={"density": density, **config}, render_mode=render_mode).unwrapped
 
 

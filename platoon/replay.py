@@ -210,8 +210,8 @@ class ReplayBuffer:
     def state_dict(self) -> dict:
         """A snapshot (copies) of the arrays, pos, size and RNG state, for `load_state_dict` to resume.
 
-        It holds numpy arrays: `torch.save` writes it, `torch.load` reads it back with weights_only=False only
-        (safe for a checkpoint you wrote yourself).
+        It holds numpy arrays; `platoon.runs.save_checkpoint` stores them as tensors, so that the checkpoint is
+        read back with ``torch.load(..., weights_only=True)``.
         """
         return {
             "capacity": self.capacity, "obs_shape": self.obs_shape, "pos": self.pos, "size": self.size,

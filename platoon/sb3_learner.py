@@ -1,4 +1,4 @@
-"""Step 6, a reference learner from a library (issue 14): Stable-Baselines3's DQN on the same scene.
+"""Step 6, a reference learner from a library: Stable-Baselines3's DQN on the same scene.
 
 One DQN is shared by the four AVs (parameter sharing, as in step 5): SuperSuit's `pettingzoo_env_to_vec_env_v1`
 turns `platoon.pettingzoo_env.parallel_env` into a vector env of 4 agent-envs, so each env step gives SB3 four
@@ -30,7 +30,8 @@ from dataclasses import asdict
 
 import numpy as np
 
-from platoon.madqn import TRAIN_SEED_BASE, TrainConfig, evaluate
+from platoon.evaluation import HELD_OUT_SEEDS, TRAIN_SEED_BASE, evaluate
+from platoon.madqn import TrainConfig
 from platoon.pettingzoo_env import parallel_env
 
 LEARNERS = ("platoon", "sb3-dqn")  # `study --learner`: this repo's MADQN / NoisyNet-MADQN, or SB3's DQN
@@ -70,12 +71,12 @@ def build(config: TrainConfig):
 
 
 def run_sb3(run) -> dict:
-    """Train (from the start) one run with SB3's DQN, evaluate it and its untrained model on FINAL_EVAL_SEEDS,
+    """Train (from the start) one run with SB3's DQN, evaluate it and its untrained model on HELD_OUT_SEEDS,
     write the run's files; -> its final_eval dict. `run` is a `study.Run` whose config.algo is "madqn"."""
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from platoon.study import FINAL_EVAL_SEEDS, _write_json
+    from platoon.runs import write_json
 
     config = run.config
     if config.algo != "madqn":
@@ -85,7 +86,7 @@ def run_sb3(run) -> dict:
     run.folder.mkdir(parents=True, exist_ok=True)
     (run.folder / "config.json").write_text(json.dumps(asdict(config), indent=2))
     model, vec = build(config)
-    untrained = evaluate(policy_of(model), config.density, FINAL_EVAL_SEEDS, config.env_config)
+    untrained = evaluate(policy_of(model), config.density, HELD_OUT_SEEDS, config.env_config)
     log = run.folder / "episodes.csv"
 
     class EpisodeLog(BaseCallback):
@@ -110,14 +111,14 @@ def run_sb3(run) -> dict:
 
     budget = config.episodes * _duration(config)  # env steps: the most `train` could take
     model.learn(total_timesteps=budget * vec.num_envs, callback=EpisodeLog())
-    metrics = evaluate(policy_of(model), config.density, FINAL_EVAL_SEEDS, config.env_config)
+    metrics = evaluate(policy_of(model), config.density, HELD_OUT_SEEDS, config.env_config)
     episodes = sum(1 for _ in open(log)) - 1
-    metrics |= {"cell": run.cell, "seed": run.seed, "eval_seeds": list(FINAL_EVAL_SEEDS), "learner": "sb3-dqn",
+    metrics |= {"cell": run.cell, "seed": run.seed, "eval_seeds": list(HELD_OUT_SEEDS), "learner": "sb3-dqn",
                 "training_episodes": episodes, "train_wall_s": round(time.perf_counter() - start, 1)}
     model.save(run.folder / "sb3_model.tmp.zip")
     os.replace(run.folder / "sb3_model.tmp.zip", run.folder / "sb3_model.zip")
-    _write_json(run.folder / "untrained_eval.json", untrained | {"eval_seeds": list(FINAL_EVAL_SEEDS)})
-    _write_json(run.folder / "final_eval.json", metrics)  # written last: its presence marks the run as finished
+    write_json(run.folder / "untrained_eval.json", untrained | {"eval_seeds": list(HELD_OUT_SEEDS)})
+    write_json(run.folder / "final_eval.json", metrics)  # written last: its presence marks the run as finished
     return metrics
 
 

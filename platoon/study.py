@@ -2,7 +2,7 @@
 
 A *cell* is a named dict of `TrainConfig` fields (its `env_config` holds `platoon.env` keys); a sweep trains every
 cell for every seed, each run into `<out>/<cell>/seed<k>/`, then evaluates the trained network greedily on
-`FINAL_EVAL_SEEDS`, env seeds that neither training (10^6 + ...) nor the periodic evaluation (`eval_seeds`) use.
+`HELD_OUT_SEEDS`, env seeds that neither training (10^6 + ...) nor the periodic evaluation (`eval_seeds`) use.
 A finished run folder holds
 
     config.json        the run's TrainConfig
@@ -20,7 +20,7 @@ Resuming: a second invocation skips finished runs and resumes unfinished ones fr
 work starts: an unknown key, density or algo, an empty seed list, or an output folder that holds a run of other
 settings is a one-line error and nothing is written.
 
-Has it learned? (issue 13.) A trained network is read against the trivial platoons of its own scene: each
+Has it learned? A trained network is read against the trivial platoons of its own scene: each
 constant platoon (every AV on one meta-action, every step), and its own untrained network. `references` caches
 the reference platoons per scene in `<out>/references.json`; `complete` adds `untrained_eval.json` to finished
 runs that lack it. `learned_test`: a cell has learned only if its held-out return beats the best constant platoon
@@ -40,16 +40,14 @@ from pathlib import Path
 
 import torch
 
-from platoon.env import DENSITIES, make_env
-from platoon.madqn import (DEFAULT_ENV_CONFIG, EVAL_FIELDS, EVAL_METRICS, REFERENCE_POLICIES,  # noqa: F401
-                           TrainConfig, evaluate, greedy_policy, load_network, merge, play, reference_policy,
-                           summarise_episodes, train, untrained_network, with_defaults)
+from platoon.env import DEFAULT_ENV_CONFIG, DENSITIES, make_env
+from platoon.evaluation import (EVAL_METRICS, HELD_OUT_SEEDS, REFERENCE_POLICIES, evaluate, greedy_policy, play,
+                                reference_policy, summarise_episodes)
+from platoon.madqn import TrainConfig, load_network, train, untrained_network
+from platoon.runs import EVAL_FIELDS, PRESETS, REMOVED, merge, removed_variants, with_defaults, write_atomically, write_json
 
-FINAL_EVAL_SEEDS = tuple(range(200, 220))  # held out: not training seeds, not the default periodic eval_seeds
 RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt", "untrained_eval.json")
 BACKENDS = ("process", "ray")
-
-
 @dataclass(frozen=True)
 class Run:
     """One training run of a sweep: a cell's settings with one seed, and the folder it lives in."""
@@ -60,6 +58,8 @@ class Run:
     folder: Path
     learner: str = "platoon"
     """"platoon" (this repo's `train`) or "sb3-dqn" (Stable-Baselines3's DQN, `platoon.sb3_learner`)."""
+    retired: tuple = ()
+    """(field, value) pairs of a variant the code no longer has (`platoon.runs.REMOVED`): read, not trained."""
 
 
 def _comparable(config: dict) -> dict:
@@ -72,7 +72,8 @@ def _comparable(config: dict) -> dict:
 
 def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict | None = None,
          learner: str = "platoon") -> list[Run]:
-    """Every (cell, seed) run, every input checked first; raise ValueError/KeyError with a one-line message."""
+    """Every (cell, seed) run, every input checked first; raise ValueError/KeyError with a one-line message. A cell
+    that sets a field the code no longer has (`platoon.runs.REMOVED`) plans runs that are read, not trained."""
     if learner not in ("platoon", "sb3-dqn"):
         raise ValueError(f"unknown learner {learner!r}; valid: platoon, sb3-dqn")
     seeds = [int(s) for s in seeds]
@@ -83,16 +84,19 @@ def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict 
     out, runs = Path(out), []
     for name, values in cells.items():
         for seed in seeds:
-            config = TrainConfig.from_dict({**merge(values, overrides), "seed": seed})
-            if set(config.eval_seeds) & set(FINAL_EVAL_SEEDS):
-                raise ValueError(f"cell {name!r}: eval_seeds overlap the held-out FINAL_EVAL_SEEDS "
-                                 f"{FINAL_EVAL_SEEDS[0]}-{FINAL_EVAL_SEEDS[-1]}")
+            merged = {**merge(values, overrides), "seed": seed}
+            retired = tuple(sorted(removed_variants(merged).items()))
+            config = TrainConfig.from_dict({k: v for k, v in merged.items() if k not in REMOVED})
+            if set(config.eval_seeds) & set(HELD_OUT_SEEDS):
+                raise ValueError(f"cell {name!r}: eval_seeds overlap the held-out HELD_OUT_SEEDS "
+                                 f"{HELD_OUT_SEEDS[0]}-{HELD_OUT_SEEDS[-1]}")
             make_env(config.density, **config.env_config)  # unknown env keys or values raise here, not mid-sweep
             if learner == "sb3-dqn" and config.algo != "madqn":
                 raise ValueError(f"cell {name!r}: the sb3-dqn learner is ε-greedy DQN; give algo madqn")
-            run = Run(name, seed, config, out / name / f"seed{seed}", learner)
+            run = Run(name, seed, config, out / name / f"seed{seed}", learner, retired)
             saved = run.folder / "config.json"
-            before = _comparable(with_defaults(json.loads(saved.read_text()))) if saved.exists() else None
+            before = _comparable(with_defaults(json.loads(saved.read_text()), asdict(TrainConfig()))) \
+                if saved.exists() else None
             if before is not None and before != _comparable(asdict(config)):
                 raise ValueError(f"{run.folder} holds a run of other settings; use another --out folder, or "
                                  "delete that run to start it over")
@@ -114,29 +118,21 @@ def untrained_eval(run: Run) -> dict:
     return json.loads((run.folder / "untrained_eval.json").read_text())
 
 
-def _write_json(path: Path, data: dict) -> None:
-    """Write atomically: a crash mid-write leaves the previous file (or none)."""
-    path.with_suffix(".tmp").write_text(json.dumps(data, indent=2))
-    os.replace(path.with_suffix(".tmp"), path)
-
-
 def run_one(run: Run) -> dict:
-    """Train (or resume) one run, evaluate it and its untrained network on FINAL_EVAL_SEEDS, write its files;
+    """Train (or resume) one run, evaluate it and its untrained network on HELD_OUT_SEEDS, write its files;
     -> its final_eval dict."""
     torch.set_num_threads(run.config.torch_threads)
     start = time.perf_counter()
     result = train(run.config, run.folder, progress=False)
-    metrics = evaluate(greedy_policy(result["q_net"]), run.config.density, FINAL_EVAL_SEEDS, run.config.env_config)
-    metrics |= {"cell": run.cell, "seed": run.seed, "eval_seeds": list(FINAL_EVAL_SEEDS),
+    metrics = evaluate(greedy_policy(result["q_net"]), run.config.density, HELD_OUT_SEEDS, run.config.env_config)
+    metrics |= {"cell": run.cell, "seed": run.seed, "eval_seeds": list(HELD_OUT_SEEDS),
                 "training_crashes": sum(row["crashed"] for row in result["episodes"]),
                 "train_wall_s": result["episodes"][-1]["wall_s"], "this_call_s": round(time.perf_counter() - start, 1)}
-    untrained = evaluate(greedy_policy(untrained_network(run.config)), run.config.density, FINAL_EVAL_SEEDS,
+    untrained = evaluate(greedy_policy(untrained_network(run.config)), run.config.density, HELD_OUT_SEEDS,
                          run.config.env_config)
-    network = run.folder / "network.pt"
-    torch.save({"config": asdict(run.config), "q_net": result["q_net"].state_dict()}, network.with_suffix(".tmp"))
-    os.replace(network.with_suffix(".tmp"), network)
-    _write_json(run.folder / "untrained_eval.json", untrained | {"eval_seeds": list(FINAL_EVAL_SEEDS)})
-    _write_json(run.folder / "final_eval.json", metrics)  # written last: its presence marks the run as finished
+    write_atomically(run.folder / "network.pt", {"config": asdict(run.config), "q_net": result["q_net"].state_dict()})
+    write_json(run.folder / "untrained_eval.json", untrained | {"eval_seeds": list(HELD_OUT_SEEDS)})
+    write_json(run.folder / "final_eval.json", metrics)  # written last: its presence marks the run as finished
     (run.folder / "checkpoint.pt").unlink(missing_ok=True)
     return metrics
 
@@ -150,7 +146,7 @@ class Job:
     policy: str
     density: str
     env_config: dict
-    seeds: tuple[int, ...] = FINAL_EVAL_SEEDS
+    seeds: tuple[int, ...] = HELD_OUT_SEEDS
     config: dict | None = None
     path: str | None = None
 
@@ -194,11 +190,11 @@ def complete(runs: list[Run], workers: int | None = None, progress: bool = True)
     jobs, todo = [], []
     for run in (r for r in runs if is_done(r)):
         final = final_eval(run)
-        seeds = tuple(final.get("eval_seeds", FINAL_EVAL_SEEDS))
+        seeds = tuple(final.get("eval_seeds", HELD_OUT_SEEDS))
         if not (run.folder / "untrained_eval.json").exists():
             jobs.append(Job("untrained", run.config.density, run.config.env_config, seeds, asdict(run.config)))
             todo.append((run, "untrained_eval.json", {"eval_seeds": list(seeds)}))
-        if not current <= set(final):
+        if not current <= set(final) and not run.retired:
             sb3 = run.learner == "sb3-dqn"
             jobs.append(Job("sb3" if sb3 else "network", run.config.density, run.config.env_config, seeds,
                             path=str(run.folder / ("sb3_model.zip" if sb3 else "network.pt"))))
@@ -211,7 +207,7 @@ def complete(runs: list[Run], workers: int | None = None, progress: bool = True)
             if drift:
                 raise RuntimeError(f"{run.folder}: network.pt no longer gives its final_eval.json "
                                    f"({', '.join(f'{k}: {a} then, {b} now' for k, (a, b) in drift.items())})")
-        _write_json(run.folder / name, base | metrics)
+        write_json(run.folder / name, base | metrics)
     return len({run.folder for run, _, _ in todo})
 
 
@@ -248,6 +244,10 @@ def sweep(runs: list[Run], workers: int | None = None, backend: str = "process",
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     workers = workers or os.cpu_count() or 1
     todo = [r for r in runs if not is_done(r)]
+    retired = next((r for r in todo if r.retired), None)
+    if retired is not None:
+        raise ValueError(f"cell {retired.cell!r} is a variant the code no longer has ({dict(retired.retired)}); "
+                         "its finished runs are read (--report), no new ones are trained")
     bar = tqdm(total=len(runs), initial=len(runs) - len(todo), desc="sweep", unit="run", disable=not progress)
     try:
         if backend == "process" and todo:
@@ -300,7 +300,7 @@ STUDY_CELLS = {name: {"episodes": 600, "env_config": env_config} for name, env_c
         **SLOW_HDVS, **GAP_KEEPING, "reward": {"penalty_only": True, "weights": [200.0, 1.0, 4.0, 5.0 * k]}}
        for k in (4, 10)},
 }.items()}
-# "default" in a cell's name is the default setting before issue 14's choice, frozen here so that the committed cells
+# "default" in a cell's name is the default setting before step 6's first choice, frozen here so that the committed cells
 # keep their meaning when the defaults change: the scene of docs/deviations.md deviation 17, no demonstrations.
 SCREEN_SCENE = {"hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True, "reward": {"penalty_only": True}}
 # The hyperparameters Alg. 1 leaves open, one at a time from the default setting (SCREEN_SCENE, 200 episodes).
@@ -311,37 +311,37 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": SCREEN_SCENE,
     "sigma0-0.25": {"sigma0": 0.25, "algo": "noisynet"},          # NoisyNet's σ0 0.5 -> 0.25
     "eps-decay-50": {"eps_decay_episodes": 50, "algo": "madqn"},  # MADQN's ε at its floor after 50 episodes, not 100
 }.items()}
-# Issue 14's screen, first factor: the discount γ and the target period N⁻, from the default setting (200 episodes).
+# The second screen, first factor: the discount γ and the target period N⁻, from the default setting (200 episodes).
 # highway-env's own DQN example uses γ 0.8 and a target update every 50 steps; the default (0.99, 500) is the
 # comparison's runs and is not repeated here.
 STUDY_CELLS |= {f"default+gamma-{g}+target-period-{n}": {"episodes": 200, "env_config": SCREEN_SCENE,
                                                           "gamma": g, "target_period": n}
                 for g in (0.8, 0.9, 0.95, 0.99) for n in (50, 100, 500) if (g, n) != (0.99, 500)}
-# Issue 14, Rainbow's parts beside NoisyNet (docs/deviations.md deviations 19-20): double DQN targets, a dueling head, both.
+# The second screen: Rainbow's parts beside NoisyNet (docs/deviations.md deviations 19-20): double DQN targets, a dueling head, both.
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": SCREEN_SCENE, **values} for name, values in {
     "double": {"double": True}, "dueling": {"dueling": True}, "double+dueling": {"double": True, "dueling": True},
 }.items()}
-# Issue 14, exploration that commits (docs/deviations.md deviations 22-23 where they leave Alg. 1): more noise (σ0 1 and 2), each
+# The second screen: exploration that commits (docs/deviations.md deviations 22-23 where they leave Alg. 1): more noise (σ0 1 and 2), each
 # acting sample held for 10 steps or a whole episode, one sample shared by the whole platoon.
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": SCREEN_SCENE, "algo": "noisynet", **values}
                 for name, values in {
     "sigma0-1": {"sigma0": 1.0}, "sigma0-2": {"sigma0": 2.0}, "noise-hold-10": {"noise_hold": 10},
     "noise-hold-100": {"noise_hold": 100}, "shared-noise": {"per_agent_noise": "shared"},
 }.items()}
-# Issue 14, our MADQN moved toward SB3's DQN one difference at a time (docs/deviations.md deviations 24-26), and all together.
+# The second screen: our MADQN moved toward SB3's DQN one difference at a time (docs/deviations.md deviations 24-26), and all together.
 SB3_SETTINGS = {"loss": "huber", "reward_scale": 1.0, "network": "flat", "eps_decay_steps": 10_000}
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": SCREEN_SCENE, "algo": "madqn", **values}
                 for name, values in {
     "huber": {"loss": "huber"}, "reward-scale-1": {"reward_scale": 1.0}, "flat-mlp": {"network": "flat"},
     "eps-steps": {"eps_decay_steps": 10_000}, "sb3-settings": SB3_SETTINGS,
 }.items()}
-# Issue 14, what an agent sees and what it is paid (docs/deviations.md deviations 27-28): which observed vehicles are AVs; the
+# The second screen: what an agent sees and what it is paid (docs/deviations.md deviations 27-28): which observed vehicles are AVs; the
 # team reward (the mean over all AVs) instead of Eq. 1's local reward.
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": {**SCREEN_SCENE, key: True}}
                 for name, key in {"av-flags": "av_flags", "team-reward": "team_reward"}.items()}
-# Issue 14, V = 8 observed vehicles (the ego and its 7 nearest).
+# The second screen: V = 8 observed vehicles (the ego and its 7 nearest).
 STUDY_CELLS |= {"default+vehicles-8": {"episodes": 200, "env_config": {**SCREEN_SCENE, "vehicles_count": 8}}}
-# Issue 14, a lateral safety supervisor after [chen2021]'s (docs/deviations.md deviation 29), and learning from demonstrations,
+# The second screen: a lateral safety supervisor after [chen2021]'s (docs/deviations.md deviation 29), and learning from demonstrations,
 # DQfD (Hester et al. 2018; docs/deviations.md deviation 30): 20 scripted-platoon episodes kept in replay, a large-margin loss
 # and 5,000 pre-training steps; alone, with the supervisor, with the AV flags, and with both.
 SUPERVISOR = {**SCREEN_SCENE, "safety_supervisor": True}
@@ -368,11 +368,11 @@ STUDY_CELLS |= {f"{FINALIST}+{name}": merge(STUDY_CELLS[FINALIST], values) for n
     "demos-100+demo-fraction-0.5": {"demo_episodes": 100, "demo_fraction": 0.5},
     "demos-100+demo-fraction-0.75": {"demo_episodes": 100, "demo_fraction": 0.75},  # a high-density probe
 }.items()}
-# Issue 14's second choice, the default setting since (TrainConfig's demo_episodes and demo_fraction): no cell met the
+# Step 6's second choice, the default setting since (TrainConfig's demo_episodes and demo_fraction): no cell met the
 # whole target, and this one learns the most (docs/results.md, "The second choice").
 CHOSEN = f"{FINALIST}+demos-100+demo-fraction-0.5"
-# Issue 14, the reference learner: SB3's DQN (`--learner sb3-dqn`) beside ours, in the scene the screen started from
-# (the default before issue 14's choice), 200 episodes.
+# The reference learner: SB3's DQN (`--learner sb3-dqn`) beside ours, in the scene the screen started from
+# (the default before step 6's first choice), 200 episodes.
 STUDY_CELLS |= {"reference-learner": {"episodes": 200, "algo": "madqn", "env_config": SCREEN_SCENE}}
 # Every cell that names no demonstrations has none, whatever TrainConfig's default.
 STUDY_CELLS = {name: {"demo_episodes": 0, **values} for name, values in STUDY_CELLS.items()}
@@ -478,7 +478,7 @@ def format_budget(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def references(cells: dict[str, dict], out: str | os.PathLike, seeds=FINAL_EVAL_SEEDS, workers: int | None = None,
+def references(cells: dict[str, dict], out: str | os.PathLike, seeds=HELD_OUT_SEEDS, workers: int | None = None,
                progress: bool = True) -> dict[str, dict]:
     """The reference platoons (REFERENCE_POLICIES: scripted, random, each constant action) in each cell's scene
     (density and env_config), on the same held-out seeds as the learners -> {cell: {policy: metrics}}. Cached in
@@ -509,7 +509,7 @@ def references(cells: dict[str, dict], out: str | os.PathLike, seeds=FINAL_EVAL_
             saved[name]["policies"][policy] = summarise_episodes(rows)
     if json.dumps(saved, indent=2) != before:
         path.parent.mkdir(parents=True, exist_ok=True)
-        _write_json(path, saved)
+        write_json(path, saved)
     return {name: {p: saved[name]["policies"][p] for p in REFERENCE_POLICIES} for name in cells}
 
 
@@ -555,7 +555,7 @@ def paired_ci(differences, seed: int = 0) -> tuple[float, float, float]:
 
 
 def learned_test(learner, untrained, constant: float) -> dict:
-    """The learned test (issue 13). `learner`, `untrained`: held-out returns per training seed, paired by seed (the
+    """The learned test. `learner`, `untrained`: held-out returns per training seed, paired by seed (the
     trained network and the one it started from); `constant`: the best constant platoon's held-out return.
         d_k = R_k(trained) - R_const,   d'_k = R_k(trained) - R_k(untrained),
     learned iff the 95% CI of mean(d) and of mean(d') both lie above 0."""
@@ -590,7 +590,7 @@ def format_learned(rows: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-# The target for the default setting (issue 8), and the rule that picks it, stated before the study's results:
+# The target for the default setting (the first screen's), and the rule that picks it, stated before the study's results:
 # the cheapest cell (fewest training episodes, then fewest departures from the paper's scene) whose medians over
 # seeds meet every target; if none does, the cell that meets the most targets, then the smallest total shortfall
 # (a tie there, an addition once the screening showed one: the cheaper cell, as above).
@@ -613,10 +613,10 @@ def choose(rows: list[dict], target: dict = TARGET) -> tuple[dict, bool]:
                                     round(sum(shortfalls(r, target).values()), 9), r["episodes"], r["deviations"])), False
 
 
-# ----- issue 14's target for a learner, and the frontier of the cells that miss it ---------------------------------
+# ----- the learner target, and the frontier of the cells that miss it ---------------------------------
 @dataclass(frozen=True)
 class LearnerTarget:
-    """Issue 14's target for a learner, stated before its screen: medians over training seeds of the held-out
+    """The learner target, stated before the second screen: medians over training seeds of the held-out
     evaluation, at low and high density."""
 
     over_best_constant: float = 30.0
@@ -639,7 +639,7 @@ CLAUSES = ("return - best constant", "collision rate", "own-lane overtake rate",
 
 def target_check(evals: list[dict], policies: dict[str, dict], density: str,
                  target: LearnerTarget = LearnerTarget()) -> dict[str, tuple[float, bool | None]]:
-    """Issue 14's target for one cell: its runs' held-out evaluations (final_eval.json, one per training seed)
+    """The learner target for one cell: its runs' held-out evaluations (final_eval.json, one per training seed)
     against its scene's reference platoons -> {clause: (value, met)}, in the order of CLAUSES; met is None where
     the target sets no bound (the own-lane overtake rate at middle density)."""
     import numpy as np
@@ -679,7 +679,7 @@ def format_target_check(checks: dict[str, dict], target: LearnerTarget = Learner
 
 
 def frontier(runs: list[Run], refs: dict[str, dict]) -> dict[str, tuple[int, dict]]:
-    """Issue 14's target for every finished cell with reference platoons -> {cell: (seeds, target_check)}, the
+    """The learner target for every finished cell with reference platoons -> {cell: (seeds, target_check)}, the
     cells that meet the most clauses first, then by return over the best constant platoon."""
     checks = {}
     for cell in dict.fromkeys(r.cell for r in runs):
@@ -740,7 +740,7 @@ def plot_frontier(checks: dict[str, tuple[int, dict]], path: str | os.PathLike, 
 
 # ----- the exploration screen: σ0 for NoisyNet-MADQN, the ε schedule for MADQN, tuned equally ------------------
 # Three values per algorithm, in the paper-literal and the default setting, at low and high density, training seeds
-# 0-4, held-out scenes FINAL_EVAL_SEEDS. The current value's runs are the committed comparisons' seeds 0-4
+# 0-4, held-out scenes HELD_OUT_SEEDS. The current value's runs are the committed comparisons' seeds 0-4
 # (results/compare, results/compare-paper), so they are not trained again. A screen only chooses: its runs are
 # never reported as results.
 SCREEN_SETTINGS = {"default": "results/compare", "paper": "results/compare-paper"}  # setting -> its comparison
@@ -762,8 +762,6 @@ EXTENSION = {"less": {"noisynet": ("sigma0-0.05", {"sigma0": 0.05}),
 def exploration_cells(values: dict[str, dict[str, dict]] = EXPLORATION) -> dict[str, dict]:
     """The screen's cells to train, `<setting>/<density>/<algo>/<value>`, without the current values (their runs
     are the comparisons')."""
-    from platoon.madqn import PRESETS
-
     return {f"{s}/{d}/{a}/{name}": merge(PRESETS[s], {"density": d, "algo": a, **fields})
             for s in SCREEN_SETTINGS for d in SCREEN_DENSITIES for a, grid_ in values.items()
             for name, fields in grid_.items() if name != CURRENT[a]}

@@ -1,19 +1,15 @@
 """The benchmarks of platoon/bench.py: they run, leave no side effects, and time variants that compute the same."""
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from platoon import bench, study
-from platoon.bench import IdentityNoisyLinear, bench_acting, bench_noise, format_table, time_acting, time_noise
-from platoon.noisy import NoisyLinear
+from platoon import bench, madqn
+from platoon.bench import IdentityNoisyLinear, bench_noise, format_table, time_acting, time_noise
+from platoon.noisy import NoisyLinear, reset_noise
 
 ROOT = Path(__file__).resolve().parents[1]
-ACTING_STUDY = ROOT / "results" / "acting-study"  # committed, run by the former loop of `bench acting --learning`
-TINY = dict(demo_episodes=20, demo_pretrain_steps=2,
-            warmup_steps=5, batch_size=8, checkpoint_every=1, env_config={"duration": 4})  # as tests/test_study.py
 
 
 def files(folder: Path) -> dict:
@@ -43,74 +39,28 @@ def test_time_acting_times_both_variants():
     assert set(seconds) == {"loop", "batched"} and all(v > 0 for v in seconds.values())
 
 
-def test_acting_learning_runs_on_the_sweep_runner_and_resumes(tmp_path, monkeypatch, capsys):
-    """`bench acting --learning` with tiny budgets. Oracles: the sweep runner's own layout and files (the former loop
-    of this bench wrote neither network.pt nor untrained_eval.json, and evaluated on 100-119), the table's figures
-    from the runs' final_eval.json; a second call trains nothing and rewrites nothing."""
-    monkeypatch.setattr(bench, "ACTING_CELL", {**bench.ACTING_CELL, **TINY})
-    monkeypatch.setattr(bench, "time_acting", lambda: {"loop": 1e-3, "batched": 2e-4})
-    argv = ["--learning", "0-1", "--episodes", "3", "--workers", "2", "--out", str(tmp_path)]
-    assert bench_acting(argv) == 0
-    printed = capsys.readouterr().out
-    runs = bench.acting_runs([0, 1], tmp_path, 3)
-    assert [(r.cell, r.seed) for r in runs] == [("loop", 0), ("loop", 1), ("batched", 0), ("batched", 1)]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["batched", "loop", "summary.md"]
-    for run in runs:
-        assert run.folder == tmp_path / run.cell / f"seed{run.seed}"
-        assert sorted(files(run.folder)) == sorted(study.RUN_FILES)  # and checkpoint.pt deleted: finished
-        assert json.loads((run.folder / "config.json").read_text())["per_agent_noise"] == run.cell
-        final = study.final_eval(run)
-        assert final["cell"] == run.cell and final["eval_seeds"] == list(study.FINAL_EVAL_SEEDS)
-    summary = (tmp_path / "summary.md").read_text()
-    assert printed.endswith(summary) and "loop / batched: 5.0x" in printed
-    assert "3 episodes, training seeds 0-1; greedy evaluation on held-out seeds 200-219" in summary
-    for variant in bench.VARIANTS:
-        finals = [study.final_eval(r) for r in runs if r.cell == variant]
-        assert f"| {variant} | 2 | {sum(f['training_crashes'] <= 0.8 * 3 for f in finals)} | " \
-               f"{sum(f['collision_rate'] <= 0.2 for f in finals)} | " \
-               f"{np.mean([f['collision_rate'] for f in finals]):.2f} [" in summary
-    before = files(tmp_path)
-    assert bench_acting(argv) == 0  # resumes: every run finished, nothing trained again
-    assert files(tmp_path) == before and capsys.readouterr().out == printed
+def test_acting_agent_by_agent_is_each_agent_on_its_own_sample():
+    """Oracle: with σ0 = 0 both variants are the mean network's greedy actions; with noise, agent i's action is the
+    argmax of the network after i + 1 resets of the layers' ε from the same generator."""
+    obs = np.random.default_rng(0).random((4, 5, 5)).astype(np.float32)
+    calm = madqn.QNetwork(sigma0=0.0)
+    greedy = calm(torch.as_tensor(obs)).argmax(dim=1).numpy()
+    assert (bench.act_agent_by_agent(calm, obs, torch.Generator().manual_seed(0)) == greedy).all()
+    assert (madqn.act(calm, obs, madqn.TrainConfig(), 0, None, torch.Generator().manual_seed(0)) == greedy).all()
+    net, expected, gen = madqn.QNetwork(sigma0=5.0), [], torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for i in range(4):
+            reset_noise(net, gen)
+            expected.append(int(net(torch.as_tensor(obs[i:i + 1])).argmax()))
+        assert bench.act_agent_by_agent(net, obs, torch.Generator().manual_seed(3)).tolist() == expected
 
 
-def test_committed_acting_study_reads_back_to_its_summary():
-    """The committed runs (the former loop's layout, evaluated on 100-119) are read by the sweep runner as finished
-    runs, and give its summary.md again, byte for byte; nothing under results/ is written."""
-    before = files(ACTING_STUDY)
-    runs = bench.acting_runs(range(16), ACTING_STUDY)
-    assert all(study.is_done(r) for r in runs)
-    assert bench.format_acting(bench.acting_study(runs, progress=False), runs) + "\n" == \
-        (ACTING_STUDY / "summary.md").read_text()
-    assert files(ACTING_STUDY) == before
-
-
-def _other_settings(out: Path) -> None:
-    """A committed run's config.json with another learning rate, where seed 0 of the loop variant goes."""
-    config = json.loads((ACTING_STUDY / "loop" / "seed0" / "config.json").read_text()) | {"lr": 0.1}
-    (out / "loop" / "seed0").mkdir(parents=True)
-    (out / "loop" / "seed0" / "config.json").write_text(json.dumps(config))
-
-
-@pytest.mark.parametrize("argv, setup, match", [
-    (["--learning", "x"], None, "seeds must look like"),
-    (["--learning", "0-1", "--episodes", "0"], None, "episodes must be > 0"),
-    (["--learning", "0-1", "--workers", "0"], None, "--workers takes a number"),
-    (["--learning", "0-1"], _other_settings, "holds a run of other settings"),
-    (["--learning", "0-16", "--out", str(ACTING_STUDY)], None, "other held-out seeds"),  # 100-119 and 200-219 mixed
-])
-def test_bench_acting_rejects_bad_input_in_one_line_before_any_work(tmp_path, monkeypatch, capsys, argv, setup,
-                                                                     match):
-    monkeypatch.setattr(bench, "time_acting", lambda: pytest.fail("timed before the input was checked"))
-    out = tmp_path / "out"
-    if setup:
-        setup(out)
-    before = files(tmp_path), files(ACTING_STUDY)
-    with pytest.raises(SystemExit) as exit_:
-        bench_acting(["--out", str(out), *argv])
-    err = capsys.readouterr().err
-    assert exit_.value.code == 2 and match in err and len(err.strip().splitlines()) == 1
-    assert (files(tmp_path), files(ACTING_STUDY)) == before  # nothing written
+def test_bench_train_reports_the_loop_against_the_env_and_the_demonstrations_apart(capsys):
+    assert bench.bench_train(["--preset", "paper", "--episodes", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "ratio loop / env alone:" in out and "before the loop: 0 demonstration episodes 0.0 s" in out
+    steps = int(out.split(" env steps")[0].rsplit("= ", 1)[1])
+    assert f"the same {steps} steps" in out
 
 
 def test_identity_variant_computes_the_same_layer():

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from platoon import compare, study
-from platoon.madqn import DEFAULT_ENV_CONFIG, PRESETS
+from platoon.env import DEFAULT_ENV_CONFIG
+from platoon.runs import PRESETS
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(demo_episodes=20, demo_pretrain_steps=2,
@@ -282,14 +283,14 @@ def test_target_table_has_one_row_per_density_and_algorithm_with_its_own_referen
 
 def test_training_reference_returns_are_the_constant_platoon_on_the_training_seeds(tiny):
     """Oracle: play() of the cached policy on each run's training_seeds, in the runs' scene."""
-    from platoon.madqn import play, reference_policy, training_seeds
+    from platoon.evaluation import play, reference_policy, training_seeds
 
     runs, out = tiny
     refs = study.references({"low": {"density": "low", "env_config": runs[0].config.env_config}}, out / "results",
                             workers=1, progress=False)
     training = compare.training_references(runs, refs, out / "results", workers=1, progress=False)["low"]
     for run in runs[:2]:
-        rows = play(reference_policy(training["policy"]), "low", training_seeds(run.config), run.config.env_config)
+        rows = play(reference_policy(training["policy"]), "low", training_seeds(run.config.seed, run.config.episodes), run.config.env_config)
         assert training["returns"][str(run.seed)] == [r["return"] for r in rows]
 
 
@@ -321,3 +322,20 @@ def test_table2_reference_row_by_hand(tmp_path):
     assert lines[3].startswith("| low | constant:IDLE, the same env seeds | 2 | 2 [") and "| 14 [" in lines[3]
     assert compare.format_table2(runs, "eval", ref).splitlines()[3] == \
         "| low | constant:IDLE, the same eval seeds | | 7 | 7 | 7 | 7 | 7 | |"
+
+
+def test_the_main_job_in_a_clean_clone_leaves_git_status_empty_and_prints_no_error(tmp_path):
+    """The README's main job, `python -m platoon compare --report`, run in a fresh clone of the committed tree: it
+    rewrites its tables from the committed runs, leaves every committed figure as it is (Fig. 5 is redrawn only
+    when what it shows could differ), prints a short summary, and no line that reads as an error."""
+    clone = tmp_path / "clone"
+    subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
+    env = {**os.environ, "PYTHONPATH": str(clone)}
+    env.pop("SDL_VIDEODRIVER", None)  # as on a user's machine: make_env sets the headless driver itself
+    done = subprocess.run([sys.executable, "-m", "platoon", "compare", "--report"], cwd=clone, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert not [line for line in (done.stdout + done.stderr).splitlines() if "error" in line.lower()]
+    assert len(done.stdout.strip().splitlines()) <= 15 and "figures/" in done.stdout
+    status = subprocess.run(["git", "status", "--porcelain"], cwd=clone, capture_output=True, text=True, check=True)
+    assert status.stdout == ""

@@ -5,7 +5,8 @@ import torch
 
 from platoon import diagnostics
 from platoon.env import ACTIONS, FASTER, LANE_LEFT, SLOWER
-from platoon.madqn import QNetwork, greedy_policy, play
+from platoon.evaluation import greedy_policy, play
+from platoon.madqn import QNetwork
 
 
 def constant_q(bias) -> QNetwork:
@@ -67,7 +68,7 @@ def test_q_along_episode_follows_the_greedy_policy():
 def test_diagnose_command_prints_both_networks_and_refuses_a_bad_checkpoint(tmp_path, capsys):
     """A tiny trained run: the scenes table has a row for the trained and the untrained network in each scene."""
     from platoon.__main__ import main
-    from platoon.madqn import TrainConfig, train
+    from platoon.madqn import train, TrainConfig
 
     train(TrainConfig(episodes=1, warmup_steps=5, batch_size=8, eval_every=0, env_config={"duration": 4}),
           tmp_path / "run", progress=False)
@@ -80,4 +81,4 @@ def test_diagnose_command_prints_both_networks_and_refuses_a_bad_checkpoint(tmp_
     with pytest.raises(SystemExit):
         main(["diagnose", "--checkpoint", str(tmp_path / "bad.pt")])
     err = capsys.readouterr().err
-    assert "corrupt" in err and len(err.strip().splitlines()) == 1
+    assert "not a platoon checkpoint" in err and len(err.strip().splitlines()) == 1

@@ -542,15 +542,15 @@ def test_pettingzoo_parallel_env_defaults_to_trains_scene_and_the_paper_preset_t
     """One source of truth: the scenes are defined in platoon.env, and train (TrainConfig's default, PRESETS) and
     parallel_env read the same dicts. By hand: the default scene has HDVs at 15-20 m/s, gap keeping and the
     penalty-only r_h; the paper's has HDVs at 20-25 m/s, neither, and is make_env's own."""
-    from platoon import madqn
+    from platoon import madqn, runs
     from platoon.pettingzoo_env import parallel_env
 
-    assert madqn.DEFAULT_ENV_CONFIG is penv.DEFAULT_ENV_CONFIG and penv.SCENES["default"] is penv.DEFAULT_ENV_CONFIG
-    assert madqn.PRESETS["paper"]["env_config"] is penv.PAPER_ENV_CONFIG is penv.SCENES["paper"]
+    assert penv.DEFAULT_ENV_CONFIG is penv.DEFAULT_ENV_CONFIG and penv.SCENES["default"] is penv.DEFAULT_ENV_CONFIG
+    assert runs.PRESETS["paper"]["env_config"] is penv.PAPER_ENV_CONFIG is penv.SCENES["paper"]
     assert penv.PAPER_ENV_CONFIG == {"hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False,
                                      "reward": {"penalty_only": False}}
     train_default = make_env("low", **madqn.TrainConfig().env_config)
-    train_paper = make_env("low", **madqn.TrainConfig(**madqn.merge(madqn.PRESETS["paper"], {})).env_config)
+    train_paper = make_env("low", **madqn.TrainConfig(**runs.merge(runs.PRESETS["paper"], {})).env_config)
     assert scene_of(parallel_env().env) == scene_of(train_default) == {
         "density": "low", "hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True,
         "reward": RewardConfig(penalty_only=True)}
@@ -603,7 +603,7 @@ def test_pettingzoo_scene_of_the_sb3_learner_is_the_runs_own(monkeypatch):
         return env
 
     monkeypatch.setattr(sb3_learner, "parallel_env", spy)
-    for env_config in ({"hdv_target_speed": [15.0, 20.0]}, madqn.DEFAULT_ENV_CONFIG, madqn.PAPER_ENV_CONFIG):
+    for env_config in ({"hdv_target_speed": [15.0, 20.0]}, penv.DEFAULT_ENV_CONFIG, penv.PAPER_ENV_CONFIG):
         sb3_learner.build(madqn.TrainConfig(algo="madqn", density="middle", env_config=dict(env_config)))
         assert {k: made[-1][k] for k in SCENE_KEYS} == scene_of(make_env("middle", **env_config))
 

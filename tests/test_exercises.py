@@ -4,6 +4,7 @@ counts of the random numbers actually drawn, the environment stepped on a placed
 KinematicObservation, PettingZoo's API test, the replay buffer's own arrays and step 5's td_target, margin_loss and
 train (spied on). Every solution function is named in its notebook, and every notebook 01-05 points to its solution
 file."""
+import dataclasses
 import importlib.util
 import itertools
 import json
@@ -99,13 +100,18 @@ def test_01_output_mean_and_variance_match_monte_carlo(factorised):
 
 @pytest.mark.parametrize("vehicles", [5, 8])
 def test_01_initial_mean_abs_sigma_of_the_q_network(vehicles):
-    """Oracle: mean_abs_sigma of step 5's QNetwork, freshly built."""
+    """Oracle: mean_abs_sigma of step 5's QNetwork, freshly built, and of NoisyLinear layers of the sizes the
+    exercise states (the route without step 5); those sizes are the QNetwork's."""
     from platoon.madqn import QNetwork
-    from platoon.noisy import mean_abs_sigma
+    from platoon.noisy import NoisyLinear, mean_abs_sigma, noisy_layers
 
+    sizes = step01.q_network_layers(vehicles)
+    assert sizes == [(m.in_features, m.out_features) for m in noisy_layers(QNetwork(vehicles))]
     for sigma0 in (0.5, 0.1):
         got = mean_abs_sigma(QNetwork(vehicles, noisy=True, sigma0=sigma0))
         assert got == pytest.approx(step01.initial_mean_abs_sigma(vehicles, sigma0), rel=1e-5)
+        by_hand = mean_abs_sigma(torch.nn.ModuleList([NoisyLinear(p, q, sigma0) for p, q in sizes]))
+        assert by_hand == pytest.approx(step01.initial_mean_abs_sigma(vehicles, sigma0), rel=1e-5)
     assert step01.initial_mean_abs_sigma(5, 0.5) == pytest.approx(0.0453, abs=5e-5)
 
 
@@ -207,17 +213,18 @@ def test_02_av3_in_lane_1_against_the_environment():
 # ----- step 3: the environment ----------------------------------------------------------------------------------------
 def test_03_pettingzoo_presets_and_api_test():
     """Oracle: PettingZoo's parallel_api_test (run by the solution) and the scenes train itself builds."""
-    from platoon import madqn
+    from platoon import madqn, runs
     from platoon.env import make_env
     from platoon.pettingzoo_env import parallel_env
 
     differences = step03.pettingzoo_preset_differences()
     default, paper = parallel_env().env.config, parallel_env(preset="paper").env.config
     train_default = make_env("low", **madqn.TrainConfig().env_config).config
-    train_paper = make_env("low", **madqn.merge(madqn.PRESETS["paper"], {})["env_config"]).config
+    train_paper = make_env("low", **runs.merge(runs.PRESETS["paper"], {})["env_config"]).config
     actual = {}
-    for key in ("hdv_target_speed", "av_gap_keeping", "penalty_only", "duration", "vehicles_count", "density"):
-        get = (lambda c: c["reward"].penalty_only) if key == "penalty_only" else (lambda c, k=key: c[k])
+    fields = [f.name for f in dataclasses.fields(default["reward"])]
+    for key in [k for k in default if k != "reward"] + fields:  # every key, the reward field by field
+        get = (lambda c, k=key: getattr(c["reward"], k)) if key in fields else (lambda c, k=key: c[k])
         assert get(default) == get(train_default) and get(paper) == get(train_paper)
         if get(default) != get(paper):
             actual[key] = (get(default), get(paper))
@@ -320,7 +327,7 @@ def test_04_distinct_transitions_in_a_minibatch():
 
 # ----- step 6: the sweep runner and the learned test ------------------------------------------------------------------
 STUDY = ROOT / "results" / "study"
-WINNER = "low-noisynet-default+dqfd+av-flags+supervisor"  # the one cell of issue 14's screen that learned
+WINNER = "low-noisynet-default+dqfd+av-flags+supervisor"  # the one cell of the second screen that learned
 
 
 def committed_screen():
@@ -538,23 +545,22 @@ def stand_in(q_values):
 
 
 def test_05_td_target_by_hand_against_td_target():
-    """Oracle: madqn.td_target on stand-in networks with the exercise's Q-values (and random ones), the reward
-    scaled as learn scales it; and learn itself, whose loss on a zero online network is y²."""
-    from platoon.madqn import QNetwork, TrainConfig, learn, td_target
+    """Oracle: madqn.td_target on a stand-in target network with the exercise's Q-values (and random ones), the
+    reward scaled as learn scales it; and learn itself, whose loss on a zero online network is y²."""
+    from platoon.madqn import learn, QNetwork, td_target, TrainConfig
     from platoon.replay import Batch
 
     rng = np.random.default_rng(0)
-    q_next, q_online = (0.2, 0.5, -0.1, 0.4, 0.0), (0.3, 0.1, 0.0, 0.6, 0.2)
-    cases = [(5.0, q_next, q_online, 0.99, 0.01)] + [
-        (float(rng.normal(0, 100)), tuple(rng.normal(size=5)), tuple(rng.normal(size=5)), float(rng.uniform(0.5, 1)),
+    q_next = (0.2, 0.5, -0.1, 0.4, 0.0)
+    cases = [(5.0, q_next, 0.99, 0.01), (5.0, q_next, 0.99, 1.0)] + [
+        (float(rng.normal(0, 100)), tuple(rng.normal(size=5)), float(rng.uniform(0.5, 1)),
          float(rng.choice([0.01, 1.0]))) for _ in range(20)]
-    for reward, q, q_on, gamma, scale in cases:
+    for reward, q, gamma, scale in cases:
         for terminated in (False, True):
-            for online in (None, q_on):
-                y = td_target(stand_in(q), torch.tensor([scale * reward]), torch.zeros(1, 5, 5),
-                              torch.tensor([float(terminated)]), gamma, None if online is None else stand_in(online))
-                assert step05.td_target_by_hand(reward, q, terminated, gamma, scale, online) == pytest.approx(
-                    float(y[0]), rel=1e-5, abs=1e-6)
+            y = td_target(stand_in(q), torch.tensor([scale * reward]), torch.zeros(1, 5, 5),
+                          torch.tensor([float(terminated)]), gamma)
+            assert step05.td_target_by_hand(reward, q, terminated, gamma, scale) == pytest.approx(
+                float(y[0]), rel=1e-5, abs=1e-6)
         zero = QNetwork(noisy=False)
         with torch.no_grad():
             for p in zero.parameters():
@@ -566,13 +572,13 @@ def test_05_td_target_by_hand_against_td_target():
         y_hand = step05.td_target_by_hand(reward, q, False, gamma, scale)
         assert math.sqrt(loss) == pytest.approx(abs(y_hand), rel=1e-4, abs=1e-5)  # float32 arithmetic in learn
     answers = [step05.td_target_by_hand(), step05.td_target_by_hand(terminated=True),
-               step05.td_target_by_hand(q_online=q_online)]
-    assert answers == pytest.approx([0.545, 0.05, 0.446])
+               step05.td_target_by_hand(reward_scale=1.0)]
+    assert answers == pytest.approx([0.545, 0.05, 5.495])
 
 
 def test_05_margin_loss_by_hand_against_margin_loss():
-    """Oracle: madqn.margin_loss, for every expert action on the exercise's Q-values and on random ones."""
-    from platoon.madqn import margin_loss
+    """Oracle: dqfd.margin_loss, for every expert action on the exercise's Q-values and on random ones."""
+    from platoon.dqfd import margin_loss
 
     rng = np.random.default_rng(1)
     rows = [((0.10, 0.30, 0.28, 0.20, 0.05), 0.05)] + [(tuple(rng.normal(size=5)), float(rng.uniform(0, 1)))
@@ -603,29 +609,31 @@ def test_05_target_copies_counted_by_a_spy(monkeypatch, demos, pretrain):
 
 def test_05_demo_counts_against_the_buffers_and_a_run(monkeypatch):
     """Oracle: the demonstration buffer itself (its length and capacity), mixed_batch's is_demo, and the rows a
-    real train run samples from the demonstration buffer, counted by wrapping its sample method."""
-    from platoon import madqn
+    real train run samples from the demonstration buffer (pre-training, then the mixed minibatches), counted by
+    wrapping the sample method of the buffer dqfd.empty_buffer makes for it."""
+    from platoon import dqfd, madqn
+    from platoon.env import DEFAULT_ENV_CONFIG
 
     cfg = madqn.TrainConfig(episodes=2, warmup_steps=10, batch_size=16, eval_every=0, checkpoint_every=2,
                             demo_episodes=2, demo_pretrain_steps=7,
-                            env_config={**madqn.DEFAULT_ENV_CONFIG, "duration": 15})
-    demos = madqn.demonstrations(cfg)
+                            env_config={**DEFAULT_ENV_CONFIG, "duration": 15})
+    demos = dqfd.demonstrations(cfg)
     assert not demos.terminated.any()  # the exercise's premise: no scripted episode crashed
     counts = step05.demo_counts(2, 15, 4, 128, cfg.demo_fraction)
     assert counts["transitions"] == len(demos) == demos.capacity
-    _, is_demo = madqn.mixed_batch(demos, demos, madqn.TrainConfig(batch_size=128))
+    _, is_demo = dqfd.mixed_batch(demos, demos, madqn.TrainConfig(batch_size=128))
     assert (counts["demo_rows"], counts["replay_rows"]) == (int(is_demo.sum()), int((~is_demo).sum()))
 
     drawn = []
-    real = madqn.demonstrations
+    real = dqfd.empty_buffer
 
-    def counting(config):
-        buffer = real(config)
+    def counting(config, env):
+        buffer = real(config, env)
         sample = buffer.sample
         buffer.sample = lambda n: (drawn.append(n), sample(n))[1]
         return buffer
 
-    monkeypatch.setattr(madqn, "demonstrations", counting)
+    monkeypatch.setattr(dqfd, "empty_buffer", counting)
     result = madqn.train(cfg, progress=False)
     steps = sum(r["steps"] for r in result["episodes"])
     counts = step05.demo_counts(2, 15, 4, 16, cfg.demo_fraction, 7, steps, 10)

@@ -1,6 +1,7 @@
 """Step 5: the Q-network, Alg. 1's pieces checked by hand, and the training loop's run/stop/resume behaviour."""
 import csv
 import json
+import os
 from dataclasses import asdict
 
 import numpy as np
@@ -8,8 +9,10 @@ import pytest
 import torch
 from torch import nn
 
-from platoon import madqn
-from platoon.madqn import CheckpointError, QNetwork, TrainConfig, epsilon, td_target, train
+from platoon import dqfd, evaluation, madqn, runs
+from platoon import env as penv
+from platoon.runs import CheckpointError
+from platoon.madqn import epsilon, QNetwork, td_target, train, TrainConfig
 from platoon.noisy import NoisyLinear, reset_noise
 from platoon.replay import Batch
 
@@ -107,22 +110,6 @@ def test_each_agents_noise_is_independent_and_distributed_as_the_loop():
     assert batched.std(axis=0).min() > 0.01  # and real noise
     for agent in range(4):
         assert ks_2samp(batched[:, agent], looped).pvalue > 1e-3
-
-
-def test_loop_acting_resamples_the_layers_once_per_agent(monkeypatch):
-    """Oracle: the same generator, agent by agent by hand: reset_noise, then the noisy network's argmax."""
-    calls = []
-    real = madqn.reset_noise
-    monkeypatch.setattr(madqn, "reset_noise", lambda m, g=None: calls.append(real(m, g)))
-    net = QNetwork(noisy=True)
-    obs = np.random.default_rng(2).random((4, 5, 5)).astype(np.float32)
-    actions = madqn.act(net, obs, TrainConfig(per_agent_noise="loop"), 0, None, torch.Generator().manual_seed(3))
-    assert len(calls) == 4  # one sample ξ_i per agent (Alg. 1 line 6)
-    g, expected = torch.Generator().manual_seed(3), []
-    for i in range(4):
-        real(net, g)
-        expected.append(int(net(torch.as_tensor(obs[i : i + 1])).argmax()))
-    assert actions.tolist() == expected
 
 
 def test_madqn_epsilon_reaches_its_floor_on_schedule():
@@ -233,7 +220,7 @@ def test_target_copied_from_the_online_network_every_n_steps(monkeypatch, demos)
 def checkpoint_of(tmp_path, **overrides):
     config = TrainConfig(**{**TINY, "eval_every": 0, **overrides})
     result = train(config, tmp_path, progress=False)
-    return config, result, torch.load(tmp_path / "checkpoint.pt", weights_only=False), rows(tmp_path / "episodes.csv")
+    return config, result, runs.load_checkpoint(tmp_path / "checkpoint.pt"), rows(tmp_path / "episodes.csv")
 
 
 def test_replay_holds_crashes_as_terminal_and_time_limits_as_not(tmp_path):
@@ -255,16 +242,14 @@ def test_replay_holds_crashes_as_terminal_and_time_limits_as_not(tmp_path):
     assert start == replay["size"]
 
 
-def test_warm_up_then_one_gradient_step_per_env_step_with_the_configured_optimiser(tmp_path):
-    """Oracle: episodes.csv's step count minus warmup_steps; the optimiser's own state for lr and kind."""
-    for kind, cls in (("adam", torch.optim.Adam), ("rmsprop", torch.optim.RMSprop)):
-        config, _, state, log = checkpoint_of(tmp_path / kind, optimizer=kind, lr=3e-4)
-        steps = sum(int(r["steps"]) for r in log)
-        assert state["counters"]["gradient_steps"] == steps - config.warmup_steps > 0
-        assert state["optimizer"]["param_groups"][0]["lr"] == 3e-4
-        assert set(state["optimizer"]["param_groups"][0]) >= set(cls(QNetwork().parameters(), lr=1).defaults)
-        assert state["replay"]["capacity"] == config.buffer_capacity
-    assert "momentum" in cls(QNetwork().parameters(), lr=1).defaults  # rmsprop's groups differ from adam's
+def test_warm_up_then_one_gradient_step_per_env_step_with_adam(tmp_path):
+    """Oracle: episodes.csv's step count minus warmup_steps; Adam's own state for the learning rate."""
+    config, _, state, log = checkpoint_of(tmp_path, lr=3e-4)
+    steps = sum(int(r["steps"]) for r in log)
+    assert state["counters"]["gradient_steps"] == steps - config.warmup_steps > 0
+    assert state["optimizer"]["param_groups"][0]["lr"] == 3e-4
+    assert set(state["optimizer"]["param_groups"][0]) >= set(torch.optim.Adam(QNetwork().parameters(), lr=1).defaults)
+    assert state["replay"]["capacity"] == config.buffer_capacity
 
 
 def test_training_episodes_use_their_own_env_seeds(monkeypatch):
@@ -297,7 +282,7 @@ def test_greedy_policy_uses_the_mean_network():
     zero = {n: (np.zeros(getattr(net, n).in_features), np.zeros(getattr(net, n).out_features))
             for n in ("presence", "position", "velocity", "hidden", "out")}
     expected = [int(np.argmax(_np_noisy_forward(net, o, zero))) for o in obs]
-    assert madqn.greedy_policy(net)(None, obs).tolist() == expected and net.training
+    assert evaluation.greedy_policy(net)(None, obs).tolist() == expected and net.training
 
 
 def test_same_seed_same_log_other_seed_differs():
@@ -349,11 +334,11 @@ def test_corrupt_missing_or_mismatching_checkpoint_is_refused_and_changes_nothin
     assert snapshot(tmp_path) == before
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
     before = snapshot(tmp_path)
-    with pytest.raises(CheckpointError, match="corrupt"):
+    with pytest.raises(CheckpointError, match="not a platoon checkpoint"):
         train(TrainConfig(**TINY), tmp_path, progress=False)
     assert snapshot(tmp_path) == before
     with pytest.raises(CheckpointError, match="no such file"):
-        madqn.load_checkpoint(tmp_path / "nothing.pt")
+        runs.load_checkpoint(tmp_path / "nothing.pt")
 
 
 def one_line_error(capsys, argv):
@@ -380,7 +365,7 @@ def test_cli_errors_are_one_line_and_a_refused_resume_writes_nothing(tmp_path, c
     assert snapshot(out) == before
     assert "no such file" in one_line_error(capsys, ["evaluate", "--checkpoint", str(tmp_path / "none.pt")])
     (tmp_path / "bad.pt").write_bytes(b"junk")
-    assert "corrupt" in one_line_error(capsys, ["evaluate", "--checkpoint", str(tmp_path / "bad.pt")])
+    assert "not a platoon checkpoint" in one_line_error(capsys, ["evaluate", "--checkpoint", str(tmp_path / "bad.pt")])
     assert "valid keys" in one_line_error(capsys, ["train", "--out", str(tmp_path / "x"), "--set", "learning_rate=1"])
     assert "invalid choice" in one_line_error(capsys, ["train", "--out", str(tmp_path / "x"), "--density", "rush"])
     assert "valid keys" in one_line_error(capsys, ["train", "--out", str(tmp_path / "x"), "--set",
@@ -390,7 +375,7 @@ def test_cli_errors_are_one_line_and_a_refused_resume_writes_nothing(tmp_path, c
 
 
 def test_evaluate_defaults_to_the_checkpoints_density_and_env_config(tmp_path, capsys):
-    """Oracle: madqn.evaluate called directly with the checkpoint's own density and env_config."""
+    """Oracle: evaluation.evaluate called directly with the checkpoint's own density and env_config."""
     from platoon.__main__ import main
 
     out = tmp_path / "run"
@@ -399,11 +384,11 @@ def test_evaluate_defaults_to_the_checkpoints_density_and_env_config(tmp_path, c
     capsys.readouterr()
     assert main(["evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--seeds", "100-101", "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
-    assert same(got, madqn.evaluate(madqn.greedy_policy(result["q_net"]), "high", [100, 101], {"duration": 4}))
+    assert same(got, evaluation.evaluate(evaluation.greedy_policy(result["q_net"]), "high", [100, 101], {"duration": 4}))
     assert main(["evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 2}']) == 0
-    assert same(json.loads(capsys.readouterr().out), madqn.evaluate(
-        madqn.greedy_policy(result["q_net"]), "high", [100], {"duration": 2}))
+    assert same(json.loads(capsys.readouterr().out), evaluation.evaluate(
+        evaluation.greedy_policy(result["q_net"]), "high", [100], {"duration": 2}))
 
 
 def test_evaluate_reference_policies_take_an_env_config(capsys):
@@ -414,14 +399,14 @@ def test_evaluate_reference_policies_take_an_env_config(capsys):
     assert main(["evaluate", "--policy", "scripted", "--density", "high", "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 3}']) == 0
     got = json.loads(capsys.readouterr().out)
-    assert same(got, madqn.evaluate(madqn.scripted_policy, "high", [100], {**madqn.DEFAULT_ENV_CONFIG, "duration": 3}))
-    assert not same(got, madqn.evaluate(madqn.scripted_policy, "high", [100], {"duration": 3}))
-    assert not same(got, madqn.evaluate(madqn.scripted_policy, "high", [100], {}))  # make_env's own: the paper's
+    assert same(got, evaluation.evaluate(evaluation.scripted_policy, "high", [100], {**penv.DEFAULT_ENV_CONFIG, "duration": 3}))
+    assert not same(got, evaluation.evaluate(evaluation.scripted_policy, "high", [100], {"duration": 3}))
+    assert not same(got, evaluation.evaluate(evaluation.scripted_policy, "high", [100], {}))  # make_env's own: the paper's
     # no env_config: the default scene
-    assert same(madqn.evaluate(madqn.scripted_policy, "high", [100]),
-                madqn.evaluate(madqn.scripted_policy, "high", [100], madqn.DEFAULT_ENV_CONFIG))
-    assert not same(madqn.evaluate(madqn.scripted_policy, "high", [100]),
-                    madqn.evaluate(madqn.scripted_policy, "high", [100], {}))
+    assert same(evaluation.evaluate(evaluation.scripted_policy, "high", [100]),
+                evaluation.evaluate(evaluation.scripted_policy, "high", [100], penv.DEFAULT_ENV_CONFIG))
+    assert not same(evaluation.evaluate(evaluation.scripted_policy, "high", [100]),
+                    evaluation.evaluate(evaluation.scripted_policy, "high", [100], {}))
 
 
 def test_episode_log_has_one_reward_column_per_agent(tmp_path):
@@ -454,7 +439,7 @@ def test_cli_train_then_evaluate(tmp_path, capsys):
     assert main(["train", "--algo", "madqn", "--episodes", "2", "--out", str(out), "--set", "warmup_steps=5",
                  "batch_size=8", 'env_config={"duration": 5}', "eval_every=1", "eval_seeds=[100]"]) == 0
     header = (out / "episodes.csv").read_text().splitlines()[0].split(",")
-    assert header == madqn.episode_fields(4) and len(rows(out / "evals.csv")) == 2
+    assert header == runs.episode_fields(4) and len(rows(out / "evals.csv")) == 2
     capsys.readouterr()
     assert main(["evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--density", "low", "--seeds", "100-101",
                  "--json"]) == 0
@@ -467,8 +452,8 @@ def test_cli_train_then_evaluate(tmp_path, capsys):
 
 
 def test_evaluate_random_policy_crashes_more_than_scripted():
-    rand = madqn.evaluate(madqn.random_policy(0), "low", range(100, 104), madqn.PAPER_ENV_CONFIG)
-    scripted = madqn.evaluate(madqn.scripted_policy, "low", range(100, 104), madqn.PAPER_ENV_CONFIG)
+    rand = evaluation.evaluate(evaluation.random_policy(0), "low", range(100, 104), penv.PAPER_ENV_CONFIG)
+    scripted = evaluation.evaluate(evaluation.scripted_policy, "low", range(100, 104), penv.PAPER_ENV_CONFIG)
     assert rand["collision_rate"] > scripted["collision_rate"]
     assert rand["mean_return"] < scripted["mean_return"]
 
@@ -483,8 +468,8 @@ def test_cli_set_parses_values_and_rejects_bad_items(tmp_path, capsys):
         main(["train", "--out", str(tmp_path), "--set", "learning_rate=0.1"])
     assert "valid keys" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        main(["train", "--out", str(tmp_path), "--set", "optimizer=sgd"])
-    assert "'adam' or 'rmsprop'" in capsys.readouterr().err
+        main(["train", "--out", str(tmp_path), "--set", "optimizer=sgd"])  # a field the code no longer has
+    assert "valid keys" in capsys.readouterr().err
 
 
 def test_paper_preset_spells_out_the_paper_literal_setting(tmp_path, capsys):
@@ -492,7 +477,7 @@ def test_paper_preset_spells_out_the_paper_literal_setting(tmp_path, capsys):
     options and --set go on top, an env_config merging into the preset's."""
     from platoon.__main__ import main
 
-    assert madqn.PRESETS["paper"] == {"episodes": 200, "demo_episodes": 0, "env_config": {
+    assert runs.PRESETS["paper"] == {"episodes": 200, "demo_episodes": 0, "env_config": {
         "hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False, "reward": {"penalty_only": False}}}
     out = tmp_path / "run"
     assert main(["train", "--preset", "paper", "--episodes", "1", "--out", str(out), "--set", "eval_every=0",
@@ -503,8 +488,8 @@ def test_paper_preset_spells_out_the_paper_literal_setting(tmp_path, capsys):
     capsys.readouterr()
     assert main(["evaluate", "--policy", "scripted", "--preset", "paper", "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 3}']) == 0
-    assert same(json.loads(capsys.readouterr().out), madqn.evaluate(
-        madqn.scripted_policy, "low", [100], {**madqn.PRESETS["paper"]["env_config"], "duration": 3}))
+    assert same(json.loads(capsys.readouterr().out), evaluation.evaluate(
+        evaluation.scripted_policy, "low", [100], {**runs.PRESETS["paper"]["env_config"], "duration": 3}))
     assert "--preset is for --policy" in one_line_error(capsys, ["evaluate", "--checkpoint",
                                                                  str(out / "checkpoint.pt"), "--preset", "paper"])
 
@@ -520,12 +505,12 @@ def test_evaluate_headway_violations_is_the_share_of_av_steps_below_t_h():
         obs, info = env.reset(seed=seed)
         below = steps = 0
         while True:
-            obs, _, terminated, truncated, info = env.step(madqn.scripted_policy(env, obs))
+            obs, _, terminated, truncated, info = env.step(evaluation.scripted_policy(env, obs))
             below, steps = below + int((info["d_headway"] < 1.2 * info["speeds"]).sum()), steps + 1
             if terminated or truncated:
                 break
         shares.append(below / (steps * 4))
-    got = madqn.evaluate(madqn.scripted_policy, "high", [100, 101], env_config)["headway_violations"]
+    got = evaluation.evaluate(evaluation.scripted_policy, "high", [100, 101], env_config)["headway_violations"]
     assert got == pytest.approx(np.mean(shares)) and 0 < got < 1
 
 
@@ -536,14 +521,14 @@ def same(a: dict, b: dict) -> bool:
 
 def test_constant_policy_gives_every_agent_the_same_action_and_rejects_bad_ones():
     obs = np.zeros((4, 5, 5), dtype=np.float32)
-    assert madqn.constant_policy("FASTER")(None, obs).tolist() == [3, 3, 3, 3]
-    assert madqn.constant_policy(0)(None, obs[:3]).tolist() == [0, 0, 0]
+    assert evaluation.constant_policy("FASTER")(None, obs).tolist() == [3, 3, 3, 3]
+    assert evaluation.constant_policy(0)(None, obs[:3]).tolist() == [0, 0, 0]
     for bad in ("FAST", 5, -1, 1.0):
         with pytest.raises(ValueError, match="unknown action .* valid: LANE_LEFT, IDLE"):
-            madqn.constant_policy(bad)
-    assert madqn.REFERENCE_POLICIES[2:-1] == tuple(f"constant:{a}" for a in madqn.ACTIONS)
+            evaluation.constant_policy(bad)
+    assert evaluation.REFERENCE_POLICIES[2:-1] == tuple(f"constant:{a}" for a in madqn.ACTIONS)
     with pytest.raises(ValueError, match="unknown reference policy 'constant:UP'; valid: scripted, random"):
-        madqn.reference_policy("constant:UP")
+        evaluation.reference_policy("constant:UP")
 
 
 def test_two_phase_plan_changes_to_the_left_lane_once_then_presses_faster():
@@ -553,7 +538,7 @@ def test_two_phase_plan_changes_to_the_left_lane_once_then_presses_faster():
     index = {name: k for k, name in DiscreteMetaAction.ACTIONS_ALL.items()}
     left, faster = index["LANE_LEFT"], index["FASTER"]
     scene = {"hdv_target_speed": [15.0, 20.0]}
-    (row,) = madqn.play(madqn.reference_policy("two-phase"), "low", [200], scene)
+    (row,) = evaluation.play(evaluation.reference_policy("two-phase"), "low", [200], scene)
     env = madqn.make_env("low", **scene)
     obs, _ = env.reset(seed=200)
     by_hand, step = 0.0, 0
@@ -595,11 +580,11 @@ def test_summary_rates_by_hand():
                 "mean_speed": 20.0, "headway_violations": 0.0}
 
     rows = [ep(2, 2, 1, 1), ep(2, 1, 2, 1), ep(1, 1, 0, 0), ep(0, 0, 0, 0)]
-    m = madqn.summarise_episodes(rows)
+    m = evaluation.summarise_episodes(rows)
     assert m["overtake_rate"] == 0.75 and m["mean_overtakes"] == 1.0
     assert m["own_lane_overtake_rate"] == 0.5 and m["mean_own_lane_overtakes"] == 0.5
-    assert tuple(k for k in m if k != "episodes") == madqn.EVAL_METRICS
-    assert np.isnan(madqn.summarise_episodes(rows[2:])["own_lane_overtake_rate"])
+    assert tuple(k for k in m if k != "episodes") == evaluation.EVAL_METRICS
+    assert np.isnan(evaluation.summarise_episodes(rows[2:])["own_lane_overtake_rate"])
 
 
 def test_evaluate_constant_and_untrained_policies_from_the_command_line(capsys):
@@ -609,14 +594,14 @@ def test_evaluate_constant_and_untrained_policies_from_the_command_line(capsys):
     assert main(["evaluate", "--policy", "constant:FASTER", "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 3}']) == 0
     got = json.loads(capsys.readouterr().out)
-    scene = {**madqn.DEFAULT_ENV_CONFIG, "duration": 3}
-    assert same(got, madqn.evaluate(madqn.constant_policy("FASTER"), "low", [100], scene))
-    assert not same(got, madqn.evaluate(madqn.constant_policy("SLOWER"), "low", [100], scene))
+    scene = {**penv.DEFAULT_ENV_CONFIG, "duration": 3}
+    assert same(got, evaluation.evaluate(evaluation.constant_policy("FASTER"), "low", [100], scene))
+    assert not same(got, evaluation.evaluate(evaluation.constant_policy("SLOWER"), "low", [100], scene))
     assert main(["evaluate", "--policy", "untrained", "--seed", "2", "--algo", "madqn", "--seeds", "100", "--json",
                  "--set", 'env_config={"duration": 3}']) == 0
     got = json.loads(capsys.readouterr().out)
     net = madqn.untrained_network(TrainConfig(algo="madqn", seed=2))
-    assert same(got, madqn.evaluate(madqn.greedy_policy(net), "low", [100], scene))
+    assert same(got, evaluation.evaluate(evaluation.greedy_policy(net), "low", [100], scene))
     for argv, message in ((["--policy", "constant:FAST"], "unknown policy 'constant:FAST'; valid: scripted, random"),
                           (["--policy", "untrained"], "needs --seed"),
                           (["--policy", "untrained", "--seed", "-1"], "--seed must be a training seed >= 0"),
@@ -633,16 +618,16 @@ def test_q_diagnostics_by_hand():
     with torch.no_grad():
         plain.out.weight.zero_()
         plain.out.bias.copy_(torch.tensor([1.0, 3.0, 2.0, 0.0, -1.0]))
-    gap, spread = madqn.q_diagnostics(plain, obs, generator)
+    gap, spread = evaluation.q_diagnostics(plain, obs, generator)
     assert gap.tolist() == [1.0] * 4 and spread.tolist() == [0.0] * 4
     noisy = QNetwork(noisy=True, sigma0=0.0)
-    gap, spread = madqn.q_diagnostics(noisy, obs, generator)
+    gap, spread = evaluation.q_diagnostics(noisy, obs, generator)
     q = noisy.eval()(torch.as_tensor(obs)).detach().numpy()
     noisy.train()
     top = np.sort(q, axis=1)
     np.testing.assert_allclose(gap, top[:, -1] - top[:, -2], rtol=1e-6)
     np.testing.assert_allclose(spread, 0.0, atol=1e-7)
-    assert (madqn.q_diagnostics(QNetwork(noisy=True, sigma0=0.5), obs, generator)[1] > 0).all()
+    assert (evaluation.q_diagnostics(QNetwork(noisy=True, sigma0=0.5), obs, generator)[1] > 0).all()
 
 
 def test_training_logs_the_diagnostics_without_changing_the_run(monkeypatch):
@@ -656,90 +641,6 @@ def test_training_logs_the_diagnostics_without_changing_the_run(monkeypatch):
     silent = train(cfg, progress=False)["episodes"]
     keep = lambda log: [{k: v for k, v in r.items() if k not in ("action_gap", "q_noise", "wall_s")} for r in log]  # noqa: E731
     assert json.dumps(keep(logged)) == json.dumps(keep(silent))
-
-
-def bias_only(bias, dueling_value=None) -> QNetwork:
-    """A plain network whose output layer (and, with `dueling_value`, value stream) is a bias only."""
-    net = QNetwork(noisy=False, dueling=dueling_value is not None)
-    with torch.no_grad():
-        net.out.weight.zero_()
-        net.out.bias.copy_(torch.tensor(bias, dtype=torch.float32))
-        if dueling_value is not None:
-            net.value.weight.zero_()
-            net.value.bias.fill_(dueling_value)
-    return net
-
-
-def test_double_dqn_target_by_hand():
-    """Target Q(s', ·) = (1, 5, 2, 0, 0), online Q(s', ·) = (0, 0, 3, 0, 0): plain DQN bootstraps from max = 5,
-    double DQN from the target's value of the online argmax (action 2): 2. A terminal s' gives r either way."""
-    target, online = bias_only([1.0, 5.0, 2.0, 0.0, 0.0]), bias_only([0.0, 0.0, 3.0, 0.0, 0.0])
-    reward, terminated, next_obs = torch.tensor([1.0, 1.0]), torch.tensor([0.0, 1.0]), torch.rand(2, 5, 5)
-    assert td_target(target, reward, next_obs, terminated, 0.9).tolist() == pytest.approx([1 + 0.9 * 5, 1.0])
-    assert td_target(target, reward, next_obs, terminated, 0.9, online).tolist() == pytest.approx([1 + 0.9 * 2, 1.0])
-
-
-def test_dueling_head_by_hand():
-    """V = 10 and A = (1, 2, 3, 4, 5) (mean 3): Q = 10 + A - 3 = (8, 9, 10, 11, 12); noisy layers with per-row noise
-    and σ = 0 give the same; the config option builds it, and off it is Fig. 3's network."""
-    q = bias_only([1.0, 2.0, 3.0, 4.0, 5.0], dueling_value=10.0)(torch.rand(3, 5, 5))
-    assert q.tolist() == [[8.0, 9.0, 10.0, 11.0, 12.0]] * 3
-    noisy = QNetwork(noisy=True, sigma0=0.0, dueling=True)
-    x = torch.rand(4, 5, 5)
-    torch.testing.assert_close(noisy(x, noise_per_row=torch.Generator().manual_seed(0)), noisy.eval()(x))
-    assert hasattr(madqn.q_network(TrainConfig(dueling=True)), "value")
-    assert not hasattr(madqn.q_network(TrainConfig()), "value")
-
-
-def test_double_and_dueling_train_and_older_configs_read_as_off(tmp_path):
-    """A run with both options trains; a config.json written before the options existed compares equal to one with
-    them off (so committed runs still plan and resume), and not to one with them on."""
-    from platoon import study
-
-    result = train(TrainConfig(**{**TINY, "double": True, "dueling": True}), progress=False)
-    assert any(np.isfinite(r["mean_loss"]) for r in result["episodes"]) and result["q_net"].dueling
-    runs = study.plan({"a": {}}, [0], tmp_path, TINY)
-    runs[0].folder.mkdir(parents=True)
-    old = {k: v for k, v in json.loads(json.dumps(asdict(runs[0].config))).items()
-           if k not in ("double", "dueling")}
-    (runs[0].folder / "config.json").write_text(json.dumps(old))
-    assert study.plan({"a": {}}, [0], tmp_path, TINY)
-    with pytest.raises(ValueError, match="other settings"):
-        study.plan({"a": {}}, [0], tmp_path, {**TINY, "dueling": True})
-
-
-def test_held_noise_repeats_each_sample_for_its_period_and_advances_once_per_period():
-    """hold = 3: the per-agent Q-values of steps 0-2 are equal, step 3 draws anew; after 6 steps the generator has
-    drawn exactly two samples (oracle: a generator of the same seed that drew twice)."""
-    torch.manual_seed(0)
-    net, x = QNetwork(noisy=True), torch.rand(4, 5, 5)
-    noise, held = torch.Generator().manual_seed(5), {}
-    with torch.no_grad():
-        qs = [net(x, noise_per_row=madqn.held_noise(noise, t, 3, held)) for t in range(6)]
-        reference = torch.Generator().manual_seed(5)
-        first, second = net(x, noise_per_row=reference), net(x, noise_per_row=reference)
-    assert all(torch.equal(q, first) for q in qs[:3]) and all(torch.equal(q, second) for q in qs[3:])
-    assert not torch.equal(first, second)
-    assert torch.equal(noise.get_state(), reference.get_state())
-    assert madqn.held_noise(noise, 4, 1, held) is noise  # hold = 1: Alg. 1 line 6, a new sample every step
-
-
-def test_shared_noise_gives_the_whole_platoon_one_sample():
-    """Oracle: the layers' ε resampled once from a generator in the same state, then one pass for all agents;
-    four agents that see the same state then act alike."""
-    torch.manual_seed(1)
-    net = QNetwork(noisy=True, sigma0=2.0)
-    obs = np.repeat(np.random.default_rng(0).random((1, 5, 5)).astype(np.float32), 4, axis=0)
-    got = madqn.act(net, obs, TrainConfig(per_agent_noise="shared"), 0, None, torch.Generator().manual_seed(9))
-    reset_noise(net, torch.Generator().manual_seed(9))
-    with torch.no_grad():
-        assert got.tolist() == net(torch.as_tensor(obs)).argmax(dim=1).tolist()
-    assert len(set(got.tolist())) == 1
-    result = train(TrainConfig(**{**TINY, "per_agent_noise": "shared", "noise_hold": 5, "eval_every": 0}),
-                   progress=False)
-    assert len(result["episodes"]) == TINY["episodes"]
-    with pytest.raises(ValueError, match="noise_hold must be >= 1"):
-        TrainConfig(noise_hold=0)
 
 
 def test_env_config_must_be_a_mapping(tmp_path, capsys):
@@ -765,79 +666,121 @@ def terminal_batch():
                  torch.ones(2))
 
 
-def test_huber_loss_by_hand():
-    """Zero networks, terminal transitions with rewards 3 and 0.5 (reward_scale 1): TD errors 3 and 0.5. Eq. 8's
-    squared loss is (9 + 0.25) / 2; the Huber loss (|d| - 1/2 above 1, d²/2 below) is (2.5 + 0.125) / 2."""
-    zero, batch = zero_network, terminal_batch()
-    for loss, expected in (("mse", 4.625), ("huber", 1.3125)):
-        q_net = zero()
-        cfg = TrainConfig(algo="madqn", reward_scale=1.0, loss=loss)
-        got = madqn.learn(q_net, zero(), torch.optim.SGD(q_net.parameters(), lr=0.0), batch, cfg, None)
-        assert got == pytest.approx(expected)
+def test_learn_returns_eq_8s_squared_td_error_by_hand():
+    """Zero networks, terminal transitions with rewards 3 and 0.5 (reward_scale 1): TD errors 3 and 0.5, so Eq. 8's
+    squared loss is (9 + 0.25) / 2 = 4.625."""
+    q_net = zero_network()
+    cfg = TrainConfig(algo="madqn", reward_scale=1.0)
+    got = madqn.learn(q_net, zero_network(), torch.optim.SGD(q_net.parameters(), lr=0.0), terminal_batch(), cfg, None)
+    assert got == pytest.approx(4.625)
 
 
-def test_flat_network_and_step_counted_epsilon():
-    """The flat MLP reads the flattened observation: 5V -> 192 -> 128 -> 5, and every input column matters; ε
-    counted in env steps reaches its floor after eps_decay_steps whatever the episode."""
-    net = madqn.q_network(TrainConfig(network="flat", algo="madqn"))
-    assert [tuple(m.weight.shape) for m in (net.first, net.hidden, net.out)] == [(192, 25), (128, 192), (5, 128)]
-    assert not hasattr(net, "presence")
-    x = torch.zeros(1, 5, 5)
-    moved = x.clone()
-    moved[0, 4, 4] = 1.0  # the last vehicle's vy alone
-    assert not torch.equal(net(x), net(moved))
-    cfg = TrainConfig(algo="madqn", eps_decay_steps=1000)
-    assert epsilon(cfg, 0, 0) == 1.0 and epsilon(cfg, 0, 500) == pytest.approx(0.525)
-    assert epsilon(cfg, 0, 1000) == pytest.approx(0.05) and epsilon(cfg, 150, 2000) == pytest.approx(0.05)
-    assert epsilon(TrainConfig(algo="madqn"), 50, 10**6) == pytest.approx(0.525)  # default: counted in episodes
-    result = train(TrainConfig(**{**TINY, "algo": "madqn", "network": "flat", "loss": "huber",
-                                  "eps_decay_steps": 20, "eval_every": 0}), progress=False)
-    assert result["episodes"][-1]["exploration"] == pytest.approx(0.05)  # 40 steps > 20
-    for bad, match in (({"loss": "l1"}, "loss must be"), ({"network": "mlp"}, "network must be"),
-                       ({"eps_decay_steps": -1}, "eps_decay_steps must be")):
-        with pytest.raises(ValueError, match=match):
-            TrainConfig(**bad)
+def test_configs_of_removed_variants_read_as_today_or_are_retired(tmp_path, capsys):
+    """A saved config that sets a removed field (runs.REMOVED) to today's behaviour reads as today's config; one
+    with another value is a retired variant: planned for reading, refused for training, its network refused in one
+    line; and the field is an unknown key for a new run."""
+    from platoon import study
+
+    today = asdict(TrainConfig(**TINY))
+    assert TrainConfig.from_saved({**today, "dueling": False, "optimizer": "adam"}) == TrainConfig(**TINY)
+    (cell,) = study.plan({"a": {"dueling": True, **TINY}}, [0], tmp_path)
+    assert cell.retired == (("dueling", True),) and cell.config == TrainConfig(**{**TINY, "seed": 0})
+    with pytest.raises(ValueError, match="no longer has"):
+        study.sweep([cell], workers=1, progress=False)
+    assert not (tmp_path / "a").exists()
+    with pytest.raises(KeyError, match="unknown TrainConfig key"):
+        TrainConfig.from_dict({"dueling": True})
+    path = tmp_path / "network.pt"
+    torch.save({"config": {**today, "dueling": True}, "q_net": {}}, path)
+    with pytest.raises(CheckpointError, match="variant this code no longer builds"):
+        madqn.load_network(path)
+    assert "no longer builds" in one_line_error(capsys, ["evaluate", "--checkpoint", str(path)])
+
+
+class Payload:
+    """Unpickling it would call os.system("touch pwned"): what a crafted network.pt asks for."""
+
+    def __reduce__(self):
+        return os.system, ("touch pwned",)
+
+
+def test_a_crafted_network_file_runs_no_code_and_gets_one_line(tmp_path, capsys, monkeypatch):
+    """Loading a file whose pickle asks for os.system refuses before anything runs (the planted command would
+    create a file), in one line naming what it asked for; so does a resume from such a checkpoint. A file that is
+    no checkpoint at all is said to be one, and nobody is told to delete it."""
+    monkeypatch.chdir(tmp_path)
+    torch.save({"config": Payload(), "q_net": {}}, tmp_path / "network.pt")
+    for argv in (["evaluate", "--checkpoint", "network.pt"], ["diagnose", "--checkpoint", "network.pt"]):
+        err = one_line_error(capsys, argv)
+        assert "refused" in err and "system" in err and not (tmp_path / "pwned").exists()
+    (tmp_path / "run").mkdir()
+    torch.save({"config": Payload(), "q_net": {}}, tmp_path / "run" / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="refused"):
+        train(TrainConfig(**TINY), tmp_path / "run", progress=False)
+    assert not (tmp_path / "pwned").exists()
+    (tmp_path / "passwd").write_text("root:x:0:0:root:/root:/bin/bash\n")
+    err = one_line_error(capsys, ["evaluate", "--checkpoint", "passwd"])
+    assert "not a platoon checkpoint" in err and "delete" not in err
+
+
+def test_checkpoints_hold_no_numpy_objects_and_old_ones_still_load(tmp_path):
+    """Oracle: torch's own weights-only check lists no unsafe global in a new checkpoint; a checkpoint written the
+    old way (numpy arrays pickled as they are) loads with exactly the allowed numpy types."""
+    _, _, state, _ = checkpoint_of(tmp_path / "new")
+    assert torch.serialization.get_unsafe_globals_in_checkpoint(tmp_path / "new" / "checkpoint.pt") == []
+    assert isinstance(state["replay"]["obs"], np.ndarray)
+    old = tmp_path / "old.pt"
+    torch.save({"config": state["config"], "q_net": state["q_net"], "replay": state["replay"]}, old)
+    assert torch.serialization.get_unsafe_globals_in_checkpoint(old)  # numpy's, pickled directly
+    np.testing.assert_array_equal(runs.load_checkpoint(old)["replay"]["obs"], state["replay"]["obs"])
 
 
 def test_margin_loss_by_hand():
     """DQfD's J_E with Q = (1, 2, 3, 0, 0) and margin 0.5: for a_E = 2 (already ahead by more than the margin)
     max(1.5, 2.5, 3, 0.5, 0.5) - 3 = 0; for a_E = 0, max(1, 2.5, 3.5, 0.5, 0.5) - 1 = 2.5."""
     q = torch.tensor([[1.0, 2.0, 3.0, 0.0, 0.0]] * 2)
-    assert madqn.margin_loss(q, torch.tensor([2, 0]), 0.5).tolist() == pytest.approx([0.0, 2.5])
+    assert dqfd.margin_loss(q, torch.tensor([2, 0]), 0.5).tolist() == pytest.approx([0.0, 2.5])
 
 
 def test_learn_adds_the_margin_loss_on_demonstration_rows_only():
-    """Zero networks (every Q = 0), terminal rewards 3 and 0.5: Eq. 8's loss is 4.625 (test_huber_loss_by_hand);
-    a demonstration row adds J_E = the margin 0.05, averaged over the demonstration rows."""
-    zero, batch = zero_network, terminal_batch()
+    """Every Q(s, ·) = (1, 2, 3, 0, 0); terminal rewards 3 and 0.5 for actions 0 and 2, reward_scale 1, margin
+    0.05. Eq. 8: ((3 - 1)² + (0.5 - 3)²) / 2 = 5.125. J_E of row 0 (a_E = 0): max(1, 2.05, 3.05, 0.05, 0.05) - 1
+    = 2.05; of row 1 (a_E = 2, ahead by more than the margin): 0. The mean of J_E is over the demonstration rows
+    only: a J_E that reached row 0 when only row 1 is a demonstration would add 1.025."""
+    batch = Batch(torch.rand(2, 5, 5), torch.tensor([0, 2]), torch.tensor([3.0, 0.5]), torch.rand(2, 5, 5),
+                  torch.ones(2))
     cfg = TrainConfig(algo="madqn", reward_scale=1.0, demo_margin=0.05)
-    for is_demo, expected in ((None, 4.625), (torch.tensor([False, False]), 4.625),
-                              (torch.tensor([False, True]), 4.675), (torch.tensor([True, True]), 4.675)):
-        q_net = zero()
-        got = madqn.learn(q_net, zero(), torch.optim.SGD(q_net.parameters(), lr=0.0), batch, cfg, None, is_demo)
-        assert got == pytest.approx(expected)
+    for is_demo, expected in ((None, 5.125), (torch.tensor([False, False]), 5.125),
+                              (torch.tensor([False, True]), 5.125), (torch.tensor([True, False]), 5.125 + 2.05),
+                              (torch.tensor([True, True]), 5.125 + 1.025)):
+        q_net = zero_network()
+        with torch.no_grad():
+            q_net.out.bias.copy_(torch.tensor([1.0, 2.0, 3.0, 0.0, 0.0]))
+        got = madqn.learn(q_net, zero_network(), torch.optim.SGD(q_net.parameters(), lr=0.0), batch, cfg, None,
+                          is_demo)
+        assert got == pytest.approx(expected), is_demo
 
 
 def test_demonstrations_are_the_scripted_platoon_on_seeds_of_their_own():
     """Oracle: the scripted platoon replayed by hand on the first demonstration seed; the seeds are disjoint from
     the training and evaluation episodes'."""
     cfg = TrainConfig(**{**TINY, "demo_episodes": 2})
-    demos = madqn.demonstrations(cfg)
+    demos = dqfd.demonstrations(cfg)
     assert len(demos) == 2 * 10 * 4  # 2 episodes of 10 steps, 4 agents (no crash)
     env = madqn.make_env("low", **cfg.env_config)
-    obs, _ = env.reset(seed=madqn.demo_seeds(cfg)[0])
+    obs, _ = env.reset(seed=evaluation.demo_seeds(cfg.seed, cfg.demo_episodes)[0])
     actions, observations = [], []
     for _ in range(10):
         observations.append(obs)
-        actions.append(madqn.scripted_actions(env))
+        actions.append(penv.scripted_actions(env))
         obs, *_ = env.step(actions[-1])
     np.testing.assert_array_equal(demos.action[:40], np.concatenate(actions))
     np.testing.assert_array_equal(demos.obs[:40], np.concatenate(observations))
     assert (demos.action[:40] != demos.action[0]).any()  # not one constant action
-    seeds = set(madqn.demo_seeds(cfg))
-    assert not seeds & set(madqn.training_seeds(cfg)) and not seeds & set(cfg.eval_seeds)
+    seeds = set(evaluation.demo_seeds(cfg.seed, cfg.demo_episodes))
+    assert not seeds & set(evaluation.training_seeds(cfg.seed, cfg.episodes)) and not seeds & set(cfg.eval_seeds)
     with pytest.raises(ValueError, match="hold 40 transitions, fewer than batch_size 128"):
-        madqn.demonstrations(TrainConfig(**{**TINY, "demo_episodes": 1, "batch_size": 128}))
+        dqfd.demonstrations(TrainConfig(**{**TINY, "demo_episodes": 1, "batch_size": 128}))
     for bad, match in (({"demo_fraction": 1.0}, "demo_fraction must be"), ({"demo_episodes": -1}, "demo_episodes"),
                        ({"demo_episodes": 1, "episodes": 6000}, "episodes must be <= 5000"),
                        ({"demo_margin": -0.1}, "demo_margin must be")):
@@ -851,7 +794,7 @@ def test_mixed_batch_takes_its_last_quarter_from_the_demonstrations():
     replay, demos = ReplayBuffer(100, (5, 5), seed=0), ReplayBuffer(100, (5, 5), seed=1)
     replay.push(np.zeros((50, 5, 5)), np.zeros(50, int), np.zeros(50), np.zeros((50, 5, 5)), np.zeros(50, bool))
     demos.push(np.ones((50, 5, 5)), np.ones(50, int), np.ones(50), np.ones((50, 5, 5)), np.zeros(50, bool))
-    batch, is_demo = madqn.mixed_batch(replay, demos, TrainConfig(batch_size=16, demo_fraction=0.25))
+    batch, is_demo = dqfd.mixed_batch(replay, demos, TrainConfig(batch_size=16, demo_fraction=0.25))
     assert is_demo.tolist() == [False] * 12 + [True] * 4
     assert (batch.obs.flatten(1).mean(1) == is_demo.float()).all() and (batch.action == is_demo.long()).all()
 
@@ -860,9 +803,9 @@ def test_pretraining_on_demonstrations_makes_the_network_act_like_the_scripted_p
     """After 300 pre-training steps (no env step: warm-up never ends), the greedy network picks the scripted
     platoon's action on its demonstration states far more often than the untrained network it started from."""
     cfg = TrainConfig(**{**TINY, "episodes": 1, "warmup_steps": 10_000, "eval_every": 0, "demo_episodes": 3,
-                         "demo_pretrain_steps": 300, "algo": "madqn", "env_config": {**madqn.DEFAULT_ENV_CONFIG,
+                         "demo_pretrain_steps": 300, "algo": "madqn", "env_config": {**penv.DEFAULT_ENV_CONFIG,
                                                                                      "duration": 30}})
-    demos = madqn.demonstrations(cfg)
+    demos = dqfd.demonstrations(cfg)
     obs, expert = torch.as_tensor(demos.obs[: len(demos)]), demos.action[: len(demos)]
     agree = lambda net: float((net(obs).argmax(1).numpy() == expert).mean())  # noqa: E731
     before, after = agree(madqn.untrained_network(cfg)), agree(train(cfg, progress=False)["q_net"])
@@ -874,11 +817,11 @@ def test_the_replay_stores_the_actions_the_env_executed(tmp_path):
     actions on the same seed reproduces every stored next observation, and each stored action passes the
     supervisor unchanged (a vetoed LANE_LEFT stored as chosen would come back as IDLE)."""
     cfg = TrainConfig(**{**TINY, "episodes": 1, "algo": "madqn", "warmup_steps": 10_000, "eval_every": 0,
-                         "env_config": {**madqn.DEFAULT_ENV_CONFIG, "duration": 40, "safety_supervisor": True}})
+                         "env_config": {**penv.DEFAULT_ENV_CONFIG, "duration": 40, "safety_supervisor": True}})
     train(cfg, tmp_path, progress=False)
-    replay = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["replay"]
+    replay = runs.load_checkpoint(tmp_path / "checkpoint.pt")["replay"]
     env = madqn.make_env("low", **cfg.env_config)
-    env.reset(seed=madqn.training_seeds(cfg)[0])
+    env.reset(seed=evaluation.training_seeds(cfg.seed, cfg.episodes)[0])
     steps = replay["size"] // 4
     for t in range(steps):
         stored = replay["action"][4 * t: 4 * t + 4]

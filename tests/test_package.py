@@ -15,8 +15,39 @@ LATER = {
     "platoon.rewards": ["torch", "highway_env", "platoon.env", "platoon.replay", "platoon.madqn"],
     "platoon.env": ["torch", "platoon.replay", "platoon.madqn"],
     "platoon.replay": ["highway_env", "platoon.env", "platoon.madqn"],
-    "platoon.madqn": ["platoon.bench", "platoon.cli"],
+    "platoon.evaluation": ["platoon.replay", "platoon.dqfd", "platoon.runs", "platoon.madqn"],
+    "platoon.dqfd": ["platoon.runs", "platoon.madqn", "platoon.study"],
+    "platoon.runs": ["platoon.replay", "platoon.dqfd", "platoon.madqn"],
+    "platoon.madqn": ["platoon.study", "platoon.compare", "platoon.bench", "platoon.cli"],
 }
+# Every module of the package in import order: a module may import (at the top or inside a function) only the
+# ones before it, so no two modules import each other. DQfD (step 5b) uses steps 1-4 only; the loop calls it.
+ORDER = ["noisy", "rewards", "env", "pettingzoo_env", "replay", "evaluation", "dqfd", "runs", "madqn", "diagnostics",
+         "sb3_learner", "study", "compare", "cli", "bench", "__main__"]
+
+
+def platoon_imports(path: Path) -> set[str]:
+    """The platoon modules a file imports anywhere in it (`from platoon.x import`, `from platoon import x`)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("platoon."):
+            found.add(node.module.split(".")[1])
+        elif isinstance(node, ast.ImportFrom) and node.module == "platoon":
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.Import):
+            found |= {a.name.split(".")[1] for a in node.names if a.name.startswith("platoon.")}
+    return found
+
+
+def test_every_module_imports_only_earlier_ones():
+    assert sorted(p.stem for p in (ROOT / "platoon").glob("*.py") if p.stem != "__init__") == sorted(ORDER)
+    later = {name: [m for m in platoon_imports(ROOT / "platoon" / f"{name}.py") if ORDER.index(m) >= ORDER.index(name)]
+             for name in ORDER}
+    assert not {k: v for k, v in later.items() if v}, "a module imports itself or a later one"
+
+
+def test_step_5_tells_alg_1_in_at_most_350_lines():
+    assert len((ROOT / "platoon" / "madqn.py").read_text().splitlines()) <= 350
 
 
 @pytest.mark.parametrize("module", LATER)
@@ -26,7 +57,7 @@ def test_importing_a_step_loads_no_later_step(module):
     assert not loaded, f"import {module} also imported {loaded}"
 
 
-@pytest.mark.parametrize("name", ["noisy", "rewards", "env", "replay", "madqn"])
+@pytest.mark.parametrize("name", ["noisy", "rewards", "env", "replay", "evaluation", "dqfd", "runs", "madqn"])
 def test_concept_modules_hold_no_benchmark_code(name):
     tree = ast.parse((ROOT / "platoon" / f"{name}.py").read_text())
     names = {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
@@ -37,7 +68,7 @@ def test_concept_modules_hold_no_benchmark_code(name):
     assert not imports & {"timeit", "cProfile", "pstats", "argparse"}
 
 
-# --- self-contained (issue 15): nothing tracked points outside the repo ------------------------------------------
+# --- self-contained: nothing tracked points outside the repo -----------------------------------------------------
 # The strings are split so that this file does not contain them itself.
 OUTSIDE = ("PAPER_" + "NOTES", "../" + "shared")
 TEXT_SUFFIXES = (".py", ".md", ".ipynb", ".txt", ".cfg", ".toml")
@@ -90,3 +121,16 @@ def test_paper_notes_are_in_the_repo_with_full_references():
     cited = {key for p in [ROOT / "README.md", *sorted((ROOT / "platoon").glob("*.py"))]
              for key in re.findall(r"\[([a-z]+\d{4})\]", p.read_text(encoding="utf-8"))}
     assert cited and not {k for k in cited if f"**[{k}]**" not in references}
+
+
+# "issue" and a number: a student has no issue tracker; name the thing itself. Split so this file does not match.
+ISSUE = re.compile(r"\b" + "iss" + r"ues?\s*#?\d+", re.IGNORECASE)
+
+
+def test_no_tracked_file_outside_results_mentions_an_issue_number():
+    paths = [p for p in tracked_text_files(notebooks=False) + tracked_text_files(notebooks=True)
+             if p.relative_to(ROOT).parts[0] != "results"]
+    found = [f"{p.relative_to(ROOT)}:{n}: {line.strip()[:100]}" for p in paths
+             for n, line in enumerate(p.read_text(encoding="utf-8", errors="replace").splitlines(), 1)
+             if ISSUE.search(line)]
+    assert not found, "name the thing itself, not an issue number:\n" + "\n".join(found)

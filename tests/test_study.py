@@ -12,7 +12,10 @@ import numpy as np
 import pytest
 
 from platoon import compare, study
-from platoon.madqn import DEFAULT_ENV_CONFIG, PRESETS, TrainConfig, evaluate, greedy_policy
+from platoon.env import DEFAULT_ENV_CONFIG
+from platoon.evaluation import evaluate, greedy_policy
+from platoon.runs import PRESETS
+from platoon.madqn import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(demo_episodes=20, demo_pretrain_steps=2,
@@ -67,7 +70,7 @@ def test_study_cells_are_explicit_deviations_from_the_paper_scene():
     ({"a": {"algo": "ppo"}}, [0], None, "algo must be one of"),
     ({"a": {}}, [], None, "no seeds"),
     ({"a": {}}, [0], {"env_config": {"densty": "low"}}, "unknown config key"),
-    ({"a": {}}, [0], {"eval_seeds": [200]}, "FINAL_EVAL_SEEDS"),
+    ({"a": {}}, [0], {"eval_seeds": [200]}, "HELD_OUT_SEEDS"),
 ])
 def test_plan_rejects_bad_input_and_writes_nothing(tmp_path, cells, seeds, overrides, match):
     with pytest.raises((KeyError, ValueError), match=match):
@@ -82,9 +85,9 @@ def test_sweep_writes_small_files_skips_finished_runs_and_refuses_other_settings
     for run, final in zip(runs, finals):
         assert sorted(files(run.folder)) == sorted(study.RUN_FILES)  # checkpoint.pt deleted once finished
         q_net, config = study.load_network(run.folder / "network.pt")
-        again = evaluate(greedy_policy(q_net), config.density, study.FINAL_EVAL_SEEDS, config.env_config)
+        again = evaluate(greedy_policy(q_net), config.density, study.HELD_OUT_SEEDS, config.env_config)
         assert same({k: final[k] for k in again}, again) and final["eval_seeds"] == list(range(200, 220))
-        start = evaluate(greedy_policy(study.untrained_network(config)), config.density, study.FINAL_EVAL_SEEDS,
+        start = evaluate(greedy_policy(study.untrained_network(config)), config.density, study.HELD_OUT_SEEDS,
                          config.env_config)
         assert same({k: study.untrained_eval(run)[k] for k in start}, start)
     before = files(tmp_path)
@@ -114,7 +117,7 @@ def test_a_run_without_demonstrations_is_the_same_run_whatever_its_dqfd_fields(t
 
 
 def test_the_default_setting_is_the_second_choice_and_every_committed_run_keeps_its_settings():
-    """Issue 14's second choice: TrainConfig's defaults are the cell `study.CHOSEN` (100 demonstration episodes,
+    """Step 6's second choice: TrainConfig's defaults are the cell `study.CHOSEN` (100 demonstration episodes,
     half of each minibatch), so its study runs and the comparison's are the same runs; the previous default is the
     preset dqfd-20. Every committed study cell and comparison plans against its saved config.json unchanged."""
     chosen = TrainConfig.from_dict(study.merge(study.STUDY_CELLS[study.CHOSEN], {}))
@@ -323,7 +326,7 @@ def test_budget_reads_the_periodic_evaluations_before_each_budget(tmp_path):
     assert "| a | 40 | 3 | 1.03 |" in study.format_budget(rows)
 
 
-# ----- has it learned? (issue 13) -------------------------------------------------------------------------------
+# ----- has it learned? ------------------------------------------------------------------------------------------
 def test_learned_test_pairs_each_seed_with_its_own_untrained_network():
     """By hand. Learner 10, 20, 30 against untrained 9, 19, 29: every paired difference is +1, so the CI is [1, 1]
     and it has learned, although the two groups' spreads overlap entirely; the same learner against untrained
@@ -364,7 +367,7 @@ def test_references_are_every_reference_platoon_cached_per_scene(tmp_path):
     assert not same(other, refs)
     assert same(other["a"]["constant:IDLE"], evaluate(study.reference_policy("constant:IDLE"), "high", (200, 201),
                                                       {"duration": 2}))
-    path.write_text(json.dumps({"a": {"scripted": {"mean_return": 0.0}}}))  # the cache before issue 13
+    path.write_text(json.dumps({"a": {"scripted": {"mean_return": 0.0}}}))  # the cache before the learned test
     assert same(study.references(cells, tmp_path, seeds=(200, 201), workers=2, progress=False), refs)
 
 
@@ -382,7 +385,7 @@ def test_references_evaluate_each_scene_once(tmp_path, monkeypatch):
 
 
 def test_complete_adds_the_untrained_evaluation_and_refreshes_old_final_evals(tmp_path):
-    """A finished run as the sweeps before issue 13 left it (no untrained_eval.json, no own-lane metrics) is brought
+    """A finished run as the sweeps before the learned test left it (no untrained_eval.json, no own-lane metrics) is brought
     to what a sweep writes now; one whose network no longer gives its final_eval.json is refused."""
     runs = study.plan({"a": {}}, [0], tmp_path, TINY)
     study.sweep(runs, workers=1, progress=False)
@@ -473,10 +476,10 @@ def test_sb3_dqn_learner_writes_a_run_in_the_study_layout(tmp_path):
                                                    "untrained_eval.json", "sb3_model.zip"}
     model = DQN.load(folder / "sb3_model.zip", device="cpu")
     config = runs[0].config
-    again = evaluate(sb3_learner.policy_of(model), config.density, study.FINAL_EVAL_SEEDS, config.env_config)
+    again = evaluate(sb3_learner.policy_of(model), config.density, study.HELD_OUT_SEEDS, config.env_config)
     assert same({k: final[k] for k in again}, again) and final["learner"] == "sb3-dqn"
     fresh, _ = sb3_learner.build(config)
-    start = evaluate(sb3_learner.policy_of(fresh), config.density, study.FINAL_EVAL_SEEDS, config.env_config)
+    start = evaluate(sb3_learner.policy_of(fresh), config.density, study.HELD_OUT_SEEDS, config.env_config)
     assert same({k: study.untrained_eval(runs[0])[k] for k in start}, start)
     rows = (folder / "episodes.csv").read_text().splitlines()
     assert rows[0] == "episode,return,steps,wall_s" and len(rows) >= 4  # at least the budget's 3 full episodes

@@ -14,8 +14,8 @@ from platoon.noisy import NoisyLinear
 
 def q_network_layers(vehicles: int = 5, n_actions: int = 5) -> list[tuple[int, int]]:
     """(in_features p, out_features q) of every layer of Fig. 3's Q-network (step 5; docs/deviations.md, deviation
-    14) for V observed vehicles: the presence (V), position (2V) and velocity (2V) branches of 64 units, the hidden
-    layer 192 -> 128 and the output 128 -> 5."""
+    14) for V observed vehicles, as exercise 3 states them and in step 5's QNetwork order: the presence (V),
+    position (2V) and velocity (2V) branches of 64 units, the hidden layer 192 -> 128 and the output 128 -> 5."""
     return [(vehicles, 64), (2 * vehicles, 64), (2 * vehicles, 64), (3 * 64, 128), (128, n_actions)]
 
 

@@ -20,15 +20,16 @@ def pettingzoo_preset_differences(num_cycles: int = 30):
     """Run PettingZoo's own API test on the paper's scene at high density, and say which scene keys differ between
     ``parallel_env()`` (train's default scene) and ``parallel_env(preset="paper")``: {key: (default, paper)}.
 
-    The default scene (docs/deviations.md, deviation 17) has slower HDVs, the AVs' gap keeping and the penalty-only
-    r_h."""
+    The default scene (docs/deviations.md, deviations 17, 27 and 29) has slower HDVs, the AVs' gap keeping, the
+    penalty-only r_h, the AVs flagged -1 in the observation's presence column and the lateral safety supervisor;
+    the paper's scene has none of them. `python -m platoon train` without --preset uses the default scene."""
     from pettingzoo.test import parallel_api_test
 
     from platoon.pettingzoo_env import parallel_env
 
     parallel_api_test(parallel_env(preset="paper", density="high"), num_cycles=num_cycles)  # raises if it fails
     return {"hdv_target_speed": ([15.0, 20.0], [20.0, 25.0]), "av_gap_keeping": (True, False),
-            "penalty_only": (True, False)}
+            "penalty_only": (True, False), "av_flags": (True, False), "safety_supervisor": (True, False)}
 
 
 # ----- Exercise 2: the rewards of a placed scene, and a changed weight ------------------------------------------------

@@ -42,8 +42,9 @@ def distinct_in_minibatch(stored: int = 1000, batch_size: int = 128) -> tuple[fl
 
     Slot i is missed by all B draws with probability (1 - 1/n)^B, so E[distinct] = n (1 - (1 - 1/n)^B): for
     n = 1000, B = 128, 120.2 distinct, about 8 repeats per minibatch. All distinct (the birthday problem):
-    prod_{k < B} (1 - k/n) = 0.0002. Early in training, with |D| = 1000 just after the warm-up, nearly every
-    minibatch repeats a transition; with the 80,000 of a whole run it is 127.9 distinct."""
+    prod_{k < B} (1 - k/n) = 0.0002: nearly every minibatch repeats a transition. With the 4,000 transitions stored
+    when learning starts (step 5's warm-up, 1,000 env steps x 4 agents) it is 126.0 distinct and 0.13 without a
+    repeat; with the 80,000 of a whole run 127.9 distinct and 0.90."""
     expected = stored * (1 - (1 - 1 / stored) ** batch_size)
     all_distinct = math.prod(1 - k / stored for k in range(batch_size))
     return expected, all_distinct

@@ -1,34 +1,28 @@
 """Worked solutions to the exercises of notebooks/05_madqn_loop.ipynb.
 
 Each answer is worked out by hand (plain Python arithmetic, no torch); tests/test_exercises.py checks them against
-platoon.madqn itself: `td_target` on a stand-in network with known Q-values, `margin_loss`, a spy on
-`update_target` during a real `train` run, and the demonstration buffer, `mixed_batch` and the rows a real run
-draws from the demonstrations.
+platoon.madqn and platoon.dqfd (step 5b) themselves: `madqn.td_target` on a stand-in network with known Q-values,
+`dqfd.margin_loss`, a spy on `madqn.update_target` during a real `train` run, and the demonstration buffer,
+`dqfd.mixed_batch` and the rows a real run draws from the demonstrations.
 """
 
 
 # ----- Exercise 1: two TD targets by hand (Alg. 1 lines 14-18) ------------------------------------------------------
 def td_target_by_hand(reward: float = 5.0, q_next=(0.2, 0.5, -0.1, 0.4, 0.0), terminated: bool = False,
-                      gamma: float = 0.99, reward_scale: float = 0.01, q_online=None) -> float:
+                      gamma: float = 0.99, reward_scale: float = 0.01) -> float:
     """y for one transition, in the learner's units: the reward is scaled first (`learn` multiplies it by
     reward_scale before `td_target`), then
 
-        y = scale r                                     if s' is terminal,
-        y = scale r + γ max_a' Q(s', a'; ζ⁻)             otherwise (DQN, Alg. 1),
-        y = scale r + γ Q(s', argmax_a' Q(s', a'; ζ); ζ⁻) otherwise, with q_online (double DQN, deviation 19).
+        y = scale r                          if s' is terminal,
+        y = scale r + γ max_a' Q(s', a'; ζ⁻)  otherwise (Alg. 1 lines 14-18).
 
-    With the defaults: 0.01 x 5 = 0.05; non-terminal 0.05 + 0.99 x 0.5 = 0.545; terminal 0.05. Double DQN with the
-    online network's Q(s', .) = (0.3, 0.1, 0.0, 0.6, 0.2): the online network picks a' = 3 (FASTER), which the
-    target network values at 0.4, so y = 0.05 + 0.99 x 0.4 = 0.446, below DQN's 0.545 (the max over the target
-    network's own noisy estimates is what double DQN avoids)."""
+    With the defaults: 0.01 x 5 = 0.05; non-terminal 0.05 + 0.99 x 0.5 = 0.545; terminal 0.05. With
+    reward_scale = 1.0 (the env's units, as in the notebook's worked example): 5 + 0.99 x 0.5 = 5.495. Only the
+    reward is scaled, not the bootstrapped term: the target network's Q-values are already in the learner's units."""
     r = reward_scale * reward
     if terminated:
         return r
-    if q_online is None:
-        best = max(q_next)
-    else:
-        best = q_next[max(range(len(q_online)), key=lambda a: q_online[a])]
-    return r + gamma * best
+    return r + gamma * max(q_next)
 
 
 # ----- Exercise 2: DQfD's large-margin loss by hand -----------------------------------------------------------------

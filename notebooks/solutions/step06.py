@@ -31,14 +31,14 @@ def exact_bootstrap_ci(differences, level: float = 0.95) -> tuple[float, float, 
     return float(d.mean()), float(low), float(high)
 
 
-# ----- Exercise 2: how strong is a 3-seed test? An exact sign-flip test ------------------------------------------------
+# ----- Exercise 2: how strong is a 3-seed test? An exact sign-flip test -----------------------------------------------
 def sign_flip_p_value(differences) -> float:
     """One-sided exact p-value of "training changed nothing": under that null hypothesis each paired difference is
     as likely to be +d_k as -d_k, so the 2^n sign patterns are equally likely; p is the share of them whose mean
     is at least the observed mean.
 
     Three seeds, all positive: only the observed pattern reaches the observed mean, p = 1/8 = 0.125, the smallest
-    p-value 3 seeds can give. The one issue-14 learner, d = (+14.7, +21.3, +2.4) against every AV on LANE_LEFT,
+    p-value 3 seeds can give. The second screen's one learner, d = (+14.7, +21.3, +2.4) against every AV on LANE_LEFT,
     has exactly that: p = 0.125. If training did nothing, one screened cell in eight would still show three
     positive seeds against the constant platoon, so a 3-seed screen of dozens of cells names a candidate, not a
     result; the 5-seed comparison of step 7 (smallest p 1/32) is the candidate's test."""
@@ -49,10 +49,10 @@ def sign_flip_p_value(differences) -> float:
     return float(np.mean(flipped >= observed - 1e-12 * (1 + abs(observed))))
 
 
-# ----- Exercise 3: issue 14's choice rule ------------------------------------------------------------------------------
+# ----- Exercise 3: the second screen's choice rule --------------------------------------------------------------
 def finalist(rows: list[dict]) -> str:
-    """The cell issue 14's rule picks from the screen. Each row: {"cell", "vs_constant": (mean, low, high) of
-    learner - best constant, "learned": bool, "episodes", "deviations"}.
+    """The cell the second screen's choice rule picks from the screen. Each row: {"cell", "vs_constant": (mean,
+    low, high) of learner - best constant, "learned": bool, "episodes", "deviations"}.
 
     Rank by the lower end of the CI of learner - best constant, highest first. The finalist is the top cell that
     passes the learned test; if none passes, the top cell. A tie (lower ends within 1 of the top one) goes to the
@@ -68,15 +68,16 @@ def finalist(rows: list[dict]) -> str:
     return min(tied, key=lambda r: (r["episodes"], r["deviations"], -r["vs_constant"][1]))["cell"]
 
 
-# ----- Exercise 4: issue 14's target, clause by clause ----------------------------------------------------------------
+# ----- Exercise 4: the learner target, clause by clause -------------------------------------------------------
 def target_by_hand(evals: list[dict], refs: dict[str, dict], density: str) -> dict[str, tuple[float, bool | None]]:
-    """Issue 14's target for one cell, from its runs' final_eval.json dicts and its scene's reference platoons
-    ({policy: metrics}): {clause: (value, met)}, met None where the issue sets no bound. The bounds are the issue's:
-    medians over seeds; return >= the best constant platoon's + 30 with the paired CI above 0 (exercise 1's exact
-    bootstrap: with 3 seeds, every seed above the constant); collisions <= 0.05; own-lane overtake rate >= 0.5 at
-    low and >= 0.3 at high density (none at middle); cohesion >= 0.5; return >= 85% of the scripted platoon's and
-    above the two-phase plan's; the slowest run trains in <= 900 s. Count, over the committed cells, how many
-    miss each clause, and look at cohesion among the cells whose return clause is closest to met."""
+    """The learner target (`study.LearnerTarget`) for one cell, from its runs' final_eval.json dicts and its
+    scene's reference platoons ({policy: metrics}): {clause: (value, met)}, met None where the target sets no bound.
+    The bounds are the target's: medians over seeds; return >= the best constant platoon's + 30 with the paired CI
+    above 0 (exercise 1's exact bootstrap: with 3 seeds, every seed above the constant); collisions <= 0.05;
+    own-lane overtake rate >= 0.5 at low and >= 0.3 at high density (none at middle); cohesion >= 0.5; return >=
+    85% of the scripted platoon's and above the two-phase plan's; the slowest run trains in <= 900 s. Count, over
+    the committed cells, how many miss each clause, and look at cohesion among the cells whose return clause is
+    closest to met."""
     median = lambda key: float(np.median([e[key] for e in evals]))  # noqa: E731
     R = np.array([e["mean_return"] for e in evals], dtype=float)
     best = max(m["mean_return"] for p, m in refs.items() if p.startswith("constant:"))

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 
-# ----- Exercise 1: the interquartile mean -------------------------------------------------------------------------------
+# ----- Exercise 1: the interquartile mean -----------------------------------------------------------------------------
 def iqm(scores) -> float:
     """The interquartile mean: sort the n scores, drop floor(n/4) from each end, average the rest (rliable's
     `aggregate_iqm` is scipy's `trim_mean(scores, 0.25)`, which cuts the same count). n = 5: the middle three;
@@ -43,7 +43,7 @@ def exact_iqm_ci(scores, level: float = 0.95) -> tuple[float, float]:
     return float(low), float(high)
 
 
-# ----- Exercise 3: the probability of improvement -----------------------------------------------------------------------
+# ----- Exercise 3: the probability of improvement ---------------------------------------------------------------------
 def probability_of_improvement(x, y) -> float:
     """P(X > Y): over all n x m pairs of a run of X and a run of Y, the share in which X's score is higher, ties
     counting one half. It is the Mann-Whitney U statistic of X divided by n m; 5 seeds each give 25 pairs, so it
@@ -53,7 +53,7 @@ def probability_of_improvement(x, y) -> float:
     return wins / (len(x) * len(y))
 
 
-# ----- Exercise 4: Table 2's last-interval ratio, from the CSV logs -----------------------------------------------------
+# ----- Exercise 4: Table 2's last-interval ratio, from the CSV logs ---------------------------------------------------
 def last_interval_ratio(results, density: str, first: int = 161, last: int = 200) -> tuple[float, float, float]:
     """(NoisyNet-MADQN's mean, MADQN's mean, their ratio) of the training return over episodes first..last
     (Table 2's last interval: 161-200 of 200), read from `<results>/<density>/<algo>/seed<k>/episodes.csv` with the
