@@ -23,8 +23,11 @@ of 0.05 in the learner's reward_scale units (DQfD: 0.8 on Atari's Q-values). Thi
 """
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from platoon.env import ACTIONS, make_env, scripted_actions
 from platoon.evaluation import demo_seeds
@@ -91,10 +94,6 @@ def demo_loss(q_all: torch.Tensor, action: torch.Tensor, is_demo: torch.Tensor, 
 def pretrain(demos: ReplayBuffer, config, gradient_step, copy_target, progress: bool = True) -> None:
     """DQfD's pre-training: `demo_pretrain_steps` calls of ``gradient_step(batch, is_demo)`` on minibatches of D_E
     alone (every row a demonstration), ζ⁻ <- ζ (``copy_target()``) every N⁻ = target_period steps and at the end."""
-    import sys
-
-    from tqdm import tqdm
-
     every_row = torch.ones(config.batch_size, dtype=torch.bool)
     for k in tqdm(range(config.demo_pretrain_steps), disable=not progress, desc="pre-training", unit="step",
                   file=sys.stderr):

@@ -16,7 +16,9 @@ checkpoints written before that hold numpy arrays, and exactly the numpy types t
 from __future__ import annotations
 
 import csv
+import json
 import os
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +41,6 @@ EVAL_FIELDS = ["episode", "step", "mean_return", "collision_rate", "overtake_rat
 
 def write_json(path: Path, data: dict) -> None:
     """Write atomically: a crash mid-write leaves the previous file (or none)."""
-    import json
-
     Path(path).with_suffix(".tmp").write_text(json.dumps(data, indent=2))
     os.replace(Path(path).with_suffix(".tmp"), path)
 
@@ -149,8 +149,6 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
 def resume(path: Path, config, parts: dict, read_config) -> tuple[dict, list, list]:
     """Load the checkpoint at `path` into `parts`, after checking it is of the run `config` (a dataclass;
     ``read_config(saved dict)`` reads the saved one) -> (counters, episodes_log, evals_log)."""
-    from dataclasses import asdict
-
     state = load_checkpoint(path)
     check_same_run(path, asdict(read_config(state["config"])), asdict(config))
     restore(state, parts)
@@ -160,8 +158,6 @@ def resume(path: Path, config, parts: dict, read_config) -> tuple[dict, list, li
 
 def start_logs(out: Path, config: dict, fields: list[str], episodes_done: int) -> None:
     """A run folder ready to log: config.json written, the CSVs cut to the episodes of its checkpoint."""
-    import json
-
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(config, indent=2))
     truncate_csv(out / "episodes.csv", fields, episodes_done)
