@@ -163,14 +163,17 @@ class GapKeepingMDPVehicle(MDPVehicle):
     DISTANCE_WANTED, TIME_WANTED = IDMVehicle.DISTANCE_WANTED, RewardConfig.t_h
     desired_gap = IDMVehicle.desired_gap  # s*, with the constants above
 
+    gap_kept = False  # whether the cap lowered the acceleration since the env last reset it (once per decision)
+
     def speed_control(self, target_speed: float) -> float:
-        acceleration = super().speed_control(target_speed)
+        chosen = acceleration = super().speed_control(target_speed)
         for lane_index in dict.fromkeys((self.lane_index, self.target_lane_index)):
             front, _ = self.road.neighbour_vehicles(self, lane_index)
             if front is not None:
                 d = max(self.lane_distance_to(front), 1e-3)
                 # a <= a_max [1 - (s* / d)²]   (IDM's interaction term)
                 acceleration = min(acceleration, self.COMFORT_ACC_MAX * (1 - (self.desired_gap(self, front) / d) ** 2))
+        self.gap_kept |= acceleration < chosen
         # brake at most ACC_MAX = 6 m/s², as IDMVehicle does, and never into reverse
         return max(acceleration, -IDMVehicle.ACC_MAX, 0.0 if self.speed <= 0 else -np.inf)
 
@@ -346,7 +349,7 @@ class PlatoonOvertakingEnv(AbstractEnv):
         self._decisions = 0
         self.mark_start()
         self._stats = {"steps": 0, "cohesive_steps": 0, "speed_sum": 0.0, "headway_violations": 0,
-                       "collisions": 0, "cut_ins": 0, "beside_steps": 0}
+                       "collisions": 0, "cut_ins": 0, "beside_steps": 0, "vetoes": 0, "gap_keeping": 0}
         self._between = np.zeros(len(self.hdvs), dtype=bool)
 
     def mark_start(self) -> None:
@@ -364,7 +367,11 @@ class PlatoonOvertakingEnv(AbstractEnv):
     def step(self, action):
         action = check_action(action, self.config["controlled_vehicles"])
         if self.config["safety_supervisor"]:
-            action = self.supervise(action)  # info["action"] is what was executed
+            executed = self.supervise(action)  # info["action"] is what was executed
+            self._stats["vetoes"] += int((executed != action).sum())
+            action = executed
+        for av in self.controlled_vehicles:
+            av.gap_kept = False
         self._decisions += 1
         obs, reward, terminated, truncated, info = super().step(tuple(int(a) for a in action))
         return obs, reward, terminated, truncated, info
@@ -497,6 +504,9 @@ class PlatoonOvertakingEnv(AbstractEnv):
             "collisions": st["collisions"],
             "cut_ins": st["cut_ins"],
             "beside_steps": st["beside_steps"],
+            # the safety layers: lane changes the supervisor replaced by IDLE, AV-steps on which gap keeping braked
+            "vetoes": st["vetoes"],
+            "gap_keeping": st["gap_keeping"],
             "action": action,
         }
 
@@ -509,6 +519,7 @@ class PlatoonOvertakingEnv(AbstractEnv):
         # time headway d / v under t_h (1.2 s), counted per agent and step
         st["headway_violations"] += int((self._last["d_headway"] < rc.t_h * np.maximum(s["av_speed"], 1e-9)).sum())
         st["collisions"] += int(s["av_crashed"].sum())
+        st["gap_keeping"] += sum(bool(getattr(v, "gap_kept", False)) for v in self.controlled_vehicles)
         # Fig. 2 cases: an HDV between two consecutive AVs in their shared lane (cut-in), an HDV beside the platoon
         lo, hi = s["av_x"][1:], s["av_x"][:-1]  # follower, predecessor
         pair_lane = np.where(s["av_lane"][1:] == s["av_lane"][:-1], s["av_lane"][1:], -1)

@@ -110,20 +110,26 @@ def play(policy, density: str, seeds, env_config: dict | None = None) -> list[di
                      "hdvs_to_pass": info["hdvs_to_pass"], "overtakes": info["overtakes"],
                      "own_lane_to_pass": info["own_lane_to_pass"], "own_lane_overtakes": info["own_lane_overtakes"],
                      "cohesion": info["cohesion"], "mean_speed": info["mean_speed"],
+                     "vetoes": info["vetoes"], "gap_keeping": info["gap_keeping"],
                      # the share of AV-steps with a time headway below t_h
                      "headway_violations": info["headway_violations"] / (steps * len(obs))})
     return rows
 
 
 EVAL_METRICS = ("mean_return", "collision_rate", "overtake_rate", "mean_overtakes", "own_lane_overtake_rate",
-                "mean_own_lane_overtakes", "cohesion", "mean_speed", "headway_violations")  # what `evaluate` reports
+                "mean_own_lane_overtakes", "cohesion", "mean_speed", "headway_violations", "mean_vetoes",
+                "mean_gap_keeping")  # the means `evaluate` reports
+EPISODE_FIELDS = ("seeds", "returns", "collisions", "vetoes", "gap_keeping")  # one value per episode, in seed order
 
 
 def summarise_episodes(rows: list[dict]) -> dict:
-    """Per-episode metrics (``play``) -> their means over the episodes. Two rates: ``overtake_rate``, the share of
-    episodes in which every HDV that started ahead of the rear AV ends behind every AV (in either lane; an
-    episode with nothing to pass counts as done), and ``own_lane_overtake_rate``, the same over the HDVs that
-    started in the platoon's lane, among the episodes that have one (nan if none has)."""
+    """Per-episode metrics (``play``) -> their means over the episodes (EVAL_METRICS), and beside them one value
+    per episode (EPISODE_FIELDS), so that two policies can be paired scene by scene. Two rates:
+    ``overtake_rate``, the share of episodes in which every HDV that started ahead of the rear AV ends behind
+    every AV (in either lane; an episode with nothing to pass counts as done), and ``own_lane_overtake_rate``, the
+    same over the HDVs that started in the platoon's lane, among the episodes that have one (nan if none has).
+    The safety layers: ``vetoes``, the lane changes the supervisor replaced by IDLE, and ``gap_keeping``, the
+    AV-steps on which gap keeping lowered an AV's acceleration, per episode (0 where the layer is off)."""
     mean = lambda key: float(np.mean([float(r[key]) for r in rows]))  # noqa: E731
     own = [r["own_lane_overtakes"] == r["own_lane_to_pass"] for r in rows if r["own_lane_to_pass"] > 0]
     return {"mean_return": mean("return"), "collision_rate": mean("crashed"),
@@ -132,7 +138,11 @@ def summarise_episodes(rows: list[dict]) -> dict:
             "own_lane_overtake_rate": float(np.mean(own)) if own else float("nan"),
             "mean_own_lane_overtakes": mean("own_lane_overtakes"),
             "cohesion": mean("cohesion"), "mean_speed": mean("mean_speed"),
-            "headway_violations": mean("headway_violations"), "episodes": len(rows)}
+            "headway_violations": mean("headway_violations"), "mean_vetoes": mean("vetoes"),
+            "mean_gap_keeping": mean("gap_keeping"), "episodes": len(rows),
+            "seeds": [int(r["seed"]) for r in rows], "returns": [float(r["return"]) for r in rows],
+            "collisions": [int(r["crashed"]) for r in rows], "vetoes": [int(r["vetoes"]) for r in rows],
+            "gap_keeping": [int(r["gap_keeping"]) for r in rows]}
 
 
 def evaluate(policy, density: str, seeds, env_config: dict | None = None) -> dict:

@@ -19,12 +19,10 @@ written. Evaluation is `platoon.evaluation`'s; checkpoints, logs and resuming ar
 from __future__ import annotations
 
 import copy
-import dataclasses
-import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields as dataclass_fields
 from pathlib import Path
 
 import numpy as np
@@ -130,7 +128,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, values: dict) -> "TrainConfig":
         """A config from a dict; an unknown key raises, naming the valid ones."""
-        names = [f.name for f in dataclasses.fields(cls)]
+        names = [f.name for f in dataclass_fields(cls)]
         unknown = sorted(set(values) - set(names))
         if unknown:
             raise KeyError(f"unknown TrainConfig key(s) {unknown}; valid keys: {names}")
@@ -282,6 +280,8 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
         step = lambda batch, is_demo: learn(q_net, target_net, optimizer, batch, config, noise, is_demo)  # noqa: E731
         dqfd.pretrain(demos, config, step, lambda: update_target(q_net, target_net), progress)
         seconds["pretrain"] = clock() - t0 - seconds["demonstrations"]
+        if out:  # the network imitation alone gives, before any RL
+            runs.write_atomically(out / "pretrained.pt", {"config": asdict(config), "q_net": q_net.state_dict()})
     if out:
         runs.start_logs(out, asdict(config), fields, counters["episode"])
     seeds = training_seeds(config.seed, config.episodes)
@@ -325,7 +325,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
                **{f"r_av{i}": local[i] / steps for i in range(n_agents)},
                "crashed": int(info["crashed"]), "overtakes": info["overtakes"], "mean_speed": info["mean_speed"],
                "cohesion": info["cohesion"], "steps": steps,
-               "mean_loss": float(np.mean(losses)) if losses else math.nan,
+               "mean_loss": float(np.mean(losses)) if losses else float("nan"),
                "exploration": mean_abs_sigma(q_net) if q_net.noisy else epsilon(config, counters["episode"] - 1),
                "action_gap": float(np.median(gaps)), "q_noise": float(np.mean(spreads)),
                "wall_s": round(clock() - wall0, 3)}

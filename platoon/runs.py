@@ -106,6 +106,7 @@ def _numpy_globals() -> list:
 def write_atomically(path: Path, state: dict) -> None:
     """torch.save `state` (numpy arrays as tensors) so that a crash mid-write leaves the previous file intact."""
     tmp = Path(path).with_suffix(".tmp")
+    tmp.parent.mkdir(parents=True, exist_ok=True)
     torch.save(_storable(state), tmp)
     os.replace(tmp, path)
 

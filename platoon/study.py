@@ -41,12 +41,13 @@ from pathlib import Path
 import torch
 
 from platoon.env import DEFAULT_ENV_CONFIG, DENSITIES, make_env
-from platoon.evaluation import (EVAL_METRICS, HELD_OUT_SEEDS, REFERENCE_POLICIES, evaluate, greedy_policy, play,
-                                reference_policy, summarise_episodes)
+from platoon.evaluation import (EPISODE_FIELDS, EVAL_METRICS, HELD_OUT_SEEDS, REFERENCE_POLICIES, evaluate,
+                                greedy_policy, play, reference_policy, summarise_episodes)
 from platoon.madqn import TrainConfig, load_network, train, untrained_network
 from platoon.runs import EVAL_FIELDS, PRESETS, REMOVED, merge, removed_variants, with_defaults, write_atomically, write_json
 
-RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt", "untrained_eval.json")
+RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt", "untrained_eval.json",
+             "pretrained.pt", "pretrained_eval.json")
 BACKENDS = ("process", "ray")
 @dataclass(frozen=True)
 class Run:
@@ -60,6 +61,8 @@ class Run:
     """"platoon" (this repo's `train`) or "sb3-dqn" (Stable-Baselines3's DQN, `platoon.sb3_learner`)."""
     retired: tuple = ()
     """(field, value) pairs of a variant the code no longer has (`platoon.runs.REMOVED`): read, not trained."""
+    scenes: tuple = HELD_OUT_SEEDS
+    """the env seeds of its held-out evaluation (final_eval.json and the files beside it)"""
 
 
 def _comparable(config: dict) -> dict:
@@ -71,9 +74,10 @@ def _comparable(config: dict) -> dict:
 
 
 def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict | None = None,
-         learner: str = "platoon") -> list[Run]:
-    """Every (cell, seed) run, every input checked first; raise ValueError/KeyError with a one-line message. A cell
-    that sets a field the code no longer has (`platoon.runs.REMOVED`) plans runs that are read, not trained."""
+         learner: str = "platoon", scenes=HELD_OUT_SEEDS) -> list[Run]:
+    """Every (cell, seed) run, held out on env seeds `scenes`, every input checked first; raise ValueError/KeyError
+    with a one-line message. A cell that sets a field the code no longer has (`platoon.runs.REMOVED`) plans runs
+    that are read, not trained."""
     if learner not in ("platoon", "sb3-dqn"):
         raise ValueError(f"unknown learner {learner!r}; valid: platoon, sb3-dqn")
     seeds = [int(s) for s in seeds]
@@ -81,19 +85,20 @@ def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict 
         raise ValueError("no seeds given; give at least one, e.g. --seeds 0-4")
     if not cells:
         raise ValueError("no cells given")
-    out, runs = Path(out), []
+    out, runs, scenes = Path(out), [], tuple(int(s) for s in scenes)
+    if not scenes:
+        raise ValueError("no held-out scenes given; give at least one env seed")
     for name, values in cells.items():
         for seed in seeds:
             merged = {**merge(values, overrides), "seed": seed}
             retired = tuple(sorted(removed_variants(merged).items()))
             config = TrainConfig.from_dict({k: v for k, v in merged.items() if k not in REMOVED})
-            if set(config.eval_seeds) & set(HELD_OUT_SEEDS):
-                raise ValueError(f"cell {name!r}: eval_seeds overlap the held-out HELD_OUT_SEEDS "
-                                 f"{HELD_OUT_SEEDS[0]}-{HELD_OUT_SEEDS[-1]}")
+            if set(config.eval_seeds) & set(scenes):
+                raise ValueError(f"cell {name!r}: eval_seeds overlap the held-out scenes {scenes[0]}-{scenes[-1]}")
             make_env(config.density, **config.env_config)  # unknown env keys or values raise here, not mid-sweep
             if learner == "sb3-dqn" and config.algo != "madqn":
                 raise ValueError(f"cell {name!r}: the sb3-dqn learner is ε-greedy DQN; give algo madqn")
-            run = Run(name, seed, config, out / name / f"seed{seed}", learner, retired)
+            run = Run(name, seed, config, out / name / f"seed{seed}", learner, retired, scenes)
             saved = run.folder / "config.json"
             before = _comparable(with_defaults(json.loads(saved.read_text()), asdict(TrainConfig()))) \
                 if saved.exists() else None
@@ -118,20 +123,28 @@ def untrained_eval(run: Run) -> dict:
     return json.loads((run.folder / "untrained_eval.json").read_text())
 
 
+def pretrained_eval(run: Run) -> dict | None:
+    """A finished run's held-out evaluation of its network after DQfD pre-training (pretrained_eval.json), the
+    network imitation alone gave; None for a run without demonstrations (or one trained before it was saved)."""
+    path = run.folder / "pretrained_eval.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
 def run_one(run: Run) -> dict:
-    """Train (or resume) one run, evaluate it and its untrained network on HELD_OUT_SEEDS, write its files;
-    -> its final_eval dict."""
+    """Train (or resume) one run, evaluate it, its untrained network and (with demonstrations) its pre-trained one
+    on `run.scenes`, write its files; -> its final_eval dict."""
     torch.set_num_threads(run.config.torch_threads)
     start = time.perf_counter()
     result = train(run.config, run.folder, progress=False)
-    metrics = evaluate(greedy_policy(result["q_net"]), run.config.density, HELD_OUT_SEEDS, run.config.env_config)
-    metrics |= {"cell": run.cell, "seed": run.seed, "eval_seeds": list(HELD_OUT_SEEDS),
-                "training_crashes": sum(row["crashed"] for row in result["episodes"]),
-                "train_wall_s": result["episodes"][-1]["wall_s"], "this_call_s": round(time.perf_counter() - start, 1)}
-    untrained = evaluate(greedy_policy(untrained_network(run.config)), run.config.density, HELD_OUT_SEEDS,
-                         run.config.env_config)
+    held_out = lambda q_net: evaluate(greedy_policy(q_net), run.config.density, run.scenes,  # noqa: E731
+                                      run.config.env_config) | {"eval_seeds": list(run.scenes)}
+    metrics = held_out(result["q_net"]) | {
+        "cell": run.cell, "seed": run.seed, "training_crashes": sum(row["crashed"] for row in result["episodes"]),
+        "train_wall_s": result["episodes"][-1]["wall_s"], "this_call_s": round(time.perf_counter() - start, 1)}
     write_atomically(run.folder / "network.pt", {"config": asdict(run.config), "q_net": result["q_net"].state_dict()})
-    write_json(run.folder / "untrained_eval.json", untrained | {"eval_seeds": list(HELD_OUT_SEEDS)})
+    write_json(run.folder / "untrained_eval.json", held_out(untrained_network(run.config)))
+    if (run.folder / "pretrained.pt").exists():
+        write_json(run.folder / "pretrained_eval.json", held_out(load_network(run.folder / "pretrained.pt")[0]))
     write_json(run.folder / "final_eval.json", metrics)  # written last: its presence marks the run as finished
     (run.folder / "checkpoint.pt").unlink(missing_ok=True)
     return metrics
@@ -182,32 +195,64 @@ def play_all(jobs: list[Job], workers: int | None = None, progress: bool = True)
         return list(tqdm(pool.map(_play, jobs), total=len(jobs), desc="evaluate", unit="job", disable=not progress))
 
 
-def complete(runs: list[Run], workers: int | None = None, progress: bool = True) -> int:
-    """Bring the finished runs' evaluations up to date -> how many runs it changed. A run that lacks
-    untrained_eval.json gets it; a final_eval.json that lacks a metric `evaluate` now reports is re-evaluated from
-    network.pt on its own eval_seeds, and the metrics it had must come out the same (else RuntimeError)."""
-    current = set(EVAL_METRICS)
+SAFETY_LAYERS_OFF = {"safety_supervisor": False, "av_gap_keeping": False}  # the unshielded scene's keys
+
+
+def unshielded(env_config: dict) -> dict | None:
+    """A scene's env_config with both safety layers off, or None where neither is on (nothing to take off)."""
+    if not any(env_config.get(k) for k in SAFETY_LAYERS_OFF):
+        return None
+    return {**env_config, **SAFETY_LAYERS_OFF}
+
+
+def _stale(metrics: dict | None) -> bool:
+    return metrics is None or not set(EVAL_METRICS) | set(EPISODE_FIELDS) <= set(metrics)
+
+
+def complete(runs: list[Run], workers: int | None = None, progress: bool = True, shields: bool = False) -> int:
+    """Bring the finished runs' evaluations up to date -> how many runs it changed. Each of final_eval.json (from
+    network.pt or sb3_model.zip), untrained_eval.json (from the config) and pretrained_eval.json (from
+    pretrained.pt, where there is one) that is missing, or lacks a metric or per-episode field `evaluate` now
+    reports, is evaluated on the run's eval_seeds; the metrics it had must come out the same (else RuntimeError).
+    A network whose file is not kept is left as it is. With `shields`, each also gets "unshielded": the same
+    evaluation with both safety layers off (`unshielded`), where the run's scene has one on."""
     jobs, todo = [], []
-    for run in (r for r in runs if is_done(r)):
+    for run in (r for r in runs if is_done(r) and not r.retired):
         final = final_eval(run)
         seeds = tuple(final.get("eval_seeds", HELD_OUT_SEEDS))
-        if not (run.folder / "untrained_eval.json").exists():
-            jobs.append(Job("untrained", run.config.density, run.config.env_config, seeds, asdict(run.config)))
-            todo.append((run, "untrained_eval.json", {"eval_seeds": list(seeds)}))
-        if not current <= set(final) and not run.retired:
-            sb3 = run.learner == "sb3-dqn"
-            jobs.append(Job("sb3" if sb3 else "network", run.config.density, run.config.env_config, seeds,
-                            path=str(run.folder / ("sb3_model.zip" if sb3 else "network.pt"))))
-            todo.append((run, "final_eval.json", final))
-    for (run, name, base), rows in zip(todo, play_all(jobs, workers, progress)):
+        sb3 = run.learner == "sb3-dqn"
+        sources = {"final_eval.json": Job("sb3" if sb3 else "network", run.config.density, run.config.env_config,
+                                          seeds, path=str(run.folder / ("sb3_model.zip" if sb3 else "network.pt"))),
+                   "untrained_eval.json": Job("untrained", run.config.density, run.config.env_config, seeds,
+                                              asdict(run.config)),
+                   "pretrained_eval.json": Job("network", run.config.density, run.config.env_config, seeds,
+                                               path=str(run.folder / "pretrained.pt"))}
+        for name, job in sources.items():
+            if job.path is not None and not Path(job.path).exists():
+                continue  # the network is not kept: its file stays as it is
+            path = run.folder / name
+            saved = json.loads(path.read_text()) if path.exists() else None
+            if _stale(saved):
+                jobs.append(job)
+                todo.append((run, name, None))
+            scene = unshielded(run.config.env_config)
+            if shields and scene is not None and _stale((saved or {}).get("unshielded")):
+                jobs.append(Job(job.policy, job.density, scene, seeds, job.config, job.path))
+                todo.append((run, name, "unshielded"))
+    for (run, name, key), rows in zip(todo, play_all(jobs, workers, progress)):
+        path = run.folder / name
+        base = json.loads(path.read_text()) if path.exists() else {"eval_seeds": [r["seed"] for r in rows]}
         metrics = summarise_episodes(rows)
-        if name == "final_eval.json":
+        if key is None:
             drift = {k: (base[k], v) for k, v in metrics.items()
-                     if k in base and abs(v - base[k]) > 1e-9 * (1 + abs(v))}
+                     if k in EVAL_METRICS and k in base and abs(v - base[k]) > 1e-9 * (1 + abs(v))}
             if drift:
-                raise RuntimeError(f"{run.folder}: network.pt no longer gives its final_eval.json "
+                raise RuntimeError(f"{run.folder}: its network no longer gives its {name} "
                                    f"({', '.join(f'{k}: {a} then, {b} now' for k, (a, b) in drift.items())})")
-        write_json(run.folder / name, base | metrics)
+            base |= metrics
+        else:
+            base[key] = metrics
+        write_json(path, base)
     return len({run.folder for run, _, _ in todo})
 
 
@@ -487,7 +532,7 @@ def references(cells: dict[str, dict], out: str | os.PathLike, seeds=HELD_OUT_SE
     path = Path(out) / "references.json"
     before = path.read_text() if path.exists() else ""
     saved = json.loads(before) if before else {}
-    complete = lambda metrics: set(EVAL_METRICS) <= set(metrics)  # noqa: E731
+    complete = lambda metrics: not _stale(metrics)  # noqa: E731
     known = {}  # (scene, policy) -> metrics already cached for any cell of that scene
     for entry in saved.values():
         for policy, metrics in entry.get("policies", {}).items():
