@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from platoon.env import DENSITIES
-from platoon.evaluation import REFERENCE_POLICIES, evaluate, greedy_policy, reference_policy
+from platoon.evaluation import HELD_OUT_SEEDS, REFERENCE_POLICIES, evaluate, greedy_policy, reference_policy
 from platoon.madqn import ALGOS, TrainConfig, load_network, train, untrained_network
 from platoon.runs import PRESETS, CheckpointError, merge
 
@@ -271,8 +271,9 @@ def main_study(argv: list[str] | None = None) -> int:
                for cell in refs if any(r.cell == cell and study.is_done(r) for r in runs)}
     text = study.format_summary(study.summarise(runs)) + "\n\nReference policies in the same scenes:\n\n" + \
         study.format_references(refs) + "\n\nHas each cell learned? Its held-out return against the best constant " \
-        "platoon of its scene and against its own seeds' untrained networks; means over seeds, 95% bootstrap CIs of " \
-        "the per-seed paired differences (learned: both CIs above 0):\n\n" + study.format_learned(learned) + \
+        "platoon of its scene and against its start (the better of its own seeds' untrained and pre-trained " \
+        "networks); means over seeds, Student-t 95% intervals of the per-seed paired differences (learned: both " \
+        "above 0):\n\n" + study.format_learned(learned) + \
         "\n\nShorter budgets, from the periodic greedy evaluations (evals.csv, " \
         "eval_seeds; mean over the evaluations of the last 40 episodes before each budget; median over seeds):\n\n" \
         + study.format_budget(study.budget(runs)) + "\n\nThe learner target (study.LearnerTarget; " \
@@ -282,19 +283,22 @@ def main_study(argv: list[str] | None = None) -> int:
     summary = out / ("summary.md" if not sb3 else "summary-sb3-dqn.md")
     if args.cells is None and args.densities is None and args.algos is None:  # the whole study, not a selection
         summary.write_text(f"Held-out evaluation on env seeds {study.HELD_OUT_SEEDS[0]}-"
-                           f"{study.HELD_OUT_SEEDS[-1]}: median [95% bootstrap CI] over seeds.\n\n{text}\n")
+                           f"{study.HELD_OUT_SEEDS[-1]}: median [95% bootstrap CI] over seeds (a screen's summary; the learned test below uses t intervals).\n\n{text}\n")
     else:
         print(f"\n(a selection of the study: {summary} is written only for the whole of it)")
     return 0
 
 
 def main_compare(argv: list[str] | None = None) -> int:
-    """``python -m platoon compare [--preset default|paper] [--seeds 0-4] [--report] [--out DIR] [--figures DIR]``"""
+    """``python -m platoon compare [--preset default|paper] [--seeds 0-4] [--scenes 200-219] [--report] [--out DIR]
+    [--figures DIR]``"""
     from platoon import compare, study
 
     parser = sweep_parser("python -m platoon compare", "Step 7: NoisyNet-MADQN vs MADQN at three densities "
                           "(resumable: run it again to go on), then the report: Table 2, Fig. 4, the held-out "
                           "metrics, the verdict, Fig. 5.", "0-4", "results/compare[-<preset>]")
+    parser.add_argument("--scenes", type=parse_seeds, default=None,
+                        help="env seeds of the held-out evaluation (default 200-219; the confirmation's: 300-349)")
     parser.add_argument("--preset", choices=list(PRESETS), default="default",
                         help="the setting compared (paper: the paper-literal one; dqfd-20: the default before "
                              "step 6's second choice)")
@@ -308,7 +312,8 @@ def main_compare(argv: list[str] | None = None) -> int:
     try:
         runs = compare.comparison(args.preset, pick(parser, args.densities, DENSITIES, "density", DENSITIES),
                                   pick(parser, args.algos, ALGOS, "algo", ALGOS),
-                                  args.default_seeds if args.seeds is None else args.seeds, out, overrides)
+                                  args.default_seeds if args.seeds is None else args.seeds, out, overrides,
+                                  HELD_OUT_SEEDS if args.scenes is None else args.scenes)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
     if args.report and not any(study.is_done(r) for r in runs):

@@ -8,12 +8,15 @@ for several seeds into `<out>/<density>/<algo>/seed<k>/`, and this module turns 
     table2.md        Table 2: the return per interval, mean [95% CI] over seeds, beside the paper's own values; once
                      for the training episodes and once for the greedy evaluations during training
     metrics.md       the held-out evaluation of every run (return, collision, passes in any lane and own-lane
-                     overtakes, cohesion, speed, headway) beside the reference platoons in the same scene: the
-                     scripted platoon, random actions, each constant platoon, and the runs' untrained networks
+                     overtakes, cohesion, speed, headway, the safety layers' interventions) beside the reference
+                     platoons in the same scene: the scripted platoon, random actions, each constant platoon, and
+                     the runs' untrained and pre-trained (DQfD, imitation alone) networks; then what the safety
+                     layers do: every policy with the layers on and unshielded (both off) on the same scenes
     verdict.md       per density and algorithm: has it learned (the learned test of step 6: above the best
-                     constant platoon and its own untrained networks, paired CIs above 0)? Then NoisyNet-MADQN vs
-                     MADQN: the difference of means with its bootstrap CI, rliable's interquartile mean (IQM) with
-                     stratified-bootstrap CIs, and the probability of improvement P(NoisyNet-MADQN > MADQN)
+                     constant platoon and its start, the better of its untrained and pre-trained networks, scene-
+                     paired, Student-t intervals over seeds above 0), imitated or neither? Then NoisyNet-MADQN vs
+                     MADQN: the difference of means with Welch's t interval, rliable's interquartile mean (IQM)
+                     with stratified-bootstrap CIs, and the probability of improvement P(NoisyNet-MADQN > MADQN)
                      [Agarwal et al., NeurIPS 2021], and whether that compares two learners
     eval_curves.png  Fig. 4: the greedy evaluation return during training, mean and 95% CI band over seeds
     metrics.png      the held-out metrics per density, learners beside the reference policies
@@ -23,8 +26,11 @@ for several seeds into `<out>/<density>/<algo>/seed<k>/`, and this module turns 
 Table 2 gets a reference row: the best constant platoon (by held-out return) driven on the same training
 episodes' env seeds, so the paper's own metric can be read against a platoon that presses one button.
 
-Statistics. Every CI is over training seeds (each seed is one sample), a 95% percentile bootstrap. With 5 seeds a
-bootstrap CI is rough, and a probability of improvement near 0.5 means "no detectable difference", not "equal".
+Statistics. The training seed is the unit of replication: a run's held-out episodes are averaged first (scene by
+scene against a reference on the same scenes), then every interval is over seeds: Student's t for a mean and for
+the learned test, Welch's t for the difference of two algorithms (study.t_interval, study.welch_interval); a
+percentile bootstrap covers only about 84% at 5 seeds. rliable's stratified bootstrap is kept for the IQM and the
+probability of improvement; a probability near 0.5 means "no detectable difference", not "equal".
 Our reward scale is not the paper's (its simulator details differ), so only orderings and ratios compare.
 """
 from __future__ import annotations
@@ -41,8 +47,9 @@ from platoon.env import DENSITIES
 from platoon.evaluation import EVAL_METRICS, HELD_OUT_SEEDS, summarise_episodes, training_seeds
 from platoon.madqn import ALGOS
 from platoon.runs import PRESETS, merge, write_json
-from platoon.study import (LABELS, Job, Run, best_constant, complete, final_eval,
-                           is_done, learned_row, plan, play_all, references, untrained_eval)
+from platoon.study import (LABELS, Job, Run, best_constant, complete, final_eval, is_done, learned_row, plan,
+                           play_all, pretrained_eval, references, t_interval, unshielded, untrained_eval,
+                           welch_interval)
 
 ALGO_NAMES = {"noisynet": "NoisyNet-MADQN", "madqn": "MADQN"}
 # The paper's Table 2 (training reward per 40-episode interval; 2 seeds; its own reward scale).
@@ -54,6 +61,11 @@ PAPER_TABLE2 = {
 }
 METRICS = EVAL_METRICS
 INTERVALS = 5
+# The confirmation: training seeds and held-out scenes that no screen and no choice has used (the exploration
+# screen and the earlier comparisons trained seeds 0-4 and were read on scenes 200-219). They become the
+# comparison's defaults once the exploration screen has chosen.
+CONFIRMATION_SEEDS = range(5, 13)
+CONFIRMATION_SCENES = tuple(range(300, 350))
 
 
 def default_out(preset: str) -> Path:
@@ -67,8 +79,10 @@ def default_figures(preset: str) -> Path:
 
 
 def comparison(preset: str = "default", densities=tuple(DENSITIES), algos=ALGOS, seeds=range(5),
-               out: str | os.PathLike | None = None, overrides: dict | None = None) -> list[Run]:
-    """The comparison's runs, every input checked first (step 6's `plan`): cell `<density>/<algo>`."""
+               out: str | os.PathLike | None = None, overrides: dict | None = None,
+               scenes=HELD_OUT_SEEDS) -> list[Run]:
+    """The comparison's runs, every input checked first (step 6's `plan`): cell `<density>/<algo>`, training
+    seeds `seeds`, held out on env seeds `scenes`."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
     for what, given, valid in (("density", densities, DENSITIES), ("algo", algos, ALGOS)):
@@ -76,7 +90,7 @@ def comparison(preset: str = "default", densities=tuple(DENSITIES), algos=ALGOS,
         if bad or not given:
             raise ValueError(f"unknown {what} {bad or list(given)}; valid: {', '.join(valid)}")
     cells = {f"{d}/{a}": merge(PRESETS[preset], {"density": d, "algo": a}) for d in densities for a in algos}
-    return plan(cells, seeds, default_out(preset) if out is None else out, overrides)
+    return plan(cells, seeds, default_out(preset) if out is None else out, overrides, scenes=scenes)
 
 
 # ----- reading the runs ---------------------------------------------------------------------------------------
@@ -103,31 +117,6 @@ def interval_returns(run: Run, source: str = "training") -> np.ndarray:
         values = [float(r[column]) for r in rows if first <= int(r["episode"]) <= last]
         out.append(np.mean(values) if values else np.nan)
     return np.array(out)
-
-
-def mean_ci(values, seed: int = 0) -> tuple[float, float, float]:
-    """Mean and 95% percentile-bootstrap CI of the mean over seeds (a single value: its own CI)."""
-    from scipy.stats import bootstrap
-
-    values = np.asarray(values, dtype=float)
-    mean = float(values.mean())
-    if len(values) < 2 or np.ptp(values) == 0:
-        return mean, mean, mean
-    ci = bootstrap((values,), np.mean, method="percentile", random_state=seed).confidence_interval
-    return mean, float(ci.low), float(ci.high)
-
-
-def difference_ci(x, y, seed: int = 0) -> tuple[float, float, float]:
-    """mean(x) - mean(y) of two independent groups of seeds, with its 95% percentile-bootstrap CI."""
-    from scipy.stats import bootstrap
-
-    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    diff = float(x.mean() - y.mean())
-    if min(len(x), len(y)) < 2:
-        return diff, float("nan"), float("nan")
-    ci = bootstrap((x, y), lambda a, b, axis=-1: a.mean(axis=axis) - b.mean(axis=axis), method="percentile",
-                   vectorized=True, random_state=seed).confidence_interval
-    return diff, float(ci.low), float(ci.high)
 
 
 def rliable_scores(x, y, reps: int = 2000, seed: int = 0) -> dict:
@@ -224,7 +213,7 @@ def format_table2(runs: list[Run], source: str = "training", training_refs: dict
             per_seed = np.array([interval_returns(r, source) for r in group])  # (seeds, INTERVALS)
             cells = []
             for column in per_seed.T:
-                m, lo, hi = mean_ci(column)
+                m, lo, hi = t_interval(column)
                 cells.append(f"{m:.0f} [{lo:.0f}, {hi:.0f}]")
             paper = PAPER_TABLE2[(density, algo)][-1]
             lines.append(f"| {density} | {ALGO_NAMES[algo]} | {len(group)} | " + " | ".join(cells) + f" | {paper:.2f} |")
@@ -233,7 +222,7 @@ def format_table2(runs: list[Run], source: str = "training", training_refs: dict
             returns = np.array([ref["returns"][str(k)] for k in seeds])  # (seeds, episodes)
             cells = []
             for first, last in edges:
-                m, lo, hi = mean_ci(returns[:, first - 1 : last].mean(axis=1))
+                m, lo, hi = t_interval(returns[:, first - 1 : last].mean(axis=1))
                 cells.append(f"{m:.0f} [{lo:.0f}, {hi:.0f}]")
             lines.append(f"| {density} | {ref['policy']}, the same env seeds | {len(seeds)} | " + " | ".join(cells)
                          + " | |")
@@ -264,7 +253,7 @@ def format_metrics(runs: list[Run], refs: dict[str, dict]) -> str:
 
     def row(density, name, evals):
         cells = [f"{_number(k, m)} [{_number(k, lo)}, {_number(k, hi)}]" for k, (m, lo, hi) in
-                 ((k, mean_ci([e.get(k, np.nan) for e in evals])) for k in METRICS)]
+                 ((k, t_interval([e.get(k, np.nan) for e in evals])) for k in METRICS)]
         return f"| {density} | {name} | {len(evals)} | " + " | ".join(cells) + " |"
 
     for density in DENSITIES:
@@ -272,6 +261,8 @@ def format_metrics(runs: list[Run], refs: dict[str, dict]) -> str:
         lines += [row(density, ALGO_NAMES[a], final_evals(groups[(density, a)])) for a in present]
         lines += [row(density, f"untrained {ALGO_NAMES[a]} networks", [untrained_eval(r) for r in groups[(density, a)]])
                   for a in present]
+        lines += [row(density, f"{ALGO_NAMES[a]} after pre-training", pretrained) for a in present
+                  if all(pretrained := [pretrained_eval(r) for r in groups[(density, a)]])]
         policies = refs.get(density, {})
         best = best_constant(policies) if policies else None
         for policy, m in policies.items():
@@ -325,7 +316,7 @@ def verdicts(runs: list[Run], reps: int = 2000, tests: dict | None = None) -> li
         for score, get in (("last-interval training return", lambda g: [interval_returns(r)[-1] for r in g]),
                            ("held-out evaluation return", lambda g: [e["mean_return"] for e in final_evals(g)])):
             sx, sy = get(x), get(y)
-            diff, lo, hi = difference_ci(sx, sy)
+            diff, lo, hi = welch_interval(sx, sy)
             verdict = "NoisyNet-MADQN better" if lo > 0 else "MADQN better" if hi < 0 else "no clear difference"
             rows.append({"density": density, "score": score, "seeds": (len(sx), len(sy)), "noisynet": float(np.mean(sx)),
                          "madqn": float(np.mean(sy)), "diff": diff, "diff_ci": (lo, hi), "verdict": verdict,
@@ -363,7 +354,7 @@ def plot_eval_curves(runs: list[Run], path: Path) -> None:
             n = min(len(t) for t in tables)
             episodes = [int(row["episode"]) for row in tables[0][:n]]
             values = np.array([[float(row["mean_return"]) for row in t[:n]] for t in tables])  # (seeds, evals)
-            stats = np.array([mean_ci(col) for col in values.T])  # (evals, 3)
+            stats = np.array([t_interval(col) for col in values.T])  # (evals, 3)
             ax.plot(episodes, stats[:, 0], color=colour, label=f"{ALGO_NAMES[algo]} ({len(group)} seeds)")
             ax.fill_between(episodes, stats[:, 1], stats[:, 2], color=colour, alpha=0.25)
         ax.set(title=f"{density} density", xlabel="training episode")
@@ -381,7 +372,7 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     groups = finished(runs)
-    fig, axes = plt.subplots(3, 3, figsize=(13, 9.5))
+    fig, axes = plt.subplots(-(-len(METRICS) // 3), 3, figsize=(13, 3.2 * -(-len(METRICS) // 3)))
     x = np.arange(len(DENSITIES))
     for ax, metric in zip(axes.flat, METRICS):
         for k, (algo, colour) in enumerate(zip(ALGOS, ("tab:green", "tab:grey"))):
@@ -390,7 +381,7 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
                 values = [e.get(metric, np.nan) for e in final_evals(group)]
                 if not values:
                     continue
-                m, lo, hi = mean_ci(values)
+                m, lo, hi = t_interval(values)
                 ax.errorbar(i - 0.3 + 0.15 * k, m, yerr=[[m - lo], [hi - m]], fmt="o", color=colour, capsize=3,
                             label=ALGO_NAMES[algo] if i == 0 else None)
                 ax.scatter(np.full(len(values), i - 0.3 + 0.15 * k + 0.05), values, s=8, color=colour, alpha=0.5)
@@ -404,12 +395,19 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
             ax.scatter(x + 0.25, ys, marker=marker, color="tab:blue" if policy != "best constant" else "tab:red",
                        label=policy, facecolors="none" if marker in "s^" else None)
         ax.set(title=LABELS.get(metric, metric), xticks=x, xticklabels=DENSITIES)
+    for ax in axes.flat[len(METRICS):]:
+        ax.set_axis_off()
     fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="lower center", ncol=7, fontsize=8, frameon=False)
-    fig.suptitle(f"Held-out greedy evaluation (env seeds {HELD_OUT_SEEDS[0]}-{HELD_OUT_SEEDS[-1]}): learners "
-                 "(mean, 95% CI, seeds as dots) beside their untrained networks and the reference platoons")
+    fig.suptitle(f"Held-out greedy evaluation (env seeds {scene_range(runs)}): learners (mean, Student-t 95% "
+                 "interval over seeds, seeds as dots) beside their untrained networks and the reference platoons")
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def scene_range(runs: list[Run]) -> str:
+    """The held-out env seeds of the runs, as "first-last" (they share them: `plan` gives every run the same)."""
+    return f"{runs[0].scenes[0]}-{runs[0].scenes[-1]}"
 
 
 def best_run(group: list[Run]) -> Run:
@@ -453,8 +451,8 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
 
     if seed is None:
         plain = make_env(config.density, **config.env_config)
-        infos = {s: episode(plain, s)[1] for s in HELD_OUT_SEEDS}
-        seed = max(HELD_OUT_SEEDS, key=lambda s: (not infos[s]["crashed"], infos[s]["own_lane_overtakes"],
+        infos = {s: episode(plain, s)[1] for s in run.scenes}
+        seed = max(run.scenes, key=lambda s: (not infos[s]["crashed"], infos[s]["own_lane_overtakes"],
                                                     infos[s]["overtakes"] == infos[s]["hdvs_to_pass"] > 0,
                                                     infos[s]["overtakes"], -s))
     env = make_env(config.density, render_mode="rgb_array", **VIEW, **config.env_config)
@@ -492,45 +490,93 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
     return int(s)
 
 
+def format_shields(runs: list[Run], refs: dict[str, dict], unshielded_refs: dict[str, dict]) -> str:
+    """What the safety layers do, per density: every learner, its untrained and pre-trained networks (means over
+    seeds) and every reference platoon, with the layers on (return, collision rate, the supervisor's vetoes and
+    gap keeping's AV-steps per episode) and unshielded, on the same scenes (both layers off; `study.unshielded`)."""
+    groups = finished(runs)
+    lines = ["| density | policy | seeds | return | collision rate | vetoes per episode | gap-keeping AV-steps per "
+             "episode | return, unshielded | collision rate, unshielded |", "|" + "---|" * 9]
+
+    def row(density, name, evals):
+        on = [np.mean([e[k] for e in evals]) for k in ("mean_return", "collision_rate", "mean_vetoes",
+                                                         "mean_gap_keeping")]
+        off = [e.get("unshielded", e) for e in evals]  # a scene without safety layers is its own unshielded twin
+        off = [np.mean([e[k] for e in off]) for k in ("mean_return", "collision_rate")]
+        seeds = len(evals) if name not in refs.get(density, {}) else ""
+        return (f"| {density} | {name} | {seeds} | {on[0]:.0f} | {on[1]:.2f} | {on[2]:.2f} | {on[3]:.1f} | "
+                f"{off[0]:.0f} | {off[1]:.2f} |")
+
+    for density in DENSITIES:
+        for a in (a for a in ALGOS if (density, a) in groups):
+            group = groups[(density, a)]
+            lines.append(row(density, ALGO_NAMES[a], final_evals(group)))
+            lines.append(row(density, f"untrained {ALGO_NAMES[a]} networks", [untrained_eval(r) for r in group]))
+            if all(pretrained := [pretrained_eval(r) for r in group]):
+                lines.append(row(density, f"{ALGO_NAMES[a]} after pre-training", pretrained))
+        for policy, metrics in refs.get(density, {}).items():
+            twin = unshielded_refs.get(density, {}).get(policy)
+            lines.append(row(density, policy, [metrics | ({"unshielded": twin} if twin else {})]))
+    return "\n".join(lines)
+
+
 def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps: int = 2000,
            workers: int | None = None, progress: bool = True) -> str:
     """Every table and figure of the comparison from the finished runs on disk -> the markdown of the tables
     (also written to `<figures>/table2.md`, `metrics.md`, `verdict.md`). Evaluations the runs lack (untrained
-    networks, metrics added since they ran) and the reference platoons are computed first and cached beside them."""
+    networks, metrics added since they ran, the unshielded twins) and the reference platoons are computed first
+    and cached beside them."""
     figures = Path(figures)
     groups = finished(runs)
     if not groups:
         raise ValueError(f"no finished runs under {runs[0].folder.parents[2]}; run the comparison first (without --report)")
     out = runs[0].folder.parents[2]
-    complete(runs, workers, progress)
-    scenes = {}
+    complete(runs, workers, progress, shields=True)
+    scenes, unshielded_scenes = {}, {}
     for (density, _), group in groups.items():
         scenes.setdefault(density, {"density": density, "env_config": group[0].config.env_config})
-    refs = references(scenes, out, workers=workers, progress=progress)  # cached in <out>/references.json
+        if unshielded(group[0].config.env_config) is not None:
+            unshielded_scenes.setdefault(density, {"density": density,
+                                                   "env_config": unshielded(group[0].config.env_config)})
+    # cached in <out>/references.json, the unshielded scenes as <density>/unshielded
+    both = references(scenes | {f"{d}/unshielded": v for d, v in unshielded_scenes.items()}, out, runs[0].scenes,
+                      workers=workers, progress=progress)
+    refs = {d: both[d] for d in scenes}
+    unshielded_refs = {d: both[f"{d}/unshielded"] for d in unshielded_scenes}
     training_refs = training_references(runs, refs, out, workers, progress)  # <out>/references_training.json
     tests = learned(runs, refs)
+    held_out = scene_range(runs)
     sections = {
-        "table2.md": "Training return per interval (episodes.csv), mean [95% bootstrap CI] over seeds; below each "
-                     "density the best constant platoon (by held-out return) on the same training episodes' env "
-                     "seeds\n\n" + format_table2(runs, "training", training_refs)
+        "table2.md": "Training return per interval (episodes.csv), mean [Student-t 95% interval] over seeds; below "
+                     "each density the best constant platoon (by held-out return) on the same training episodes' "
+                     "env seeds\n\n" + format_table2(runs, "training", training_refs)
                      + "\n\nGreedy evaluation return during training (evals.csv, the paper's Fig. 4 curves) per "
                        "interval; below each density the best constant platoon on the same eval seeds\n\n"
                      + format_table2(runs, "eval", training_refs),
-        "metrics.md": f"Held-out greedy evaluation (env seeds {HELD_OUT_SEEDS[0]}-{HELD_OUT_SEEDS[-1]}), mean "
-                      "[95% bootstrap CI] over seeds; the runs' untrained networks and the reference platoons on the "
-                      "same seeds. Passed-all rate: every HDV that started ahead of the rear AV ends behind every AV, "
-                      "in either lane; own-lane overtakes: only the HDVs that started in the platoon's lane (a pass "
-                      "that takes a lane change); own-lane overtake rate: the share of the episodes with such an HDV "
-                      "in which the platoon passed them all\n\n" + format_metrics(runs, refs)
-                      + "\n\nThe learner target (`study.LearnerTarget`), medians over seeds; the scripted "
-                        "platoon and the two-phase plan (LANE_LEFT once, then FASTER) are in the table above\n\n"
-                      + format_target(runs, refs),
+        "metrics.md": f"Held-out greedy evaluation (env seeds {held_out}), mean [Student-t 95% interval] over "
+                      "seeds; the runs' untrained networks, their networks after DQfD pre-training (imitation "
+                      "alone, before any RL) and the reference platoons on the same seeds. Passed-all rate: every "
+                      "HDV that started ahead of the rear AV ends behind every AV, in either lane; own-lane "
+                      "overtakes: only the HDVs that started in the platoon's lane (a pass that takes a lane "
+                      "change); own-lane overtake rate: the share of the episodes with such an HDV in which the "
+                      "platoon passed them all; vetoes: lane changes the safety supervisor replaced by IDLE; gap "
+                      "keeping: AV-steps on which it lowered an AV's acceleration\n\n" + format_metrics(runs, refs)
+                      + "\n\nWhat the safety layers do: the same policies on the same scenes with the layers on "
+                        "(the setting's scene) and unshielded (safety_supervisor and av_gap_keeping off); means "
+                        "over seeds\n\n" + format_shields(runs, refs, unshielded_refs)
+                      + "\n\nThe learner target (`study.LearnerTarget`), medians over seeds, the collision clause "
+                        "judged unshielded; the scripted platoon and the two-phase plan (LANE_LEFT once, then "
+                        "FASTER) are in the first table\n\n" + format_target(runs, refs),
         "verdict.md": "Has each learner learned? Its held-out return against the best constant platoon of its scene "
-                      "and against its own training seeds' untrained networks (means over seeds; 95% bootstrap CIs "
-                      "of the per-seed paired differences; learned: both CIs above 0)\n\n" + format_learned(tests)
-                      + "\n\nNoisyNet-MADQN vs MADQN per density; verdict from the CI of the difference of means; "
-                        "compares: what the learned test says the two are\n\n"
-                      + format_verdicts(verdicts(runs, reps, tests)),
+                      "and against its start, the better of its own training seeds' untrained and pre-trained "
+                      "networks: per seed the mean over scenes of the scene-paired difference, then the mean over "
+                      "seeds with its Student-t 95% interval (learned: both intervals above 0). Did: learned; "
+                      "imitated (below its teacher, the scripted platoon, and not above its own pre-trained "
+                      "network); or not learned\n\n" + format_learned(tests)
+                      + "\n\nNoisyNet-MADQN vs MADQN per density: the difference of the means over seeds with "
+                        "Welch's t 95% interval (the verdict: better only if it excludes 0); rliable's IQM and "
+                        "probability of improvement with their stratified-bootstrap 95% CIs; compares: what the "
+                        "learned test says the two are\n\n" + format_verdicts(verdicts(runs, reps, tests)),
     }
     figures.mkdir(parents=True, exist_ok=True)
     for name, text in sections.items():
@@ -569,8 +615,8 @@ def summary(figures: str | os.PathLike) -> str:
     for row in (line for line in text.splitlines() if line.startswith("| ") and not line.startswith("| cell")
                 and not line.startswith("| density")):
         cells = [c.strip() for c in row.strip("|").split("|")]
-        if len(cells) == 8:  # the learned test: cell, seeds, ..., learned?
-            lines.append(f"  {cells[0]}: learned: {cells[7]} (return {cells[2]}, - best constant {cells[5]})")
+        if len(cells) == 10:  # the learned test: cell, seeds, ..., learned?, did
+            lines.append(f"  {cells[0]}: {cells[9]} (return {cells[2]}, - best constant {cells[6]})")
         elif len(cells) == 9 and cells[1] == "held-out evaluation return":
             lines.append(f"  {cells[0]}, held out: {cells[7]} (NoisyNet-MADQN - MADQN {cells[5]})")
     return "\n".join(["Has each learner learned, and which is better held out (figures' verdict.md):", *lines,

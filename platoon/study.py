@@ -10,7 +10,9 @@ A finished run folder holds
     evals.csv          the periodic greedy evaluations (the paper's Fig. 4)
     network.pt         the trained Q-network only (`python -m platoon evaluate --checkpoint .../network.pt`)
     untrained_eval.json  the same held-out evaluation of the network the run started from (`untrained_network`)
-    final_eval.json    the held-out evaluation (the metrics of `evaluate`) and the wall time; written last
+    pretrained.pt, pretrained_eval.json  with demonstrations: the network after DQfD pre-training and its evaluation
+    final_eval.json    the held-out evaluation (the metrics of `evaluate`, and one value per episode) and the wall
+                       time; written last
 
 All are small enough to commit. While a run is unfinished its folder also holds `checkpoint.pt` (networks,
 optimiser, replay buffer, RNG states: about 21 MB, git-ignored); it is deleted once `final_eval.json` is written.
@@ -21,10 +23,11 @@ work starts: an unknown key, density or algo, an empty seed list, or an output f
 settings is a one-line error and nothing is written.
 
 Has it learned? A trained network is read against the trivial platoons of its own scene: each
-constant platoon (every AV on one meta-action, every step), and its own untrained network. `references` caches
-the reference platoons per scene in `<out>/references.json`; `complete` adds `untrained_eval.json` to finished
-runs that lack it. `learned_test`: a cell has learned only if its held-out return beats the best constant platoon
-and its seeds' untrained networks, with the 95% bootstrap CI of the per-seed paired difference above 0.
+constant platoon (every AV on one meta-action, every step), and its own untrained and (with demonstrations)
+pre-trained networks. `references` caches the reference platoons per scene in `<out>/references.json`; `complete`
+brings finished runs' evaluation files up to date. `learned_test`: a cell has learned only if its held-out return
+beats the best constant platoon and the better of its seeds' untrained and pre-trained networks, scene by scene,
+with the Student-t 95% interval over training seeds of the per-seed difference above 0 (`t_interval`).
 
 Backends: `process` (default) runs one worker process per core on this machine; `ray` sends each run as a task to
 a Ray cluster (`address=None` starts a local one): each task trains in a scratch folder of its node and returns the
@@ -214,7 +217,8 @@ def complete(runs: list[Run], workers: int | None = None, progress: bool = True,
     network.pt or sb3_model.zip), untrained_eval.json (from the config) and pretrained_eval.json (from
     pretrained.pt, where there is one) that is missing, or lacks a metric or per-episode field `evaluate` now
     reports, is evaluated on the run's eval_seeds; the metrics it had must come out the same (else RuntimeError).
-    A network whose file is not kept is left as it is. With `shields`, each also gets "unshielded": the same
+    A run whose network.pt is not kept is left as it is (but gets a missing untrained_eval.json), and so is a file
+    whose network is not kept. With `shields`, each also gets "unshielded": the same
     evaluation with both safety layers off (`unshielded`), where the run's scene has one on."""
     jobs, todo = [], []
     for run in (r for r in runs if is_done(r) and not r.retired):
@@ -227,10 +231,12 @@ def complete(runs: list[Run], workers: int | None = None, progress: bool = True,
                                               asdict(run.config)),
                    "pretrained_eval.json": Job("network", run.config.density, run.config.env_config, seeds,
                                                path=str(run.folder / "pretrained.pt"))}
+        kept = Path(sources["final_eval.json"].path).exists()
         for name, job in sources.items():
-            if job.path is not None and not Path(job.path).exists():
-                continue  # the network is not kept: its file stays as it is
             path = run.folder / name
+            # a run whose network is not kept stays as it is (but gets a missing untrained_eval.json)
+            if (not kept and path.exists()) or (job.path is not None and not Path(job.path).exists()):
+                continue
             saved = json.loads(path.read_text()) if path.exists() else None
             if _stale(saved):
                 jobs.append(job)
@@ -584,54 +590,111 @@ def format_references(refs: dict[str, dict]) -> str:
 
 
 # ----- has it learned? ----------------------------------------------------------------------------------------
-def paired_ci(differences, seed: int = 0) -> tuple[float, float, float]:
-    """Mean of per-seed paired differences and its 95% percentile-bootstrap CI over seeds (nan with one seed)."""
+def t_interval(values, level: float = 0.95) -> tuple[float, float, float]:
+    """Mean of per-seed values (the training seed is the unit of replication) and its Student-t interval:
+        mean ± t_{n-1, (1+level)/2} s / √n,   s the sample standard deviation over the n seeds
+    (nan bounds with one seed). At n = 5 a 95% percentile bootstrap of the mean covers about 0.84-0.88 of the
+    time; this interval covers 0.95 for normal data (tests/test_study.py simulates both)."""
     import numpy as np
-    from scipy.stats import bootstrap
+    from scipy.stats import t
 
-    d = np.asarray(differences, dtype=float)
+    d = np.asarray(values, dtype=float)
     mean = float(d.mean())
     if len(d) < 2:
         return mean, float("nan"), float("nan")
-    if np.ptp(d) == 0:
-        return mean, mean, mean
-    ci = bootstrap((d,), np.mean, method="percentile", random_state=seed).confidence_interval
-    return mean, float(ci.low), float(ci.high)
+    half = float(t.ppf((1 + level) / 2, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d)))
+    return mean, mean - half, mean + half
 
 
-def learned_test(learner, untrained, constant: float) -> dict:
-    """The learned test. `learner`, `untrained`: held-out returns per training seed, paired by seed (the
-    trained network and the one it started from); `constant`: the best constant platoon's held-out return.
-        d_k = R_k(trained) - R_const,   d'_k = R_k(trained) - R_k(untrained),
-    learned iff the 95% CI of mean(d) and of mean(d') both lie above 0."""
+def welch_interval(x, y, level: float = 0.95) -> tuple[float, float, float]:
+    """mean(x) - mean(y) of two independent groups of per-seed values, with Welch's t interval (unequal variances,
+    Welch-Satterthwaite degrees of freedom; nan bounds with fewer than 2 seeds in a group)."""
+    import numpy as np
+    from scipy.stats import t
+
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    diff = float(x.mean() - y.mean())
+    if min(len(x), len(y)) < 2:
+        return diff, float("nan"), float("nan")
+    vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
+    if vx + vy == 0:
+        return diff, diff, diff
+    dof = (vx + vy) ** 2 / (vx ** 2 / (len(x) - 1) + vy ** 2 / (len(y) - 1))
+    half = float(t.ppf((1 + level) / 2, dof) * np.sqrt(vx + vy))
+    return diff, diff - half, diff + half
+
+
+def scene_paired(learner: dict, reference: dict) -> float:
+    """One seed's d_k: the mean over scenes of (learner - reference) return, scene by scene. Both are evaluation
+    dicts (`evaluate`'s) on the same env seeds; with per-episode "returns" they are paired episode by episode, else
+    (files written before those were kept) by their means. Different scenes raise ValueError."""
     import numpy as np
 
-    learner, untrained = np.asarray(learner, dtype=float), np.asarray(untrained, dtype=float)
-    if learner.shape != untrained.shape:
-        raise ValueError(f"need one untrained return per learner seed, got {len(untrained)} for {len(learner)}")
-    vs_constant, vs_untrained = paired_ci(learner - constant), paired_ci(learner - untrained)
-    return {"seeds": len(learner), "learner": float(learner.mean()), "untrained": float(untrained.mean()),
-            "constant": float(constant), "vs_constant": vs_constant, "vs_untrained": vs_untrained,
-            "learned": bool(vs_constant[1] > 0 and vs_untrained[1] > 0)}
+    seeds = [e.get("seeds", e.get("eval_seeds")) for e in (learner, reference)]
+    if None not in seeds and list(seeds[0]) != list(seeds[1]):
+        raise ValueError(f"cannot pair evaluations on different scenes ({seeds[0][:3]}... and {seeds[1][:3]}...)")
+    if "returns" in learner and "returns" in reference:
+        return float(np.mean(np.subtract(learner["returns"], reference["returns"])))
+    return float(learner["mean_return"] - reference["mean_return"])
+
+
+def learned_test(learner: list[dict], constant: dict, untrained: list[dict],
+                 pretrained: list[dict] | None = None) -> dict:
+    """The learned test. `learner`, `untrained`, `pretrained`: held-out evaluations per training seed, in seed order
+    (the trained network, the one it started from, the one DQfD pre-training gave; None without demonstrations);
+    `constant`: the best constant platoon's, on the same scenes. The start is the better (higher mean return) of
+    untrained and pretrained. Per seed k, scene-paired (`scene_paired`):
+        d_k = R_k(trained) - R(constant),   d'_k = R_k(trained) - R_k(start),
+    learned iff the Student-t 95% interval over seeds (`t_interval`) of mean(d) and of mean(d') both lie above 0."""
+    import numpy as np
+
+    starts = {"untrained": untrained, **({"pre-trained": pretrained} if pretrained else {})}
+    for name, evals in starts.items():
+        if len(evals) != len(learner):
+            raise ValueError(f"need one {name} evaluation per learner seed, got {len(evals)} for {len(learner)}")
+    mean = lambda evals: float(np.mean([e["mean_return"] for e in evals]))  # noqa: E731
+    start = max(starts, key=lambda name: mean(starts[name]))
+    vs = {name: t_interval([scene_paired(a, b) for a, b in zip(learner, evals)]) for name, evals in starts.items()}
+    vs_constant = t_interval([scene_paired(e, constant) for e in learner])
+    return {"seeds": len(learner), "learner": mean(learner), "constant": float(constant["mean_return"]),
+            "untrained": mean(untrained), "pretrained": mean(pretrained) if pretrained else None, "start": start,
+            "vs_constant": vs_constant, "vs_untrained": vs["untrained"], "vs_pretrained": vs.get("pre-trained"),
+            "vs_start": vs[start], "learned": bool(vs_constant[1] > 0 and vs[start][1] > 0)}
+
+
+def what_it_did(test: dict, teacher: float) -> str:
+    """"learned" (the learned test passed); "imitated": it has demonstrations, its return is below its teacher's
+    (`teacher`, the scripted platoon's return on the same scenes) and not above its own pre-trained network (the
+    interval of learner - pre-trained reaches 0); else "not learned"."""
+    if test["learned"]:
+        return "learned"
+    if test["vs_pretrained"] is not None and test["learner"] < teacher and not test["vs_pretrained"][1] > 0:
+        return "imitated"
+    return "not learned"
 
 
 def learned_row(group: list[Run], policies: dict[str, dict]) -> dict:
-    """The learned test of one group of finished runs (one cell, its seeds) against its scene's references."""
+    """The learned test of one group of finished runs (one cell, its seeds) against its scene's references, and
+    what the runs did (`what_it_did`, the scripted platoon the teacher)."""
     best = best_constant(policies)
-    test = learned_test([final_eval(r)["mean_return"] for r in group],
-                        [untrained_eval(r)["mean_return"] for r in group], policies[best]["mean_return"])
-    return test | {"best_constant": best}
+    pretrained = [pretrained_eval(r) for r in group]
+    test = learned_test([final_eval(r) for r in group], policies[best], [untrained_eval(r) for r in group],
+                        pretrained if all(pretrained) and pretrained else None)
+    return test | {"best_constant": best, "did": what_it_did(test, policies["scripted"]["mean_return"])}
 
 
 def format_learned(rows: dict[str, dict]) -> str:
-    """{name: learned_row} -> a markdown table: the returns, both paired differences with their CIs, the verdict."""
-    lines = ["| cell | seeds | learner return | best constant platoon (return) | untrained networks | learner - best "
-             "constant [95% CI] | learner - untrained [95% CI] | learned? |", "|" + "---|" * 8]
+    """{name: learned_row} -> a markdown table: the returns, the scene-paired differences with their Student-t 95%
+    intervals over seeds, the verdict and what the runs did."""
+    lines = ["| cell | seeds | learner return | best constant platoon (return) | untrained networks | after "
+             "pre-training | learner - best constant [95% t] | learner - its start [95% t] | learned? | did |",
+             "|" + "---|" * 10]
     ci = lambda t: f"{t[0]:+.1f} [{t[1]:+.1f}, {t[2]:+.1f}]"  # noqa: E731
     for name, r in rows.items():
+        pre = "n/a" if r["pretrained"] is None else f"{r['pretrained']:.1f}"
         lines.append(f"| {name} | {r['seeds']} | {r['learner']:.1f} | {r['best_constant']} ({r['constant']:.1f}) | "
-                     f"{r['untrained']:.1f} | {ci(r['vs_constant'])} | {ci(r['vs_untrained'])} | "
-                     f"{'yes' if r['learned'] else 'no'} |")
+                     f"{r['untrained']:.1f} | {pre} | {ci(r['vs_constant'])} | {ci(r['vs_start'])} ({r['start']}) | "
+                     f"{'yes' if r['learned'] else 'no'} | {r.get('did', '')} |")
     return "\n".join(lines)
 
 
@@ -665,9 +728,9 @@ class LearnerTarget:
     evaluation, at low and high density."""
 
     over_best_constant: float = 30.0
-    """return - the best constant platoon's return, at least, with the paired 95% CI of the mean above 0"""
+    """return - the best constant platoon's return, at least, with the Student-t 95% interval of the mean above 0"""
     collision_rate: float = 0.05
-    """at most"""
+    """at most, judged with the safety layers off (the evaluation's unshielded twin, where it has one)"""
     own_lane_overtake_rate: tuple[tuple[str, float], ...] = (("low", 0.5), ("high", 0.3))
     """at least, per density; the target sets none at middle density"""
     cohesion: float = 0.5
@@ -692,11 +755,13 @@ def target_check(evals: list[dict], policies: dict[str, dict], density: str,
     median = lambda key: float(np.median([e[key] for e in evals]))  # noqa: E731
     returns = np.array([e["mean_return"] for e in evals], dtype=float)
     ret, constant = float(np.median(returns)), policies[best_constant(policies)]["mean_return"]
-    ci_low = paired_ci(returns - constant)[1]  # nan with one seed: not met
+    ci_low = t_interval(returns - constant)[1]  # nan with one seed: not met
     lane = dict(target.own_lane_overtake_rate).get(density)
+    # judged without the safety layers where the evaluation has its unshielded twin (`complete(shields=True)`)
+    collisions = float(np.median([e.get("unshielded", e)["collision_rate"] for e in evals]))
     wall = max(e["train_wall_s"] for e in evals)
     return {"return - best constant": (ret - constant, ret - constant >= target.over_best_constant and ci_low > 0),
-            "collision rate": (median("collision_rate"), median("collision_rate") <= target.collision_rate),
+            "collision rate": (collisions, collisions <= target.collision_rate),
             "own-lane overtake rate": (median("own_lane_overtake_rate"),
                                        None if lane is None else median("own_lane_overtake_rate") >= lane),
             "cohesion": (median("cohesion"), median("cohesion") >= target.cohesion),

@@ -80,13 +80,12 @@ def test_interval_returns_by_hand(tmp_path):
 
 
 def test_statistics_by_hand():
-    m, lo, hi = compare.mean_ci([1.0, 2.0, 3.0, 10.0])
-    assert m == 4.0 and 1.0 <= lo < m < hi <= 10.0
-    assert compare.mean_ci([7.0]) == (7.0, 7.0, 7.0)
-    d, lo, hi = compare.difference_ci([1.0, 2.0, 3.0], [0.0, 0.0, 6.0])
+    d, lo, hi = compare.welch_interval([1.0, 2.0, 3.0], [0.0, 0.0, 6.0])
     assert d == pytest.approx(0.0) and lo < 0 < hi
-    d, lo, hi = compare.difference_ci([10.0, 11.0, 12.0], [0.0, 1.0, 2.0])
-    assert d == pytest.approx(10.0) and 8.0 <= lo <= 10.0 <= hi <= 12.0
+    # Welch by hand: variances of the means 1/3 each, se √(2/3), (2/3)² / (2 (1/3)² / 2) = 4 degrees of freedom,
+    # t(0.975, 4) = 2.7764
+    d, lo, hi = compare.welch_interval([10.0, 11.0, 12.0], [0.0, 1.0, 2.0])
+    assert (d, lo, hi) == pytest.approx((10.0, 10.0 - 2.7764 * (2 / 3) ** 0.5, 10.0 + 2.7764 * (2 / 3) ** 0.5), abs=1e-3)
     s = compare.rliable_scores([1.0, 2.0, 3.0, 10.0], [0.0, 0.0, 5.0, 5.0], reps=200)
     assert s["iqm_x"] == pytest.approx(2.5)  # the middle half of 1, 2, 3, 10
     assert s["iqm_y"] == pytest.approx(2.5)  # the middle half of 0, 0, 5, 5
@@ -192,6 +191,17 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
     metrics = (out / "figures" / "metrics.md").read_text()
     assert "| low | scripted |" in metrics and "(best constant) |" in metrics
     assert "| low | untrained NoisyNet-MADQN networks | 2 |" in metrics
+    assert "| low | NoisyNet-MADQN after pre-training | 2 |" in metrics and "What the safety layers do" in metrics
+    # the unshielded rows: each learner's mean over seeds of its final_eval.json's unshielded twin, by hand
+    for algo in ("noisynet", "madqn"):
+        evals = [json.loads((r.folder / "final_eval.json").read_text()) for r in runs if r.config.algo == algo]
+        on, off = (np.mean([e["collision_rate"] for e in evals]), np.mean([e["unshielded"]["mean_return"]
+                                                                          for e in evals]))
+        row = next(line for line in metrics.splitlines()[metrics.splitlines().index(
+            next(x for x in metrics.splitlines() if x.startswith("| density | policy | seeds | return |"))):]
+            if line.startswith(f"| low | {compare.ALGO_NAMES[algo]} | 2 |"))
+        assert row.split(" | ")[4] == f"{on:.2f}" and row.split(" | ")[7] == f"{off:.0f}", row
+    assert "low/unshielded" in json.loads((out / "results" / "references.json").read_text())
     # the learned test per algorithm, against the runs' own untrained networks (untrained_eval.json, by hand)
     refs = json.loads((out / "results" / "references.json").read_text())["low"]["policies"]
     best = max((p for p in refs if p.startswith("constant:")), key=lambda p: refs[p]["mean_return"])
@@ -339,3 +349,33 @@ def test_the_main_job_in_a_clean_clone_leaves_git_status_empty_and_prints_no_err
     assert len(done.stdout.strip().splitlines()) <= 15 and "figures/" in done.stdout
     status = subprocess.run(["git", "status", "--porcelain"], cwd=clone, capture_output=True, text=True, check=True)
     assert status.stdout == ""
+
+
+def test_committed_evaluations_keep_per_episode_records_that_a_re_evaluation_reproduces():
+    """Every evaluation file of the committed default comparison keeps one value per held-out episode beside its
+    means, and the means are their averages (by hand); re-evaluating the committed network of one run (and one
+    reference platoon) on its first 3 scenes gives the same per-episode returns, collisions and vetoes (the
+    oracle: `play` today, against files written by the sweep and `complete`)."""
+    from platoon.evaluation import greedy_policy, play, reference_policy
+    from platoon.madqn import load_network
+
+    out = ROOT / "results" / "compare"
+    files = sorted(out.glob("*/*/seed*/*_eval.json"))
+    assert len(files) >= 60
+    for path in files:
+        e = json.loads(path.read_text())
+        assert e["seeds"] == e["eval_seeds"] and len(e["returns"]) == len(e["seeds"]) == e["episodes"], path
+        for mean, per_episode in (("mean_return", "returns"), ("collision_rate", "collisions"),
+                                  ("mean_vetoes", "vetoes"), ("mean_gap_keeping", "gap_keeping")):
+            assert e[mean] == pytest.approx(np.mean(e[per_episode]), rel=1e-12), (path, mean)
+    run = out / "low" / "noisynet" / "seed0"
+    final = json.loads((run / "final_eval.json").read_text())
+    config = load_network(run / "network.pt")[1]
+    rows = play(greedy_policy(load_network(run / "network.pt")[0]), "low", final["seeds"][:3], config.env_config)
+    assert [r["return"] for r in rows] == pytest.approx(final["returns"][:3], rel=1e-9)
+    assert [int(r["crashed"]) for r in rows] == final["collisions"][:3] and \
+        [r["vetoes"] for r in rows] == final["vetoes"][:3]
+    refs = json.loads((out / "references.json").read_text())["low"]
+    faster = refs["policies"]["constant:FASTER"]
+    rows = play(reference_policy("constant:FASTER"), "low", faster["seeds"][:2], refs["scene"]["env_config"])
+    assert [r["return"] for r in rows] == pytest.approx(faster["returns"][:2], rel=1e-9)

@@ -806,6 +806,31 @@ def test_safety_supervisor_vetoes_only_lane_changes_into_a_conflict():
     assert info["action"][0] == LANE_LEFT and env.controlled_vehicles[0].target_lane_index[2] == 0
 
 
+def test_the_safety_layers_are_counted_per_episode():
+    """By hand. The supervisor: an HDV 2 m ahead of the leader in the left lane, at its speed, vetoes the leader's
+    LANE_LEFT at every step (1 veto per step), while AV1's, 50 m behind it, goes ahead: 1, then 2 vetoes; a reset
+    starts at 0; without the supervisor, 0. Gap keeping: the leader 15 m behind an HDV at 20 m/s, driving 25 m/s,
+    has s* = 10 + 25 x 1.2 + 25 x 5 / (2 √15) = 56 m > 15 m, so the cap a_max [1 - (s*/d)²] < 0 = the IDLE speed
+    command binds; the followers, 100 m apart at one speed, have cap 3 (1 - (40/100)²) = 2.52 > 0: 1 AV-step
+    per step; without gap keeping, 0."""
+    avs = [(250.0, 1, 25.0), (200.0, 1, 25.0), (150.0, 1, 25.0), (100.0, 1, 25.0)]
+    env = scene(make_env("low", safety_supervisor=True), avs, [(252.0, 0, 25.0)])
+    _, _, _, _, info = env.step([LANE_LEFT, LANE_LEFT, IDLE, IDLE])
+    assert info["vetoes"] == 1 and list(info["action"]) == [IDLE, LANE_LEFT, IDLE, IDLE]
+    _, _, _, _, info = env.step([LANE_LEFT, IDLE, IDLE, IDLE])
+    assert info["vetoes"] == 2 and info["gap_keeping"] == 0  # no gap keeping in this scene
+    _, info = env.reset(seed=0)
+    assert info["vetoes"] == 0 and info["gap_keeping"] == 0
+    env = scene(make_env("low"), avs, [(252.0, 0, 25.0)])
+    assert env.step([LANE_LEFT, LANE_LEFT, IDLE, IDLE])[4]["vetoes"] == 0
+    avs = [(400.0, 1, 25.0), (300.0, 1, 25.0), (200.0, 1, 25.0), (100.0, 1, 25.0)]
+    for keep, per_step in ((True, 1), (False, 0)):
+        env = scene(make_env("low", av_gap_keeping=keep), avs, [(415.0, 1, 20.0)])
+        _, _, _, _, info = env.step([IDLE] * 4)
+        assert info["gap_keeping"] == per_step, keep
+        assert [v.gap_kept for v in env.controlled_vehicles] == [bool(keep), False, False, False] or not keep
+
+
 def test_safety_supervisor_lets_an_allowed_change_claim_its_lane_and_leaves_edge_no_ops():
     """Three lanes: AV0 (lane 0) moves right into lane 1, then AV1 (lane 2, 5 m ahead of it) may not move left
     into the same lane; a LANE_LEFT in the leftmost lane is highway-env's no-op and is left as it is."""

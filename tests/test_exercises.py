@@ -348,8 +348,10 @@ def committed_screen():
 
 
 def test_06_exact_bootstrap_ci_against_scipys_bootstrap():
-    """Oracle: study.paired_ci (scipy's percentile bootstrap, 9,999 resamples): equal for 3 seeds, where both are
-    [min, max]; within 3% of the range for 4-6 seeds; and the committed default cell's d_k."""
+    """Oracle: scipy's percentile bootstrap (9,999 resamples): equal for 3 seeds, where both are [min, max]; within
+    3% of the range for 4-6 seeds; narrower than study.t_interval at 5 seeds; the committed default cell's d_k."""
+    from scipy.stats import bootstrap
+
     from platoon import study
 
     rng = np.random.default_rng(6)
@@ -357,17 +359,18 @@ def test_06_exact_bootstrap_ci_against_scipys_bootstrap():
         for _ in range(4):
             d = rng.normal(10, 20, n)
             mean, low, high = step06.exact_bootstrap_ci(d)
-            module = study.paired_ci(d)
-            assert mean == pytest.approx(module[0])
-            np.testing.assert_allclose([low, high], module[1:], atol=0.03 * np.ptp(d))
+            ci = bootstrap((d,), np.mean, method="percentile", random_state=0).confidence_interval
+            assert mean == pytest.approx(d.mean())
+            np.testing.assert_allclose([low, high], [ci.low, ci.high], atol=0.03 * np.ptp(d))
             if n == 3:
                 np.testing.assert_allclose([low, high], [d.min(), d.max()], rtol=1e-12)
-                np.testing.assert_allclose(module[1:], [d.min(), d.max()], rtol=1e-12)
             if n == 5:
                 assert d.min() < low and high < d.max()
+                t_low, t_high = study.t_interval(d)[1:]
+                assert t_low < low and high < t_high
     group, test = committed_screen()[WINNER]
     d = np.array([study.final_eval(r)["mean_return"] for r in group]) - test["constant"]
-    np.testing.assert_allclose(step06.exact_bootstrap_ci(d), test["vs_constant"], rtol=1e-12)
+    np.testing.assert_allclose(step06.exact_bootstrap_ci(d), (d.mean(), d.min(), d.max()), rtol=1e-12)
 
 
 def test_06_sign_flip_p_value_against_scipys_permutation_test():
@@ -391,8 +394,9 @@ def test_06_sign_flip_p_value_against_scipys_permutation_test():
 
 
 def test_06_finalist_by_the_rule():
-    """Oracle: hand-made rows for each branch of the rule, and the committed screen, where the learned test of
-    study.learned_row passes exactly one cell (results/study/summary.md)."""
+    """Oracle: hand-made rows for each branch of the rule, and the committed screen: read with the exact bootstrap
+    the choice was made with, exactly one cell passes and it is the finalist (results/study/summary.md, docs/
+    results.md); read with study.learned_row's t intervals, no 3-seed cell passes."""
     from platoon import study
 
     row = lambda cell, low, learned, episodes=200, deviations=3: {  # noqa: E731
@@ -405,9 +409,16 @@ def test_06_finalist_by_the_rule():
     assert step06.finalist([row("a", 3.0, True, 200, 4), row("b", 1.9, True, 200, 3)]) == "a"  # 1.1 apart: no tie
     screen = committed_screen()
     rows = {r["cell"]: r for r in study.summarise([run for group, _ in screen.values() for run in group])}
-    answer = step06.finalist([t | {"cell": cell, "episodes": rows[cell]["episodes"],
-                                   "deviations": rows[cell]["deviations"]} for cell, (_, t) in screen.items()])
-    assert [cell for cell, (_, t) in screen.items() if t["learned"]] == [WINNER] == [answer]
+    boot = []
+    for cell, (group, t) in screen.items():
+        R = np.array([study.final_eval(r)["mean_return"] for r in group])
+        R0 = np.array([study.untrained_eval(r)["mean_return"] for r in group])
+        vs_constant = step06.exact_bootstrap_ci(R - t["constant"])
+        boot.append({"cell": cell, "vs_constant": vs_constant, "episodes": rows[cell]["episodes"],
+                     "deviations": rows[cell]["deviations"],
+                     "learned": vs_constant[1] > 0 and step06.exact_bootstrap_ci(R - R0)[1] > 0})
+    assert [r["cell"] for r in boot if r["learned"]] == [WINNER] == [step06.finalist(boot)]
+    assert not [cell for cell, (_, t) in screen.items() if t["learned"]]  # t intervals at 3 seeds: none
 
 
 def same_check(mine: dict, theirs: dict) -> bool:

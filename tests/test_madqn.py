@@ -571,19 +571,42 @@ def test_untrained_network_is_the_one_train_starts_from():
                                untrained["out.weight_mu" if algo == "noisynet" else "out.weight"])
 
 
+def test_train_saves_the_network_dqfd_pre_training_gave(tmp_path):
+    """Oracle: with a warm-up longer than the run, no gradient step follows pre-training, so the network train()
+    returns is the pre-trained one: pretrained.pt must equal it, and differ from the untrained network. With
+    gradient steps after it, it differs from the final network; without demonstrations there is no file."""
+    cfg = TrainConfig(**{**TINY, "episodes": 1, "warmup_steps": 10_000, "eval_every": 0, "demo_pretrain_steps": 5})
+    final = train(cfg, tmp_path / "a", progress=False)["q_net"].state_dict()
+    pretrained = runs.load_checkpoint(tmp_path / "a" / "pretrained.pt")
+    assert pretrained["config"] == asdict(cfg)
+    assert all(torch.equal(final[k], pretrained["q_net"][k]) for k in final)
+    untrained = madqn.untrained_network(cfg).state_dict()
+    assert not all(torch.equal(untrained[k], pretrained["q_net"][k]) for k in untrained)
+    learning = train(TrainConfig(**{**TINY, "demo_pretrain_steps": 5}), tmp_path / "b", progress=False)["q_net"]
+    again = madqn.load_network(tmp_path / "b" / "pretrained.pt")[0].state_dict()
+    assert not all(torch.equal(learning.state_dict()[k], again[k]) for k in again)
+    train(TrainConfig(**{**TINY, "demo_episodes": 0, "episodes": 1}), tmp_path / "c", progress=False)
+    assert not (tmp_path / "c" / "pretrained.pt").exists()
+
+
 def test_summary_rates_by_hand():
     """Hand-made episodes: the passed-all rate counts an episode with nothing to pass as done; the own-lane rate is
     taken over the episodes that have an own-lane HDV (2 here, 1 of them passed in full), nan if none has."""
-    def ep(to_pass, passed, own_to_pass, own_passed, ret=1.0):
-        return {"return": ret, "crashed": False, "steps": 10, "hdvs_to_pass": to_pass, "overtakes": passed,
-                "own_lane_to_pass": own_to_pass, "own_lane_overtakes": own_passed, "cohesion": 1.0,
-                "mean_speed": 20.0, "headway_violations": 0.0}
+    def ep(to_pass, passed, own_to_pass, own_passed, ret=1.0, seed=0, crashed=False, vetoes=0, kept=0):
+        return {"seed": seed, "return": ret, "crashed": crashed, "steps": 10, "hdvs_to_pass": to_pass,
+                "overtakes": passed, "own_lane_to_pass": own_to_pass, "own_lane_overtakes": own_passed,
+                "cohesion": 1.0, "mean_speed": 20.0, "headway_violations": 0.0, "vetoes": vetoes, "gap_keeping": kept}
 
-    rows = [ep(2, 2, 1, 1), ep(2, 1, 2, 1), ep(1, 1, 0, 0), ep(0, 0, 0, 0)]
+    rows = [ep(2, 2, 1, 1, 4.0, 7, vetoes=3), ep(2, 1, 2, 1, 2.0, 5, True, kept=8), ep(1, 1, 0, 0, seed=6),
+            ep(0, 0, 0, 0, seed=9)]
     m = evaluation.summarise_episodes(rows)
     assert m["overtake_rate"] == 0.75 and m["mean_overtakes"] == 1.0
     assert m["own_lane_overtake_rate"] == 0.5 and m["mean_own_lane_overtakes"] == 0.5
-    assert tuple(k for k in m if k != "episodes") == evaluation.EVAL_METRICS
+    # one value per episode, in the order played, beside the means
+    assert (m["seeds"], m["returns"], m["collisions"], m["vetoes"], m["gap_keeping"]) == \
+        ([7, 5, 6, 9], [4.0, 2.0, 1.0, 1.0], [0, 1, 0, 0], [3, 0, 0, 0], [0, 8, 0, 0])
+    assert (m["mean_return"], m["collision_rate"], m["mean_vetoes"], m["mean_gap_keeping"]) == (2.0, 0.25, 0.75, 2.0)
+    assert tuple(k for k in m if k not in ("episodes", *evaluation.EPISODE_FIELDS)) == evaluation.EVAL_METRICS
     assert np.isnan(evaluation.summarise_episodes(rows[2:])["own_lane_overtake_rate"])
 
 

@@ -15,7 +15,7 @@ from platoon import compare, study
 from platoon.env import DEFAULT_ENV_CONFIG
 from platoon.evaluation import evaluate, greedy_policy
 from platoon.runs import PRESETS
-from platoon.madqn import TrainConfig
+from platoon.madqn import TrainConfig, load_network
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(demo_episodes=20, demo_pretrain_steps=2,
@@ -70,7 +70,7 @@ def test_study_cells_are_explicit_deviations_from_the_paper_scene():
     ({"a": {"algo": "ppo"}}, [0], None, "algo must be one of"),
     ({"a": {}}, [], None, "no seeds"),
     ({"a": {}}, [0], {"env_config": {"densty": "low"}}, "unknown config key"),
-    ({"a": {}}, [0], {"eval_seeds": [200]}, "HELD_OUT_SEEDS"),
+    ({"a": {}}, [0], {"eval_seeds": [200]}, "overlap the held-out scenes 200-219"),
 ])
 def test_plan_rejects_bad_input_and_writes_nothing(tmp_path, cells, seeds, overrides, match):
     with pytest.raises((KeyError, ValueError), match=match):
@@ -327,28 +327,99 @@ def test_budget_reads_the_periodic_evaluations_before_each_budget(tmp_path):
 
 
 # ----- has it learned? ------------------------------------------------------------------------------------------
-def test_learned_test_pairs_each_seed_with_its_own_untrained_network():
-    """By hand. Learner 10, 20, 30 against untrained 9, 19, 29: every paired difference is +1, so the CI is [1, 1]
-    and it has learned, although the two groups' spreads overlap entirely; the same learner against untrained
-    29, 9, 19 (the same values, other pairs) has not. Equal to the best constant platoon: not learned. One seed:
-    no CI, not learned."""
-    test = study.learned_test([10.0, 20.0, 30.0], [9.0, 19.0, 29.0], constant=5.0)
-    assert test["vs_untrained"] == (1.0, 1.0, 1.0) and test["vs_constant"][0] == 15.0 and test["learned"]
-    assert test["vs_constant"][1] > 0 and test["untrained"] == 19.0 and test["constant"] == 5.0
-    shuffled = study.learned_test([10.0, 20.0, 30.0], [29.0, 9.0, 19.0], constant=5.0)
+def ev(*returns, seeds=None) -> dict:
+    """An evaluation dict as `evaluate` writes it: per-episode returns on env seeds 200, 201, ... and their mean."""
+    return {"seeds": list(seeds or range(200, 200 + len(returns))), "returns": list(returns),
+            "mean_return": float(np.mean(returns))}
+
+
+def test_t_interval_and_welch_match_scipys_t_tests():
+    """Oracle: scipy's one-sample and Welch t tests' confidence intervals (stats.ttest_1samp, ttest_ind)."""
+    from scipy import stats
+
+    d = [3.0, -1.0, 4.0, 1.0, 5.0]
+    ci = stats.ttest_1samp(d, 0.0).confidence_interval(0.95)
+    assert study.t_interval(d) == pytest.approx((2.4, ci.low, ci.high))
+    x, y = [10.0, 12.0, 9.0, 15.0, 11.0], [8.0, 8.5, 9.0, 7.5, 12.0, 6.0]
+    ci = stats.ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
+    assert study.welch_interval(x, y) == pytest.approx((np.mean(x) - np.mean(y), ci.low, ci.high))
+    assert np.isnan(study.t_interval([1.0])[1]) and np.isnan(study.welch_interval([1.0], [2.0, 3.0])[2])
+
+
+def coverage(interval, n: int = 5, reps: int = 4000, seed: int = 0) -> float:
+    """The share of `reps` samples of n draws from N(1, 2²) whose interval(sample) -> (mean, low, high) holds 1."""
+    rng = np.random.default_rng(seed)
+    hits = 0
+    for sample in rng.normal(1.0, 2.0, size=(reps, n)):
+        _, low, high = interval(sample)
+        hits += low <= 1.0 <= high
+    return hits / reps
+
+
+def percentile_bootstrap(sample, resamples: int = 2000, seed: int = 0):
+    """The 95% percentile bootstrap of the mean (what the learned test used before): numpy, by hand."""
+    means = np.random.default_rng(seed).choice(sample, size=(resamples, len(sample))).mean(axis=1)
+    return float(np.mean(sample)), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+
+
+def test_t_interval_covers_95_percent_at_5_seeds_where_the_percentile_bootstrap_does_not():
+    """Simulated normal data, n = 5 (the comparison's seeds), 4,000 samples: the Student-t interval holds the true
+    mean 0.93-0.97 of the time; the percentile bootstrap (planted in its place) covers about 0.85 and fails."""
+    assert 0.93 <= coverage(study.t_interval) <= 0.97
+    assert not 0.93 <= coverage(percentile_bootstrap, reps=1000) <= 0.97
+
+
+def test_learned_test_pairs_scenes_and_each_seed_with_its_own_start():
+    """By hand. Learner seeds with mean returns 10, 11, 12 against untrained 9, 10, 11: every paired difference is
+    +1, so the interval is [1, 1] and it has learned, although the two groups' spreads overlap; the same learner
+    against untrained 11, 9, 10 (the same values, other pairs: -1, 2, 2, t interval 1 ± 4.3 x 1) has not. Equal to the best constant
+    platoon: not learned. One seed: no interval, not learned. Scene by scene: d_k is the mean over the episodes of
+    the per-scene differences; evaluations on other scenes are refused."""
+    learner = [ev(9.0, 11.0), ev(10.0, 12.0), ev(11.0, 13.0)]
+    constant = ev(4.0, 6.0)
+    test = study.learned_test(learner, constant, [ev(8.0, 10.0), ev(9.0, 11.0), ev(10.0, 12.0)])
+    assert test["vs_untrained"] == (1.0, 1.0, 1.0) and test["learned"]
+    # 5, 6, 7: 6 ± t(0.975, 2) x 1 / √3 = 6 ± 2.48
+    assert test["vs_constant"] == pytest.approx((6.0, 6.0 - 2.4841, 6.0 + 2.4841), abs=1e-4)
+    assert test["untrained"] == 10.0 and test["constant"] == 5.0
+    assert test["start"] == "untrained" and test["pretrained"] is None and test["vs_pretrained"] is None
+    shuffled = study.learned_test(learner, constant, [ev(10.0, 12.0), ev(8.0, 10.0), ev(9.0, 11.0)])
     assert shuffled["vs_untrained"][0] == pytest.approx(1.0) and shuffled["vs_untrained"][1] < 0
     assert not shuffled["learned"]
-    assert not study.learned_test([10.0, 20.0, 30.0], [0.0, 0.0, 0.0], constant=20.0)["learned"]
-    single = study.learned_test([10.0], [0.0], constant=0.0)
+    assert not study.learned_test(learner, ev(11.0, 11.0), [ev(0.0, 0.0)] * 3)["learned"]
+    single = study.learned_test([ev(10.0)], ev(0.0), [ev(0.0)])
     assert np.isnan(single["vs_constant"][1]) and not single["learned"]
-    with pytest.raises(ValueError, match="one untrained return per learner seed"):
-        study.learned_test([1.0, 2.0], [1.0], 0.0)
+    with pytest.raises(ValueError, match="one untrained evaluation per learner seed"):
+        study.learned_test(learner[:2], constant, [ev(1.0, 1.0)])
+    with pytest.raises(ValueError, match="different scenes"):
+        study.learned_test(learner, ev(4.0, 6.0, seeds=[300, 301]), [ev(0.0, 0.0)] * 3)
+    # scene pairing: +3 on scene 200 and -1 on scene 201 is +1; files without per-episode returns pair by means
+    assert study.scene_paired(ev(10.0, 2.0), ev(7.0, 3.0)) == 1.0
+    assert study.scene_paired({"mean_return": 5.0}, {"mean_return": 2.0}) == 3.0
     assert study.best_constant({"scripted": {"mean_return": 9.0}, "constant:IDLE": {"mean_return": 3.0},
                                 "constant:FASTER": {"mean_return": 4.0}}) == "constant:FASTER"
-    line = study.format_learned({"a": test | {"best_constant": "constant:IDLE"}}).splitlines()[2]
-    assert line == "| a | 3 | 20.0 | constant:IDLE (5.0) | 19.0 | +15.0 [" + line.split("[", 1)[1].split("]")[0] + \
-        "] | +1.0 [+1.0, +1.0] | yes |"
+    line = study.format_learned({"a": test | {"best_constant": "constant:IDLE", "did": "learned"}}).splitlines()[2]
+    assert line == "| a | 3 | 11.0 | constant:IDLE (5.0) | 10.0 | n/a | +6.0 [" + \
+        line.split("[", 1)[1].split("]")[0] + "] | +1.0 [+1.0, +1.0] (untrained) | yes | learned |"
 
+
+def test_learned_test_starts_from_the_better_of_untrained_and_pre_trained_and_names_imitation():
+    """By hand. Untrained networks return 0, the pre-trained ones 19, 20, 21 (imitation alone): the learner's
+    19, 20, 22 beats the untrained ones but not its start, the pre-trained ones, so it has not learned; it is below
+    its teacher (scripted, 25) and not above its pre-trained networks: imitated. A learner 5 above every
+    pre-trained network has learned; one far below them, above the teacher, has neither learned nor imitated."""
+    learner = [ev(19.0), ev(20.0), ev(22.0)]
+    untrained, pretrained = [ev(0.0)] * 3, [ev(19.0), ev(20.0), ev(21.0)]
+    test = study.learned_test(learner, ev(-5.0), untrained, pretrained)
+    assert test["start"] == "pre-trained" and test["vs_start"] == test["vs_pretrained"]
+    assert test["vs_untrained"][1] > 0 and test["vs_pretrained"][0] == pytest.approx(1 / 3) and not test["learned"]
+    assert study.what_it_did(test, teacher=25.0) == "imitated"
+    assert study.what_it_did(test, teacher=15.0) == "not learned"  # above its teacher: not imitation
+    better = study.learned_test([ev(24.0), ev(25.0), ev(26.0)], ev(-5.0), untrained, pretrained)
+    assert better["learned"] and better["vs_start"] == pytest.approx((5.0, 5.0, 5.0))
+    assert study.what_it_did(better, teacher=30.0) == "learned"
+    none = study.learned_test(learner, ev(-5.0), untrained)
+    assert none["start"] == "untrained" and study.what_it_did(none | {"learned": False}, 25.0) == "not learned"
 
 def test_references_are_every_reference_platoon_cached_per_scene(tmp_path):
     """Oracle: evaluate() of each reference policy in the cell's scene. A second call reads the cache (the file is
@@ -385,22 +456,47 @@ def test_references_evaluate_each_scene_once(tmp_path, monkeypatch):
 
 
 def test_complete_adds_the_untrained_evaluation_and_refreshes_old_final_evals(tmp_path):
-    """A finished run as the sweeps before the learned test left it (no untrained_eval.json, no own-lane metrics) is brought
-    to what a sweep writes now; one whose network no longer gives its final_eval.json is refused."""
+    """A finished run as older sweeps left it (no untrained_eval.json, no own-lane metrics, no per-episode records,
+    no pre-trained evaluation) is brought to what a sweep writes now; one whose network no longer gives its
+    final_eval.json is refused."""
     runs = study.plan({"a": {}}, [0], tmp_path, TINY)
     study.sweep(runs, workers=1, progress=False)
     folder = runs[0].folder
-    now = {name: json.loads((folder / name).read_text()) for name in ("final_eval.json", "untrained_eval.json")}
-    old = {k: v for k, v in now["final_eval.json"].items() if not k.startswith(("own_lane", "mean_own_lane"))}
+    names = ("final_eval.json", "untrained_eval.json", "pretrained_eval.json")
+    now = {name: json.loads((folder / name).read_text()) for name in names}
+    per_episode = ("seeds", "returns", "collisions", "vetoes", "gap_keeping", "mean_vetoes", "mean_gap_keeping")
+    old = {k: v for k, v in now["final_eval.json"].items()
+           if not k.startswith(("own_lane", "mean_own_lane")) and k not in per_episode}
     (folder / "final_eval.json").write_text(json.dumps(old))
     (folder / "untrained_eval.json").unlink()
+    (folder / "pretrained_eval.json").write_text(json.dumps({k: now["pretrained_eval.json"][k]
+                                                             for k in ("mean_return", "eval_seeds")}))
     assert study.complete(runs, workers=1, progress=False) == 1
-    assert same(json.loads((folder / "final_eval.json").read_text()), now["final_eval.json"])
-    assert same(json.loads((folder / "untrained_eval.json").read_text()), now["untrained_eval.json"])
+    for name in names:
+        assert same(json.loads((folder / name).read_text()), now[name]), name
     assert study.complete(runs, workers=1, progress=False) == 0  # nothing left to do
     (folder / "final_eval.json").write_text(json.dumps(old | {"mean_return": old["mean_return"] + 1}))
     with pytest.raises(RuntimeError, match="no longer gives its final_eval.json .*mean_return"):
         study.complete(runs, workers=1, progress=False)
+
+
+def test_complete_with_shields_adds_the_unshielded_twin_of_every_evaluation(tmp_path):
+    """The default scene has both safety layers on: `shields` adds, to each evaluation file, the same networks on
+    the same env seeds with both off; oracle: `evaluate` in the scene with safety_supervisor and av_gap_keeping
+    False. A scene with neither layer (the paper's) gets none."""
+    runs = study.plan({"a": {}, "paper": {"env_config": {}}}, [0], tmp_path, TINY)  # each + duration 4
+    assert runs[0].config.env_config["safety_supervisor"] and runs[1].config.env_config == {"duration": 4}
+    study.sweep(runs, workers=1, progress=False)
+    assert study.complete(runs, workers=1, progress=False, shields=True) == 1
+    final = study.final_eval(runs[0])
+    off = {**runs[0].config.env_config, "safety_supervisor": False, "av_gap_keeping": False}
+    expect = evaluate(greedy_policy(load_network(runs[0].folder / "network.pt")[0]), "low", final["eval_seeds"], off)
+    assert same(final["unshielded"], expect) and final["unshielded"]["mean_gap_keeping"] == 0
+    assert final["unshielded"]["mean_vetoes"] == 0 and "unshielded" in study.untrained_eval(runs[0])
+    assert "unshielded" in study.pretrained_eval(runs[0]) and "unshielded" not in study.final_eval(runs[1])
+    assert study.complete(runs, workers=1, progress=False, shields=True) == 0
+    assert study.unshielded({"duration": 4}) is None and study.unshielded({"av_gap_keeping": True}) == \
+        {"av_gap_keeping": False, "safety_supervisor": False}
 
 
 def test_a_selection_prints_its_summary_without_rewriting_summary_md(tmp_path):

@@ -1,7 +1,8 @@
 """Worked solutions to the exercises of notebooks/06_what_makes_a_platoon_overtake.ipynb.
 
-Every answer is computed with numpy and itertools alone (no call of platoon.study); tests/test_exercises.py checks
-each against platoon.study (scipy's bootstrap), scipy's exact permutation test and the committed study results.
+Every answer is computed with numpy, itertools and scipy's t quantile alone (no call of platoon.study);
+tests/test_exercises.py checks each against scipy's bootstrap, platoon.study, scipy's exact permutation test and the
+committed study results.
 """
 import itertools
 
@@ -15,12 +16,15 @@ def exact_bootstrap_ci(differences, level: float = 0.95) -> tuple[float, float, 
     A bootstrap resample draws n seeds with replacement: each of the n^n ordered index tuples has probability n^-n.
     Enumerate them all, take each tuple's mean, and read the quantiles of that discrete distribution as its
     inverse CDF (the smallest mean whose cumulative probability reaches the level), which is what scipy's random
-    percentile bootstrap (study.paired_ci, 9,999 resamples) converges to.
+    percentile bootstrap (stats.bootstrap, method="percentile", 9,999 resamples) converges to; the screens of step
+    6 were first read with it, before the learned test moved to Student's t (study.t_interval).
 
     n = 3: the tuple (k, k, k) that repeats the lowest seed has probability 1/27 = 0.037 > 0.025, so the 2.5%
     quantile is that seed's value, and the 97.5% quantile the highest seed's: the 95% CI is [min, max]. With
     3 seeds, "the CI lies above 0" means "every seed is above 0". n = 2: 1/4, again [min, max]. n = 5: 1/3125 <
-    0.025, so the CI lies inside the range."""
+    0.025, so the CI lies inside the range, and narrower than the t interval (at n = 5 about 0.7 of its width:
+    1.96 sqrt((n-1)/n) against t(0.975, 4) = 2.78), which is why it covers the true mean only about 84% of the
+    time."""
     d = np.asarray(differences, dtype=float)
     n = len(d)
     if not 1 <= n <= 7:
@@ -72,22 +76,27 @@ def finalist(rows: list[dict]) -> str:
 def target_by_hand(evals: list[dict], refs: dict[str, dict], density: str) -> dict[str, tuple[float, bool | None]]:
     """The learner target (`study.LearnerTarget`) for one cell, from its runs' final_eval.json dicts and its
     scene's reference platoons ({policy: metrics}): {clause: (value, met)}, met None where the target sets no bound.
-    The bounds are the target's: medians over seeds; return >= the best constant platoon's + 30 with the paired CI
-    above 0 (exercise 1's exact bootstrap: with 3 seeds, every seed above the constant); collisions <= 0.05;
+    The bounds are the target's: medians over seeds; return >= the best constant platoon's + 30 with the Student-t
+    95% interval of the per-seed differences above 0; collisions <= 0.05 (judged on the unshielded twin where an
+    evaluation has one);
     own-lane overtake rate >= 0.5 at low and >= 0.3 at high density (none at middle); cohesion >= 0.5; return >=
     85% of the scripted platoon's and above the two-phase plan's; the slowest run trains in <= 900 s. Count, over
     the committed cells, how many miss each clause, and look at cohesion among the cells whose return clause is
     closest to met."""
+    from scipy.stats import t
+
     median = lambda key: float(np.median([e[key] for e in evals]))  # noqa: E731
     R = np.array([e["mean_return"] for e in evals], dtype=float)
     best = max(m["mean_return"] for p, m in refs.items() if p.startswith("constant:"))
     ret = float(np.median(R))
-    low = exact_bootstrap_ci(R - best)[1] if len(R) > 1 else float("nan")
+    d = R - best
+    low = d.mean() - t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
+    collisions = float(np.median([e.get("unshielded", e)["collision_rate"] for e in evals]))
     lane = {"low": 0.5, "high": 0.3}.get(density)
     scripted, plan = refs["scripted"]["mean_return"], refs["two-phase"]["mean_return"]
     wall = max(e["train_wall_s"] for e in evals)
     return {"return - best constant": (ret - best, ret - best >= 30 and low > 0),
-            "collision rate": (median("collision_rate"), median("collision_rate") <= 0.05),
+            "collision rate": (collisions, collisions <= 0.05),
             "own-lane overtake rate": (median("own_lane_overtake_rate"),
                                        None if lane is None else median("own_lane_overtake_rate") >= lane),
             "cohesion": (median("cohesion"), median("cohesion") >= 0.5),
