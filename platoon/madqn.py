@@ -325,7 +325,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
                **{f"r_av{i}": local[i] / steps for i in range(n_agents)},
                "crashed": int(info["crashed"]), "overtakes": info["overtakes"], "mean_speed": info["mean_speed"],
                "cohesion": info["cohesion"], "steps": steps,
-               "mean_loss": float(np.mean(losses)) if losses else float("nan"),
+               "mean_loss": float(np.mean(losses)) if losses else np.nan,
                "exploration": mean_abs_sigma(q_net) if q_net.noisy else epsilon(config, counters["episode"] - 1),
                "action_gap": float(np.median(gaps)), "q_noise": float(np.mean(spreads)),
                "wall_s": round(clock() - wall0, 3)}
