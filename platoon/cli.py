@@ -326,13 +326,16 @@ def main_compare(argv: list[str] | None = None) -> int:
 
 
 def main_explore(argv: list[str] | None = None) -> int:
-    """``python -m platoon explore [--seeds 0-4] [--workers N] [--out DIR] [--report]``: the exploration screen."""
+    """``python -m platoon explore [--seeds 0-4] [--workers N] [--out DIR] [--figures DIR] [--report]``: the
+    exploration screen, grown where a first choice falls on an edge; writes `<out>/summary.md` and
+    `<figures>/exploration.png`."""
     from platoon import study
 
     parser = sweep_parser("python -m platoon explore", "The exploration screen: sigma0 for NoisyNet-MADQN and the "
                           "epsilon schedule for MADQN, paper-literal and default setting, low and high density "
                           "(resumable: run it again to go on), then the choice rule's scores.", "0-4",
                           "results/exploration")
+    parser.add_argument("--figures", type=Path, default=Path("figures"), help="where exploration.png goes")
     args = parser.parse_args(argv)
     out = args.out or Path("results/exploration")
     seeds = args.default_seeds if args.seeds is None else args.seeds
@@ -342,9 +345,17 @@ def main_explore(argv: list[str] | None = None) -> int:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
     if not args.report:
         study.sweep(runs, args.workers, args.backend, args.address)
-    print(study.format_exploration(study.choose_exploration(out, seeds)))
+    choice, diffs, grown = study.screen(out, seeds)
+    if grown and not args.report:  # a first choice at an edge: both algorithms' grids of its setting, one step on
+        study.sweep(study.plan(grown, seeds, out), args.workers, args.backend, args.address)
+        choice, diffs, grown = study.screen(out, seeds)
+    Path(out).mkdir(parents=True, exist_ok=True)
+    (Path(out) / "summary.md").write_text(study.format_screen(choice, diffs) + "\n")
+    args.figures.mkdir(parents=True, exist_ok=True)
+    study.plot_exploration(choice, diffs, args.figures / "exploration.png")
+    print(study.format_exploration(choice))
+    print(f"The screen's summary is in {Path(out) / 'summary.md'}, its figure in {args.figures / 'exploration.png'}")
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main_train())

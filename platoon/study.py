@@ -884,6 +884,27 @@ def screen_folder(setting: str, density: str, algo: str, value: str, out: str | 
     return Path(out) / setting / density / algo / value
 
 
+def screen_differences(out: str | os.PathLike = "results/exploration", seeds=range(5),
+                       values: dict[str, dict[str, dict]] = EXPLORATION) -> dict[tuple[str, str, str, str], dict]:
+    """Per (setting, density, algo, value): {seed: the mean over scenes of (learner - the best constant platoon of
+    the scene)} for the seeds whose final_eval.json is on disk (a mean of differences on the same scenes is the
+    difference of the means)."""
+    diffs = {}
+    for setting, compare_out in SCREEN_SETTINGS.items():
+        refs = read_references(compare_out)
+        for density in SCREEN_DENSITIES:
+            if density not in refs:
+                continue
+            constant = refs[density][best_constant(refs[density])]["mean_return"]
+            for algo, grid_ in values.items():
+                for value in grid_:
+                    folder = screen_folder(setting, density, algo, value, out)
+                    files = {k: folder / f"seed{k}" / "final_eval.json" for k in seeds}
+                    diffs[setting, density, algo, value] = {k: json.loads(f.read_text())["mean_return"] - constant
+                                                            for k, f in files.items() if f.exists()}
+    return diffs
+
+
 def choose_exploration(out: str | os.PathLike = "results/exploration", seeds=range(5),
                        values: dict[str, dict[str, dict]] = EXPLORATION) -> dict[tuple[str, str], dict]:
     """The screen's choice rule, stated before its runs. For each (setting, algo): the value with the highest mean,
@@ -893,21 +914,15 @@ def choose_exploration(out: str | os.PathLike = "results/exploration", seeds=ran
     chosen value is at that end of the grid, so both algorithms' grids of the setting grow one step (EXTENSION)."""
     import numpy as np
 
+    diffs, seeds = screen_differences(out, seeds, values), list(seeds)
     choice = {}
-    for setting, compare_out in SCREEN_SETTINGS.items():
-        refs = read_references(compare_out)
+    for setting in SCREEN_SETTINGS:
         for algo, grid_ in values.items():
             scores = {}
             for value in grid_:
-                per_density = []
-                for density in SCREEN_DENSITIES:
-                    folder = screen_folder(setting, density, algo, value, out)
-                    files = [folder / f"seed{k}" / "final_eval.json" for k in seeds]
-                    if density not in refs or not all(f.exists() for f in files):
-                        break
-                    constant = refs[density][best_constant(refs[density])]["mean_return"]
-                    per_density.append(np.mean([json.loads(f.read_text())["mean_return"] - constant for f in files]))
-                scores[value] = float(np.mean(per_density)) if len(per_density) == len(SCREEN_DENSITIES) else None
+                per_seed = [diffs.get((setting, d, algo, value), {}) for d in SCREEN_DENSITIES]
+                complete_ = all(sorted(p) == sorted(seeds) for p in per_seed)
+                scores[value] = float(np.mean([np.mean(list(p.values())) for p in per_seed])) if complete_ else None
             chosen = edge = None
             if all(s is not None for s in scores.values()):
                 best = max(scores.values())
@@ -931,6 +946,66 @@ def extended_exploration(choice: dict[tuple[str, str], dict], values=EXPLORATION
     return grown
 
 
+def screen(out: str | os.PathLike = "results/exploration", seeds=range(5)) -> tuple[dict, dict, dict]:
+    """The whole screen as the rule reads it: the first choice on EXPLORATION, then, in every setting where it fell
+    on an edge, the choice again on that setting's grown grids. -> (choice, per-seed differences as
+    screen_differences gives them, the cells still to train: the grown grids' new values)."""
+    choice, diffs = choose_exploration(out, seeds), screen_differences(out, seeds)
+    to_train = {}
+    for setting, grids in extended_exploration(choice).items():
+        choice.update({k: c for k, c in choose_exploration(out, seeds, grids).items() if k[0] == setting})
+        diffs.update({k: d for k, d in screen_differences(out, seeds, grids).items() if k[0] == setting})
+        first = {f"/{v}" for grid_ in EXPLORATION.values() for v in grid_}
+        to_train.update({name: cell for name, cell in exploration_cells(grids).items()
+                         if name.startswith(f"{setting}/") and not name.endswith(tuple(first))})
+    return choice, diffs, to_train
+
+
+EXPLORATION_AXES = {"noisynet": ("NoisyNet-MADQN", "σ0", "sigma0"),  # algo -> its name, axis label, field
+                    "madqn": ("MADQN", "ε floor (decay over 100 episodes)", "eps_end")}
+
+
+def plot_exploration(choice: dict[tuple[str, str], dict], diffs: dict[tuple[str, str, str, str], dict],
+                     path: str | os.PathLike) -> None:
+    """The screen as a figure: a row per setting, a panel per (algo, density); in each, per value of the
+    exploration parameter, every training seed's mean over scenes of (learner - the best constant platoon) as a
+    dot and their mean with its Student-t 95% interval; the value the rule chose in bold."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    panels = [(a, d) for a in EXPLORATION for d in SCREEN_DENSITIES]
+    settings = list(SCREEN_SETTINGS)
+    fig, axes = plt.subplots(len(settings), len(panels), figsize=(3.6 * len(panels), 3.4 * len(settings)),
+                             squeeze=False)
+    for row, setting in zip(axes, settings):
+        for ax, (algo, density) in zip(row, panels):
+            values = [v for (s, d, a, v) in diffs if (s, d, a) == (setting, density, algo)]
+            cells = {v: diffs[setting, density, algo, v] for v in values}
+            name, label, field = EXPLORATION_AXES[algo]
+            grids = {**EXPLORATION[algo], **{n: f for side in EXTENSION.values() for a, (n, f) in side.items()
+                                             if a == algo}}
+            ticks = [f"{grids[v][field]:g}" for v in values]
+            for x, v in enumerate(values):
+                per_seed = list(cells[v].values())
+                ax.scatter(x + np.linspace(-0.12, 0.12, len(per_seed)), per_seed, s=14, color="tab:blue", alpha=0.7)
+                if len(per_seed) >= 2:
+                    mean, lo, hi = t_interval(per_seed)
+                    ax.errorbar(x + 0.25, mean, yerr=[[mean - lo], [hi - mean]], fmt="o", color="black", capsize=3)
+            ax.axhline(0, color="grey", lw=0.8)
+            ax.set_xticks(range(len(values)), ticks)
+            for tick, v in zip(ax.get_xticklabels(), values):
+                if v == choice.get((setting, algo), {}).get("chosen"):
+                    tick.set_fontweight("bold")
+            ax.set(xlim=(-0.5, len(values) - 0.3), xlabel=label,
+                   title=f"{setting} / {density} / {name}")
+        row[0].set_ylabel("learner - best constant platoon")
+    fig.suptitle("The exploration screen (training seeds as dots; mean and Student-t 95% interval in black; "
+                 "the rule's choice in bold); it only chooses", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def format_exploration(choice: dict[tuple[str, str], dict]) -> str:
     """The screen's scores as a markdown table: one row per (setting, algo), the chosen value marked."""
     lines = ["| setting | algo | " + " | ".join(["value: mean over low, high of (learner - best constant)"]) +
@@ -938,4 +1013,26 @@ def format_exploration(choice: dict[tuple[str, str], dict]) -> str:
     for (setting, algo), c in choice.items():
         scores = ", ".join(f"{v} {'not run yet' if s is None else f'{s:+.1f}'}" for v, s in c["scores"].items())
         lines.append(f"| {setting} | {algo} | {scores} | {c['chosen'] or 'not yet'} | {c['edge'] or 'no'} |")
+    return "\n".join(lines)
+
+
+def format_screen(choice: dict[tuple[str, str], dict], diffs: dict[tuple[str, str, str, str], dict]) -> str:
+    """The screen's summary in markdown: the rule, its choice per (setting, algo), and every cell's per-seed
+    (learner - best constant) with its mean and Student-t 95% interval over the seeds."""
+    import numpy as np
+
+    lines = ["# The exploration screen (it only chooses; its runs are never reported as results)", "",
+             "Rule (`study.choose_exploration`, committed before the runs): for each setting and algorithm, the value "
+             "with the highest mean, over low and high density, of the per-seed mean over the scenes of (learner - "
+             "the best constant platoon of the scene); a tie goes to the current value. A choice at the edge of its "
+             "grid grows both algorithms' grids of that setting one step on that side (`study.EXTENSION`).", "",
+             format_exploration(choice), "",
+             "| setting | density | algo | value | seeds | per seed: learner - best constant | mean [t 95%] |",
+             "|---|---|---|---|---|---|---|"]
+    for (setting, density, algo, value), per_seed in diffs.items():
+        values = list(per_seed.values())
+        ci = "n/a" if not values else f"{np.mean(values):+.1f}" if len(values) < 2 else \
+            "{:+.1f} [{:+.1f}, {:+.1f}]".format(*t_interval(values))
+        shown = ", ".join(f"{k}: {v:+.1f}" for k, v in per_seed.items()) or "not run yet"
+        lines.append(f"| {setting} | {density} | {algo} | {value} | {len(values)} | {shown} | {ci} |")
     return "\n".join(lines)

@@ -628,6 +628,47 @@ def test_exploration_choice_rule_by_hand(tmp_path, monkeypatch):
     assert "not run yet" in study.format_exploration(choice)
 
 
+def test_the_screen_grows_the_grids_of_an_edge_choice_and_reports_every_seed(tmp_path, monkeypatch):
+    compare_out, out = tmp_path / "compare", tmp_path / "exploration"
+    monkeypatch.setattr(study, "SCREEN_SETTINGS", {"default": str(compare_out)})
+    compare_out.mkdir()
+    (compare_out / "references.json").write_text(json.dumps({  # best constant: 0 at both densities
+        "low": {"policies": {"constant:IDLE": {"mean_return": 0.0}}},
+        "high": {"policies": {"constant:IDLE": {"mean_return": 0.0}}}}))
+    _screen_files(compare_out, {("low", "noisynet"): [1, 3], ("high", "noisynet"): [1, 1],
+                                ("low", "madqn"): [1, 1], ("high", "madqn"): [1, 1]})
+    _screen_files(out / "default", {  # NoisyNet's least noise wins: an edge, so both grids grow on the "less" side
+        ("low", "noisynet", "sigma0-0.1"): [9, 11], ("high", "noisynet", "sigma0-0.1"): [9, 9],
+        ("low", "noisynet", "sigma0-0.25"): [2, 2], ("high", "noisynet", "sigma0-0.25"): [2, 2],
+        **{(d, "madqn", v): [0, 0] for d in ("low", "high") for v in ("eps-0.01-100", "eps-0.1-100")}})
+    choice, diffs, to_train = study.screen(out, seeds=range(2))
+    assert sorted(to_train) == ["default/high/madqn/eps-0.005-100", "default/high/noisynet/sigma0-0.05",
+                                "default/low/madqn/eps-0.005-100", "default/low/noisynet/sigma0-0.05"]
+    assert to_train["default/low/noisynet/sigma0-0.05"]["sigma0"] == 0.05
+    assert to_train["default/low/madqn/eps-0.005-100"]["eps_end"] == 0.005
+    assert choice["default", "noisynet"]["chosen"] is None  # the grown value is not run yet
+    assert diffs["default", "low", "noisynet", "sigma0-0.05"] == {}
+    _screen_files(out / "default", {(d, "noisynet", "sigma0-0.05"): [4, 4] for d in ("low", "high")} |
+                  {(d, "madqn", "eps-0.005-100"): [7, 7] for d in ("low", "high")})
+    choice, diffs, _ = study.screen(out, seeds=range(2))
+    assert choice["default", "noisynet"]["chosen"] == "sigma0-0.1"  # 9.5 against 4 one step further
+    assert choice["default", "madqn"]["chosen"] == "eps-0.005-100" and choice["default", "madqn"]["edge"] == "less"
+    summary = study.format_screen(choice, diffs)
+    import matplotlib.pyplot as plt
+    from scipy import stats
+
+    mean, sd, n = 10.0, np.sqrt(2), 2  # seeds 9 and 11
+    half = stats.t.ppf(0.975, n - 1) * sd / np.sqrt(n)
+    assert f"| default | low | noisynet | sigma0-0.1 | 2 | 0: +9.0, 1: +11.0 | +{mean:.1f} [{mean - half:+.1f}, " \
+           f"{mean + half:+.1f}] |" in summary
+    from platoon.cli import main_explore
+
+    assert main_explore(["--report", "--seeds", "0-1", "--out", str(out), "--figures", str(tmp_path / "f")]) == 0
+    assert (out / "summary.md").read_text() == summary + "\n"
+    image = plt.imread(tmp_path / "f" / "exploration.png")
+    assert image.std() > 0.05  # not blank
+
+
 def test_the_exploration_screen_trains_only_the_values_that_are_not_the_comparisons():
     cells = study.exploration_cells()
     assert len(cells) == 2 * 2 * 2 * 2  # settings x densities x algos x the two new values
