@@ -458,6 +458,28 @@ def test_06_target_by_hand_against_study_target_check():
     assert same_check(step06.target_by_hand(at, refs, "low"), study.target_check(at, refs, "low"))
 
 
+def test_06_exploration_score_against_study_choose_exploration(monkeypatch):
+    """Oracle: study.choose_exploration's scores on the committed screen (every value with all its seeds), and the
+    median instead of the mean on hand-picked numbers."""
+    from platoon import study
+
+    monkeypatch.chdir(ROOT)  # the screen's folders are named from the repo's root
+    choice = study.choose_exploration()
+    known = 0
+    for (setting, algo), c in choice.items():
+        for value, score in c["scores"].items():
+            mine = step06.exploration_score(ROOT, study.SCREEN_SETTINGS[setting], "results/exploration", setting,
+                                            algo, value, study.CURRENT[algo])
+            assert (mine is None) == (score is None), (setting, algo, value)
+            if score is not None:
+                assert mine == pytest.approx(score, rel=1e-12)
+                known += 1
+    assert known >= 4  # at least the four current values (the comparisons' runs)
+    low = step06.exploration_score(ROOT, "results/compare-paper", "results/exploration", "paper", "noisynet",
+                                   "sigma0-0.5", "sigma0-0.5", statistic=np.median)
+    assert low > choice["paper", "noisynet"]["scores"]["sigma0-0.5"]  # two crashed seeds pull the mean, not the median
+
+
 # ----- step 7: the comparison's statistics ----------------------------------------------------------------------------
 COMPARE_PAPER = ROOT / "results" / "compare-paper"
 

@@ -103,3 +103,26 @@ def target_by_hand(evals: list[dict], refs: dict[str, dict], density: str) -> di
             "return / scripted": (ret / scripted, ret >= 0.85 * scripted),
             "return - two-phase plan": (ret - plan, ret > plan),
             "slowest run s": (wall, wall <= 900)}
+
+
+# ----- Exercise 5: the exploration screen's rule, by hand ------------------------------------------------------
+def exploration_score(root, comparison: str, screen: str, setting: str, algo: str, value: str, current: str,
+                      seeds=range(5), statistic=np.mean) -> float | None:
+    """The screen's score of one value: the mean over low and high density of `statistic` over seeds of (the
+    seed's held-out mean return - the best constant platoon's on the same scenes). `comparison` is the setting's
+    comparison folder (its references.json, and the runs of the `current` value), `screen` the screen's folder;
+    None while a seed is missing. With statistic=np.median: does any complete choice change?"""
+    import json
+    from pathlib import Path
+
+    per_density = []
+    for density in ("low", "high"):
+        refs = json.loads((Path(root) / comparison / "references.json").read_text())[density]["policies"]
+        best = max(m["mean_return"] for p, m in refs.items() if p.startswith("constant:"))
+        folder = (Path(root) / comparison / density / algo if value == current
+                  else Path(root) / screen / setting / density / algo / value)
+        files = [folder / f"seed{k}" / "final_eval.json" for k in seeds]
+        if not all(f.exists() for f in files):
+            return None
+        per_density.append(statistic([json.loads(f.read_text())["mean_return"] - best for f in files]))
+    return float(np.mean(per_density))
