@@ -173,6 +173,7 @@ def training_references(runs: list[Run], refs: dict[str, dict], out: str | os.Pa
         entry = saved.get(density, {})
         if {k: entry.get(k) for k in scene} != json.loads(json.dumps(scene)):
             entry = saved[density] = scene | {"returns": {}}
+        if "eval" not in entry:
             jobs.append(Job(policy, density, config.env_config, tuple(config.eval_seeds)))
             todo.append((density, "eval"))
         for run in group:
@@ -181,14 +182,13 @@ def training_references(runs: list[Run], refs: dict[str, dict], out: str | os.Pa
             if key not in entry["returns"] and (density, key) not in todo:
                 jobs.append(Job(policy, density, config.env_config, seeds))
                 todo.append((density, key))
+    path.parent.mkdir(parents=True, exist_ok=True)
     for (density, key), rows in zip(todo, play_all(jobs, workers, progress)):
         if key == "eval":
             saved[density]["eval"] = summarise_episodes(rows)["mean_return"]
         else:
             saved[density]["returns"][key] = [r["return"] for r in rows]
-    if todo:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write_json(path, saved)
+        write_json(path, saved)  # as each job finishes: a crash keeps the finished ones
     return saved
 
 

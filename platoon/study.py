@@ -38,6 +38,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -184,18 +185,23 @@ def _play(job: Job) -> list[dict]:
     return play(policy, job.density, job.seeds, job.env_config)
 
 
-def play_all(jobs: list[Job], workers: int | None = None, progress: bool = True) -> list[list[dict]]:
-    """`play` every job, in worker processes (default: one per core) -> each job's per-episode rows, in order."""
+def play_all(jobs: list[Job], workers: int | None = None, progress: bool = True) -> Iterator[list[dict]]:
+    """`play` every job, in worker processes (default: one per core) -> each job's per-episode rows, in order, as
+    they finish, so a caller that saves each one loses nothing finished to a crash or Ctrl-C."""
     from tqdm import tqdm
 
     workers = workers or os.cpu_count() or 1
     if workers == 1 or len(jobs) <= 1:
-        return [_play(job) for job in tqdm(jobs, desc="evaluate", unit="job", disable=not progress or not jobs)]
+        yield from (_play(job) for job in tqdm(jobs, desc="evaluate", unit="job", disable=not progress or not jobs))
+        return
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
-        return list(tqdm(pool.map(_play, jobs), total=len(jobs), desc="evaluate", unit="job", disable=not progress))
+    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=get_context("spawn"))
+    try:
+        yield from tqdm(pool.map(_play, jobs), total=len(jobs), desc="evaluate", unit="job", disable=not progress)
+    finally:  # a caller that stops early (an error) does not wait for the jobs not yet started
+        pool.shutdown(cancel_futures=True)
 
 
 SAFETY_LAYERS_OFF = {"safety_supervisor": False, "av_gap_keeping": False}  # the unshielded scene's keys
@@ -555,11 +561,12 @@ def references(cells: dict[str, dict], out: str | os.PathLike, seeds=HELD_OUT_SE
             if (key, policy) not in todo:
                 jobs.append(Job(policy, scene["density"], scene["env_config"], tuple(scene["seeds"])))
             todo.setdefault((key, policy), []).append(name)
+    path.parent.mkdir(parents=True, exist_ok=True)
     for ((_, policy), names), rows in zip(todo.items(), play_all(jobs, workers, progress)):
         for name in names:
             saved[name]["policies"][policy] = summarise_episodes(rows)
+        write_json(path, saved)  # as each policy finishes: a crash keeps the finished ones
     if json.dumps(saved, indent=2) != before:
-        path.parent.mkdir(parents=True, exist_ok=True)
         write_json(path, saved)
     return {name: {p: saved[name]["policies"][p] for p in REFERENCE_POLICIES} for name in cells}
 

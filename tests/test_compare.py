@@ -304,6 +304,30 @@ def test_training_reference_returns_are_the_constant_platoon_on_the_training_see
         assert training["returns"][str(run.seed)] == [r["return"] for r in rows]
 
 
+def test_training_references_are_saved_as_they_finish(tiny, monkeypatch):
+    """A crash after the first job (the periodic evaluation's seeds) keeps it on disk; the next call plays only the
+    training seeds and comes out as one uninterrupted call does."""
+    runs, out = tiny
+    refs = study.references({"low": {"density": "low", "env_config": runs[0].config.env_config}}, out / "results",
+                            workers=1, progress=False)
+    whole = compare.training_references(runs, refs, out / "whole", workers=1, progress=False)
+    played, real = [], study._play
+
+    def crash_after_one(job):
+        if played:
+            raise RuntimeError("crash")
+        played.append(job)
+        return real(job)
+    monkeypatch.setattr(study, "_play", crash_after_one)
+    with pytest.raises(RuntimeError, match="crash"):
+        compare.training_references(runs, refs, out / "crash", workers=1, progress=False)
+    saved = json.loads((out / "crash" / "references_training.json").read_text())["low"]
+    assert saved["eval"] == whole["low"]["eval"] and saved["returns"] == {}
+    monkeypatch.setattr(study, "_play", lambda job: played.append(job) or real(job))
+    assert compare.training_references(runs, refs, out / "crash", workers=1, progress=False) == whole
+    assert len(played) == 1 + len(compare.finished(runs)[("low", runs[0].config.algo)])
+
+
 def test_compares_says_whether_the_verdict_compares_learners():
     tests = {("low", "noisynet"): {"learned": True}, ("low", "madqn"): {"learned": False},
              ("high", "noisynet"): {"learned": False}, ("high", "madqn"): {"learned": False},

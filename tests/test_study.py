@@ -480,6 +480,52 @@ def test_complete_adds_the_untrained_evaluation_and_refreshes_old_final_evals(tm
         study.complete(runs, workers=1, progress=False)
 
 
+class Crash(Exception):
+    """Stands for a crash or a Ctrl-C (pytest itself stops on a KeyboardInterrupt)."""
+
+
+def _crash_after(monkeypatch, n: int) -> list:
+    """study._play that plays `n` jobs and then raises, as a crash or Ctrl-C would stop it -> the jobs played."""
+    monkeypatch.undo()  # the real _play, not an earlier stand-in
+    played, real = [], study._play
+
+    def play(job):
+        if len(played) == n:
+            raise Crash
+        played.append(job)
+        return real(job)
+    monkeypatch.setattr(study, "_play", play)
+    return played
+
+
+def test_evaluations_are_saved_as_they_finish_and_a_crash_loses_none_of_them(tmp_path, monkeypatch):
+    """references and complete write each evaluation as it finishes: after a crash on the third job the first two
+    are on disk, and the next call plays only the jobs that were not finished."""
+    scene = {"density": "low", "env_config": {"duration": 2}}
+    played = _crash_after(monkeypatch, 2)
+    with pytest.raises(Crash):
+        study.references({"a": scene}, tmp_path, seeds=(200,), workers=1, progress=False)
+    cached = json.loads((tmp_path / "references.json").read_text())["a"]["policies"]
+    assert sorted(cached) == sorted(job.policy for job in played) and len(cached) == 2
+    played = _crash_after(monkeypatch, 99)
+    refs = study.references({"a": scene}, tmp_path, seeds=(200,), workers=1, progress=False)
+    assert len(played) == len(study.REFERENCE_POLICIES) - 2 and set(refs["a"]) == set(study.REFERENCE_POLICIES)
+
+    monkeypatch.undo()  # the sweep trains for real
+    runs = study.plan({"b": {}}, [0], tmp_path / "runs", TINY)
+    study.sweep(runs, workers=1, progress=False)
+    for name in ("final_eval.json", "untrained_eval.json", "pretrained_eval.json"):
+        assert "unshielded" not in json.loads((runs[0].folder / name).read_text())
+    played = _crash_after(monkeypatch, 2)  # three jobs: the unshielded twin of each file
+    with pytest.raises(Crash):
+        study.complete(runs, workers=1, progress=False, shields=True)
+    twins = [name for name in ("final_eval.json", "untrained_eval.json", "pretrained_eval.json")
+             if "unshielded" in json.loads((runs[0].folder / name).read_text())]
+    assert len(twins) == 2
+    played = _crash_after(monkeypatch, 99)
+    assert study.complete(runs, workers=1, progress=False, shields=True) == 1 and len(played) == 1
+
+
 def test_complete_with_shields_adds_the_unshielded_twin_of_every_evaluation(tmp_path):
     """The default scene has both safety layers on: `shields` adds, to each evaluation file, the same networks on
     the same env seeds with both off; oracle: `evaluate` in the scene with safety_supervisor and av_gap_keeping
