@@ -189,7 +189,8 @@ def main_diagnose(argv: list[str] | None = None) -> int:
 
 
 def sweep_parser(prog: str, description: str, seeds: str, out: str) -> Parser:
-    """The options that `study` and `compare` share: which seeds, how long, where, and on what."""
+    """The options that `study`, `explore` and `compare` share: which seeds, how long, where, and on what. `seeds`:
+    the default training seeds ("0-4"), or the words that say what they are where they depend on other options."""
     from platoon.study import BACKENDS
 
     parser = Parser(prog=prog, description=description)
@@ -197,7 +198,7 @@ def sweep_parser(prog: str, description: str, seeds: str, out: str) -> Parser:
     parser.add_argument("--algos", default=None, help="comma-separated, of " + ", ".join(ALGOS))
     parser.add_argument("--seeds", type=parse_seeds, default=None, help=f"training seeds (default {seeds}; study "
                         "--report: every seed on disk)")
-    parser.set_defaults(default_seeds=parse_seeds(seeds))
+    parser.set_defaults(default_seeds=parse_seeds(seeds) if seeds[:1].isdigit() else None)
     parser.add_argument("--episodes", type=int, default=None, help="training episodes of every run")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="TrainConfig fields applied to every run; an env_config merges into each run's")
@@ -296,12 +297,16 @@ def main_compare(argv: list[str] | None = None) -> int:
 
     parser = sweep_parser("python -m platoon compare", "Step 7: NoisyNet-MADQN vs MADQN at three densities "
                           "(resumable: run it again to go on), then the report: Table 2, Fig. 4, the held-out "
-                          "metrics, the verdict, Fig. 5.", "0-4", "results/compare[-<preset>]")
+                          "metrics, the verdict, Fig. 5.", "the preset's: " + "; ".join(
+                              f"{p} {s[0]}-{s[-1]}" for p, (s, _) in compare.PLANS.items()),
+                          "results/compare[-<preset>]")
     parser.add_argument("--scenes", type=parse_seeds, default=None,
-                        help="env seeds of the held-out evaluation (default 200-219; the confirmation's: 300-349)")
+                        help="env seeds of the held-out evaluation (default: the preset's, 200-219 for a record, "
+                             "300-349 for a confirmation)")
     parser.add_argument("--preset", choices=list(PRESETS), default="default",
-                        help="the setting compared (paper: the paper-literal one; dqfd-20: the default before "
-                             "step 6's second choice)")
+                        help="the setting compared (paper: the paper-literal one; paper-before-screen: it with the "
+                             "exploration before step 6's screen, the record; dqfd-20: the default before step "
+                             "6's second choice)")
     parser.add_argument("--figures", type=Path, default=None,
                         help="where the report goes (default figures/, or figures/<preset>/)")
     parser.add_argument("--no-gif", action="store_true", help="skip the animated Fig. 5 (faster report)")
@@ -312,8 +317,7 @@ def main_compare(argv: list[str] | None = None) -> int:
     try:
         runs = compare.comparison(args.preset, pick(parser, args.densities, DENSITIES, "density", DENSITIES),
                                   pick(parser, args.algos, ALGOS, "algo", ALGOS),
-                                  args.default_seeds if args.seeds is None else args.seeds, out, overrides,
-                                  HELD_OUT_SEEDS if args.scenes is None else args.scenes)
+                                  args.seeds, out, overrides, args.scenes)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
     if args.report and not any(study.is_done(r) for r in runs):

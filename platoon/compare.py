@@ -62,10 +62,17 @@ PAPER_TABLE2 = {
 METRICS = EVAL_METRICS
 INTERVALS = 5
 # The confirmation: training seeds and held-out scenes that no screen and no choice has used (the exploration
-# screen and the earlier comparisons trained seeds 0-4 and were read on scenes 200-219). They become the
-# comparison's defaults once the exploration screen has chosen.
+# screen and the earlier comparisons trained seeds 0-4 and were read on scenes 200-219). A setting's comparison is
+# its confirmation once the exploration screen has chosen its values; the earlier comparisons are its record.
 CONFIRMATION_SEEDS = range(5, 13)
 CONFIRMATION_SCENES = tuple(range(300, 350))
+RECORD_SEEDS = range(5)
+PLANS = {  # preset -> (training seeds, held-out scenes) of its comparison
+    "default": (RECORD_SEEDS, HELD_OUT_SEEDS),
+    "paper": (CONFIRMATION_SEEDS, CONFIRMATION_SCENES),
+    "paper-before-screen": (RECORD_SEEDS, HELD_OUT_SEEDS),
+    "dqfd-20": (RECORD_SEEDS, HELD_OUT_SEEDS),
+}
 
 
 def default_out(preset: str) -> Path:
@@ -78,13 +85,13 @@ def default_figures(preset: str) -> Path:
     return Path("figures") if preset == "default" else Path("figures") / preset
 
 
-def comparison(preset: str = "default", densities=tuple(DENSITIES), algos=ALGOS, seeds=range(5),
-               out: str | os.PathLike | None = None, overrides: dict | None = None,
-               scenes=HELD_OUT_SEEDS) -> list[Run]:
+def comparison(preset: str = "default", densities=tuple(DENSITIES), algos=ALGOS, seeds=None,
+               out: str | os.PathLike | None = None, overrides: dict | None = None, scenes=None) -> list[Run]:
     """The comparison's runs, every input checked first (step 6's `plan`): cell `<density>/<algo>`, training
-    seeds `seeds`, held out on env seeds `scenes`."""
+    seeds `seeds`, held out on env seeds `scenes` (None: the preset's, `PLANS`)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
+    seeds, scenes = PLANS[preset][0] if seeds is None else seeds, PLANS[preset][1] if scenes is None else scenes
     for what, given, valid in (("density", densities, DENSITIES), ("algo", algos, ALGOS)):
         bad = [g for g in given if g not in valid]
         if bad or not given:

@@ -178,9 +178,14 @@ def check_same_run(path: Path, saved: dict, current: dict) -> None:
 # Named settings, as TrainConfig fields on top of the defaults. "paper": the paper-literal setting (its scene, the
 # literal r_h, no AV safety layer, no demonstrations), spelled out so that it stays reproducible when defaults
 # change. "dqfd-20": the default of step 6's first choice (20 demonstration episodes, a quarter of each minibatch).
+# "<setting>-before-screen": a setting with the exploration it had before step 6's exploration screen chose (σ0 0.5,
+# ε 1 -> 0.05 over 100 episodes), the settings of the earlier comparison kept as its record.
+BEFORE_SCREEN = {"sigma0": 0.5, "eps_end": 0.05, "eps_decay_episodes": 100}
+PAPER = {"episodes": 200, "demo_episodes": 0, "env_config": PAPER_ENV_CONFIG}
 PRESETS = {
     "default": {},
-    "paper": {"episodes": 200, "demo_episodes": 0, "env_config": PAPER_ENV_CONFIG},
+    "paper": PAPER,
+    "paper-before-screen": {**PAPER, **BEFORE_SCREEN},
     "dqfd-20": {"demo_episodes": 20, "demo_fraction": 0.25},
 }
 

@@ -857,10 +857,13 @@ def plot_frontier(checks: dict[str, tuple[int, dict]], path: str | os.PathLike, 
 
 # ----- the exploration screen: σ0 for NoisyNet-MADQN, the ε schedule for MADQN, tuned equally ------------------
 # Three values per algorithm, in the paper-literal and the default setting, at low and high density, training seeds
-# 0-4, held-out scenes HELD_OUT_SEEDS. The current value's runs are the committed comparisons' seeds 0-4
-# (results/compare, results/compare-paper), so they are not trained again. A screen only chooses: its runs are
-# never reported as results.
-SCREEN_SETTINGS = {"default": "results/compare", "paper": "results/compare-paper"}  # setting -> its comparison
+# 0-4, held-out scenes HELD_OUT_SEEDS. The current value's runs are the earlier comparisons' seeds 0-4 (the record:
+# results/compare, results/compare-paper-before-screen), so they are not trained again. A screen only chooses: its
+# runs are never reported as results.
+SCREEN_SETTINGS = {  # setting -> (the preset of its values before the screen, the comparison that ran them)
+    "default": ("default", "results/compare"),
+    "paper": ("paper-before-screen", "results/compare-paper-before-screen"),
+}
 SCREEN_DENSITIES = ("low", "high")
 EXPLORATION = {  # algo -> {value name: TrainConfig fields}, from less exploration to more
     "noisynet": {"sigma0-0.1": {"sigma0": 0.1}, "sigma0-0.25": {"sigma0": 0.25}, "sigma0-0.5": {"sigma0": 0.5}},
@@ -868,7 +871,7 @@ EXPLORATION = {  # algo -> {value name: TrainConfig fields}, from less explorati
               "eps-0.05-100": {"eps_end": 0.05, "eps_decay_episodes": 100},
               "eps-0.1-100": {"eps_end": 0.1, "eps_decay_episodes": 100}},
 }
-CURRENT = {"noisynet": "sigma0-0.5", "madqn": "eps-0.05-100"}  # TrainConfig's values, the comparisons' runs
+CURRENT = {"noisynet": "sigma0-0.5", "madqn": "eps-0.05-100"}  # the values before the screen (runs.BEFORE_SCREEN)
 # If a choice is at an edge of its grid, both algorithms' grids of that setting grow one step past that side.
 EXTENSION = {"less": {"noisynet": ("sigma0-0.05", {"sigma0": 0.05}),
                       "madqn": ("eps-0.005-100", {"eps_end": 0.005, "eps_decay_episodes": 100})},
@@ -879,15 +882,15 @@ EXTENSION = {"less": {"noisynet": ("sigma0-0.05", {"sigma0": 0.05}),
 def exploration_cells(values: dict[str, dict[str, dict]] = EXPLORATION) -> dict[str, dict]:
     """The screen's cells to train, `<setting>/<density>/<algo>/<value>`, without the current values (their runs
     are the comparisons')."""
-    return {f"{s}/{d}/{a}/{name}": merge(PRESETS[s], {"density": d, "algo": a, **fields})
-            for s in SCREEN_SETTINGS for d in SCREEN_DENSITIES for a, grid_ in values.items()
+    return {f"{s}/{d}/{a}/{name}": merge(PRESETS[preset], {"density": d, "algo": a, **fields})
+            for s, (preset, _) in SCREEN_SETTINGS.items() for d in SCREEN_DENSITIES for a, grid_ in values.items()
             for name, fields in grid_.items() if name != CURRENT[a]}
 
 
 def screen_folder(setting: str, density: str, algo: str, value: str, out: str | os.PathLike) -> Path:
     """Where one screen value's seeds live: its comparison's folder for the current value, else `out`'s."""
     if value == CURRENT[algo]:
-        return Path(SCREEN_SETTINGS[setting]) / density / algo
+        return Path(SCREEN_SETTINGS[setting][1]) / density / algo
     return Path(out) / setting / density / algo / value
 
 
@@ -897,7 +900,7 @@ def screen_differences(out: str | os.PathLike = "results/exploration", seeds=ran
     the scene)} for the seeds whose final_eval.json is on disk (a mean of differences on the same scenes is the
     difference of the means)."""
     diffs = {}
-    for setting, compare_out in SCREEN_SETTINGS.items():
+    for setting, (_, compare_out) in SCREEN_SETTINGS.items():
         refs = read_references(compare_out)
         for density in SCREEN_DENSITIES:
             if density not in refs:

@@ -44,6 +44,23 @@ def test_cells_are_density_and_algo_on_the_preset(tmp_path):
     assert compare.default_out("paper") == Path("results/compare-paper")
 
 
+def test_a_confirmation_plans_fresh_seeds_and_scenes_and_its_record_keeps_the_earlier_ones(tmp_path):
+    """By hand: the paper-literal comparison (confirmed) trains seeds 5-12 held out on scenes 300-349; its record
+    (paper-before-screen) is seeds 0-4 on scenes 200-219, in the same scene with the exploration before the screen
+    (σ0 0.5; ε 1 -> 0.05 over 100 episodes); given seeds and scenes win."""
+    assert set(compare.PLANS) == set(PRESETS)
+    paper = compare.comparison("paper", ("low",), ("noisynet",), out=tmp_path / "p")
+    assert [r.seed for r in paper] == list(range(5, 13)) and paper[0].scenes == tuple(range(300, 350))
+    record = compare.comparison("paper-before-screen", ("low",), ("madqn",), out=tmp_path / "r")
+    assert [r.seed for r in record] == [0, 1, 2, 3, 4] and record[0].scenes == tuple(range(200, 220))
+    c = record[0].config
+    assert (c.sigma0, c.eps_start, c.eps_end, c.eps_decay_episodes) == (0.5, 1.0, 0.05, 100)
+    assert (c.env_config, c.demo_episodes, c.episodes) == (paper[0].config.env_config, 0, 200)
+    given = compare.comparison("paper", ("low",), ("madqn",), [7], tmp_path / "g", scenes=[400, 401])
+    assert [(r.seed, r.scenes) for r in given] == [(7, (400, 401))]
+    assert not any(p.exists() for p in (tmp_path / "p", tmp_path / "r", tmp_path / "g"))  # planning writes nothing
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"preset": "fast"}, "unknown preset"), ({"densities": ("rush",)}, "unknown density"),
     ({"algos": ("ppo",)}, "unknown algo"), ({"algos": ()}, "unknown algo"), ({"seeds": []}, "no seeds"),

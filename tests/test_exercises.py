@@ -468,20 +468,20 @@ def test_06_exploration_score_against_study_choose_exploration(monkeypatch):
     known = 0
     for (setting, algo), c in choice.items():
         for value, score in c["scores"].items():
-            mine = step06.exploration_score(ROOT, study.SCREEN_SETTINGS[setting], "results/exploration", setting,
+            mine = step06.exploration_score(ROOT, study.SCREEN_SETTINGS[setting][1], "results/exploration", setting,
                                             algo, value, study.CURRENT[algo])
             assert (mine is None) == (score is None), (setting, algo, value)
             if score is not None:
                 assert mine == pytest.approx(score, rel=1e-12)
                 known += 1
     assert known >= 4  # at least the four current values (the comparisons' runs)
-    low = step06.exploration_score(ROOT, "results/compare-paper", "results/exploration", "paper", "noisynet",
+    low = step06.exploration_score(ROOT, "results/compare-paper-before-screen", "results/exploration", "paper", "noisynet",
                                    "sigma0-0.5", "sigma0-0.5", statistic=np.median)
     assert low > choice["paper", "noisynet"]["scores"]["sigma0-0.5"]  # two crashed seeds pull the mean, not the median
 
 
 # ----- step 7: the comparison's statistics ----------------------------------------------------------------------------
-COMPARE_PAPER = ROOT / "results" / "compare-paper"
+COMPARE_PAPER = ROOT / "results" / "compare-paper-before-screen"
 
 
 def test_07_iqm_against_rliable_and_scipy():
@@ -522,7 +522,7 @@ def test_07_exact_iqm_ci_against_rliable_and_scipy():
             if n == 5:
                 s = np.sort(x)
                 assert s[0] <= low <= s[1] and s[3] <= high <= s[4]
-    groups = compare.finished(compare.comparison("paper", out=COMPARE_PAPER))
+    groups = compare.finished(compare.comparison("paper-before-screen", out=COMPARE_PAPER))
     scores = [[study.final_eval(r)["mean_return"] for r in groups[("low", a)]] for a in ("noisynet", "madqn")]
     row = compare.rliable_scores(*scores, reps=2000)
     np.testing.assert_allclose(step07.exact_iqm_ci(scores[0]), row["iqm_x_ci"], atol=0.03 * np.ptp(scores[0]))
@@ -560,10 +560,10 @@ def test_07_probability_of_improvement_against_rliable_and_mann_whitney():
 
 @pytest.mark.parametrize("density", ["low", "middle", "high"])
 def test_07_last_interval_ratio_against_interval_returns(density):
-    """Oracle: compare.interval_returns on the committed paper-literal runs (results/compare-paper)."""
+    """Oracle: compare.interval_returns on the committed paper-literal runs (results/compare-paper-before-screen)."""
     from platoon import compare
 
-    groups = compare.finished(compare.comparison("paper", out=COMPARE_PAPER))
+    groups = compare.finished(compare.comparison("paper-before-screen", out=COMPARE_PAPER))
     means = [np.mean([compare.interval_returns(r)[-1] for r in groups[(density, a)]]) for a in ("noisynet", "madqn")]
     got = step07.last_interval_ratio(COMPARE_PAPER, density)
     np.testing.assert_allclose(got, [*means, means[0] / means[1]], rtol=1e-12)

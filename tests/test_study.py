@@ -131,8 +131,9 @@ def test_the_default_setting_is_the_second_choice_and_every_committed_run_keeps_
              if (results / "study" / name).is_dir()}
     assert len(cells) > 50
     study.plan(cells, range(5), results / "study")  # raises "other settings" on a mismatch
-    for preset in PRESETS:
-        assert len(compare.comparison(preset, out=ROOT / compare.default_out(preset))) == 30
+    for preset in PRESETS:  # 3 densities x 2 algos x the preset's seeds (a confirmation's not all trained yet)
+        seeds = compare.PLANS[preset][0]
+        assert len(compare.comparison(preset, out=ROOT / compare.default_out(preset))) == 6 * len(seeds)
 
 
 def run_study(out: Path, *extra: str) -> subprocess.Popen:
@@ -647,7 +648,7 @@ def _screen_files(root: Path, returns: dict) -> None:
 
 def test_exploration_choice_rule_by_hand(tmp_path, monkeypatch):
     compare_out, out = tmp_path / "compare", tmp_path / "exploration"
-    monkeypatch.setattr(study, "SCREEN_SETTINGS", {"default": str(compare_out)})
+    monkeypatch.setattr(study, "SCREEN_SETTINGS", {"default": ("default", str(compare_out))})
     compare_out.mkdir()
     (compare_out / "references.json").write_text(json.dumps({  # best constant: 20 at low, 5 at high
         "low": {"policies": {"constant:IDLE": {"mean_return": 10.0}, "constant:FASTER": {"mean_return": 20.0},
@@ -674,9 +675,25 @@ def test_exploration_choice_rule_by_hand(tmp_path, monkeypatch):
     assert "not run yet" in study.format_exploration(choice)
 
 
+def test_the_screen_runs_in_the_settings_before_it_whatever_the_presets_are_now(monkeypatch):
+    """By hand: a paper-literal screen cell is the paper's scene without demonstrations, 200 episodes, with the
+    exploration before the screen except the value screened; a preset changed by the screen's choice (here σ0 of
+    "paper") leaves the screen's runs as they were trained."""
+    from platoon.env import PAPER_ENV_CONFIG
+
+    monkeypatch.setitem(study.PRESETS, "paper", {**study.PRESETS["paper"], "sigma0": 0.25, "eps_end": 0.1})
+    cells = study.exploration_cells()
+    assert cells["paper/low/madqn/eps-0.01-100"] == {
+        "episodes": 200, "demo_episodes": 0, "env_config": PAPER_ENV_CONFIG, "sigma0": 0.5, "eps_end": 0.01,
+        "eps_decay_episodes": 100, "density": "low", "algo": "madqn"}
+    assert cells["paper/high/noisynet/sigma0-0.1"]["sigma0"] == 0.1
+    assert cells["paper/high/noisynet/sigma0-0.1"]["eps_end"] == 0.05
+    assert len(cells) == 2 * 2 * 2 * 2  # settings x densities x algos x the values other than the current one
+
+
 def test_the_screen_grows_the_grids_of_an_edge_choice_and_reports_every_seed(tmp_path, monkeypatch):
     compare_out, out = tmp_path / "compare", tmp_path / "exploration"
-    monkeypatch.setattr(study, "SCREEN_SETTINGS", {"default": str(compare_out)})
+    monkeypatch.setattr(study, "SCREEN_SETTINGS", {"default": ("default", str(compare_out))})
     compare_out.mkdir()
     (compare_out / "references.json").write_text(json.dumps({  # best constant: 0 at both densities
         "low": {"policies": {"constant:IDLE": {"mean_return": 0.0}}},
