@@ -675,6 +675,21 @@ def test_exploration_choice_rule_by_hand(tmp_path, monkeypatch):
     assert "not run yet" in study.format_exploration(choice)
 
 
+def test_each_setting_explores_as_its_screen_chose(monkeypatch):
+    """Oracle: the committed screen, read by the choice rule (`study.screen`). Where a setting's choice is made, the
+    chosen values are that setting's defaults (`PRESETS["paper"]`; `TrainConfig` for the default setting); where it
+    is not made yet, the setting explores as it did before the screen."""
+    monkeypatch.chdir(ROOT)  # the screen's folders are named from the repo's root
+    choice, _, _ = study.screen()
+    grids = {a: {**grid_, **{n: f for side in study.EXTENSION.values() for b, (n, f) in side.items() if b == a}}
+             for a, grid_ in study.EXPLORATION.items()}
+    assert set(choice) == {(s, a) for s in study.SCREEN_SETTINGS for a in grids}
+    for (setting, algo), c in choice.items():
+        config = TrainConfig.from_dict(study.merge(PRESETS[setting], {"algo": algo}))
+        want = grids[algo][c["chosen"] or study.CURRENT[algo]]
+        assert {k: getattr(config, k) for k in want} == want, (setting, algo, c["chosen"])
+
+
 def test_the_screen_runs_in_the_settings_before_it_whatever_the_presets_are_now(monkeypatch):
     """By hand: a paper-literal screen cell is the paper's scene without demonstrations, 200 episodes, with the
     exploration before the screen except the value screened; a preset changed by the screen's choice (here σ0 of
