@@ -341,6 +341,11 @@ def main_explore(argv: list[str] | None = None) -> int:
                           "results/exploration")
     parser.add_argument("--figures", type=Path, default=Path("figures"), help="where exploration.png goes")
     args = parser.parse_args(argv)
+    fixed = [f"--{k}" for k in ("densities", "algos", "episodes", "set") if getattr(args, k) not in (None, [])]
+    if fixed:
+        parser.error(f"{', '.join(fixed)}: the screen's grid is fixed (study.EXPLORATION, SCREEN_DENSITIES, each "
+                     "setting's preset); valid options here: --seeds, --workers, --backend, --address, --out, "
+                     "--figures, --report")
     out = args.out or Path("results/exploration")
     seeds = args.default_seeds if args.seeds is None else args.seeds
     try:

@@ -675,6 +675,19 @@ def test_exploration_choice_rule_by_hand(tmp_path, monkeypatch):
     assert "not run yet" in study.format_exploration(choice)
 
 
+@pytest.mark.parametrize("option", [["--densities", "low"], ["--algos", "madqn"], ["--episodes", "10"],
+                                    ["--set", "lr=0.01"]])
+def test_explore_refuses_options_that_would_change_its_fixed_grid(tmp_path, capsys, option):
+    from platoon.cli import main_explore
+
+    with pytest.raises(SystemExit) as err:
+        main_explore([*option, "--report", "--out", str(tmp_path / "out"), "--figures", str(tmp_path / "f")])
+    assert err.value.code == 2
+    message = capsys.readouterr().err
+    assert f"{option[0]}: the screen's grid is fixed" in message and "--seeds" in message and message.count("\n") == 1
+    assert not (tmp_path / "out").exists() and not (tmp_path / "f").exists()
+
+
 def test_each_setting_explores_as_its_screen_chose(monkeypatch):
     """Oracle: the committed screen, read by the choice rule (`study.screen`). Where a setting's choice is made, the
     chosen values are that setting's defaults (`PRESETS["paper"]`; `TrainConfig` for the default setting); where it
