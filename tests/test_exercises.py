@@ -475,7 +475,7 @@ def test_06_exploration_score_against_study_choose_exploration(monkeypatch):
                 assert mine == pytest.approx(score, rel=1e-12)
                 known += 1
     assert known >= 4  # at least the four current values (the comparisons' runs)
-    low = step06.exploration_score(ROOT, "results/compare-paper-before-screen", "results/exploration", "paper", "noisynet",
+    low = step06.exploration_score(ROOT, study.SCREEN_SETTINGS["paper"][1], "results/exploration", "paper", "noisynet",
                                    "sigma0-0.5", "sigma0-0.5", statistic=np.median)
     assert low > choice["paper", "noisynet"]["scores"]["sigma0-0.5"]  # two crashed seeds pull the mean, not the median
 
