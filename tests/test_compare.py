@@ -18,9 +18,8 @@ from platoon.runs import PRESETS
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(demo_episodes=20, demo_pretrain_steps=2,
             episodes=5, warmup_steps=5, batch_size=8, eval_every=1, checkpoint_every=1, env_config={"duration": 4})
-TINY_ARGS = ["--episodes", "5", "--set", "demo_episodes=20",
-             "warmup_steps=5", "batch_size=8", "eval_every=1", "checkpoint_every=1",
-             'env_config={"duration": 4}']
+TINY_ARGS = ["--episodes", str(TINY["episodes"]), "--set",  # TINY, spelled as the CLI takes it
+             *(f"{key}={json.dumps(value)}" for key, value in TINY.items() if key != "episodes")]
 
 
 def default_sigint() -> None:
@@ -243,8 +242,8 @@ def test_report_refuses_without_finished_runs(tmp_path):
 
 def compare_cli(out: Path, *extra: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "platoon", "compare", "--densities", "low", "--algos", "madqn",
-                             "--seeds", "0-1", "--workers", "1", "--out", str(out / "results"), "--figures",
-                             str(out / "figures"), "--no-gif", *TINY_ARGS, *extra],
+                             "--seeds", "0-1", "--scenes", "200-203", "--workers", "1", "--out", str(out / "results"),
+                             "--figures", str(out / "figures"), "--no-gif", *TINY_ARGS, *extra],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True,  # its own process group, as a terminal's foreground job
                             preexec_fn=default_sigint)

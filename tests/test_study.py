@@ -21,9 +21,8 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(demo_episodes=20, demo_pretrain_steps=2,
             episodes=3, warmup_steps=5, batch_size=8, eval_every=0, checkpoint_every=1,
             env_config={"duration": 4})
-TINY_ARGS = ["--episodes", "3", "--set", "demo_episodes=20",
-             "warmup_steps=5", "batch_size=8", "eval_every=0", "checkpoint_every=1",
-             'env_config={"duration": 4}']
+TINY_ARGS = ["--episodes", str(TINY["episodes"]), "--set",  # TINY, spelled as the CLI takes it
+             *(f"{key}={json.dumps(value)}" for key, value in TINY.items() if key != "episodes")]
 
 
 def same(a, b) -> bool:
