@@ -959,11 +959,14 @@ def extended_exploration(choice: dict[tuple[str, str], dict], values=EXPLORATION
 def screen(out: str | os.PathLike = "results/exploration", seeds=range(5)) -> tuple[dict, dict, dict]:
     """The whole screen as the rule reads it: the first choice on EXPLORATION, then, in every setting where it fell
     on an edge, the choice again on that setting's grown grids. -> (choice, per-seed differences as
-    screen_differences gives them, the cells still to train: the grown grids' new values)."""
+    screen_differences gives them, the cells still to train: the grown grids' new values); a choice made again on
+    grown grids keeps the first one as "first_grid" ({"chosen", "edge"})."""
     choice, diffs = choose_exploration(out, seeds), screen_differences(out, seeds)
+    first_grid = {k: {"chosen": c["chosen"], "edge": c["edge"]} for k, c in choice.items()}
     to_train = {}
     for setting, grids in extended_exploration(choice).items():
-        choice.update({k: c for k, c in choose_exploration(out, seeds, grids).items() if k[0] == setting})
+        choice.update({k: c | {"first_grid": first_grid[k]} for k, c in choose_exploration(out, seeds, grids).items()
+                       if k[0] == setting})
         diffs.update({k: d for k, d in screen_differences(out, seeds, grids).items() if k[0] == setting})
         first = {f"/{v}" for grid_ in EXPLORATION.values() for v in grid_}
         to_train.update({name: cell for name, cell in exploration_cells(grids).items()
@@ -1017,12 +1020,20 @@ def plot_exploration(choice: dict[tuple[str, str], dict], diffs: dict[tuple[str,
 
 
 def format_exploration(choice: dict[tuple[str, str], dict]) -> str:
-    """The screen's scores as a markdown table: one row per (setting, algo), the chosen value marked."""
-    lines = ["| setting | algo | " + " | ".join(["value: mean over low, high of (learner - best constant)"]) +
-             " | chosen | at an edge |", "|---|---|---|---|---|"]
+    """The screen's scores as a markdown table: one row per (setting, algo), the chosen value marked, and, where the
+    grids grew, the first grid's choice that grew them."""
+    lines = ["| setting | algo | value: mean over low, high of (learner - best constant) | chosen | at an edge "
+             "| the first grid's choice |", "|---|---|---|---|---|---|"]
     for (setting, algo), c in choice.items():
         scores = ", ".join(f"{v} {'not run yet' if s is None else f'{s:+.1f}'}" for v, s in c["scores"].items())
-        lines.append(f"| {setting} | {algo} | {scores} | {c['chosen'] or 'not yet'} | {c['edge'] or 'no'} |")
+        first = c.get("first_grid")
+        if first is None:  # a choice on the first grid: it grows the grids if it is at an edge
+            grew = (f"{c['chosen']}, at the {c['edge']} edge: the grids grow" if c["edge"] else
+                    f"{c['chosen']}: the grids do not grow" if c["chosen"] else "not yet")
+        else:
+            grew = (f"{first['chosen']}, at the {first['edge']} edge: the grids grew" if first["edge"] else
+                    f"{first['chosen']}: the other algorithm's grew them")
+        lines.append(f"| {setting} | {algo} | {scores} | {c['chosen'] or 'not yet'} | {c['edge'] or 'no'} | {grew} |")
     return "\n".join(lines)
 
 

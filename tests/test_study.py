@@ -672,6 +672,9 @@ def test_exploration_choice_rule_by_hand(tmp_path, monkeypatch):
     choice = study.choose_exploration(out, seeds=range(2))
     assert choice["default", "madqn"]["scores"]["eps-0.1-100"] is None and choice["default", "madqn"]["chosen"] is None
     assert "not run yet" in study.format_exploration(choice)
+    rows = study.format_exploration(choice).splitlines()
+    assert rows[2].endswith("| sigma0-0.5 | more | sigma0-0.5, at the more edge: the grids grow |")
+    assert rows[3].endswith("| not yet | no | not yet |")
 
 
 @pytest.mark.parametrize("option", [["--densities", "low"], ["--algos", "madqn"], ["--episodes", "10"],
@@ -737,6 +740,12 @@ def test_the_screen_grows_the_grids_of_an_edge_choice_and_reports_every_seed(tmp
     assert to_train["default/low/noisynet/sigma0-0.05"]["sigma0"] == 0.05
     assert to_train["default/low/madqn/eps-0.005-100"]["eps_end"] == 0.005
     assert choice["default", "noisynet"]["chosen"] is None  # the grown value is not run yet
+    assert choice["default", "noisynet"]["first_grid"] == {"chosen": "sigma0-0.1", "edge": "less"}
+    assert choice["default", "madqn"]["first_grid"] == {"chosen": "eps-0.05-100", "edge": None}
+    rows = study.format_exploration(choice).splitlines()
+    assert rows[2].startswith("| default | noisynet |") and rows[2].endswith(
+        "| not yet | no | sigma0-0.1, at the less edge: the grids grew |")
+    assert rows[3].endswith("| eps-0.05-100: the other algorithm's grew them |")
     assert diffs["default", "low", "noisynet", "sigma0-0.05"] == {}
     _screen_files(out / "default", {(d, "noisynet", "sigma0-0.05"): [4, 4] for d in ("low", "high")} |
                   {(d, "madqn", "eps-0.005-100"): [7, 7] for d in ("low", "high")})
