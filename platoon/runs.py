@@ -180,11 +180,10 @@ def check_same_run(path: Path, saved: dict, current: dict) -> None:
 # change. "dqfd-20": the default of step 6's first choice (20 demonstration episodes, a quarter of each minibatch).
 # "<setting>-before-screen": a setting with the exploration it had before step 6's exploration screen chose (σ0 0.5,
 # ε 1 -> 0.05 over 100 episodes), the settings of the earlier comparison kept as its record. "paper" explores as
-# the screen chose for it (results/exploration/summary.md): NoisyNet-MADQN's σ0 is chosen; MADQN's ε schedule is
-# the one before the screen until its choice is in.
+# step 6's exploration screen chose for it (results/exploration/summary.md): σ0 0.05, ε 1 -> 0.1 over 100 episodes.
 BEFORE_SCREEN = {"sigma0": 0.5, "eps_end": 0.05, "eps_decay_episodes": 100}
 PAPER = {"episodes": 200, "demo_episodes": 0, "env_config": PAPER_ENV_CONFIG}
-PAPER_EXPLORATION = {"sigma0": 0.05, "eps_end": 0.05, "eps_decay_episodes": 100}
+PAPER_EXPLORATION = {"sigma0": 0.05, "eps_end": 0.1, "eps_decay_episodes": 100}
 PRESETS = {
     "default": {},
     "paper": {**PAPER, **PAPER_EXPLORATION},

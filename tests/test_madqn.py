@@ -479,7 +479,7 @@ def test_paper_preset_spells_out_the_paper_literal_setting(tmp_path, capsys):
 
     assert runs.PRESETS["paper"] == {"episodes": 200, "demo_episodes": 0, "env_config": {
         "hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False, "reward": {"penalty_only": False}},
-        "sigma0": 0.05, "eps_end": 0.05, "eps_decay_episodes": 100}  # the exploration its screen chose
+        "sigma0": 0.05, "eps_end": 0.1, "eps_decay_episodes": 100}  # the exploration its screen chose
     out = tmp_path / "run"
     assert main(["train", "--preset", "paper", "--episodes", "1", "--out", str(out), "--set", "eval_every=0",
                  'env_config={"duration": 3}']) == 0
