@@ -959,15 +959,18 @@ def extended_exploration(choice: dict[tuple[str, str], dict], values=EXPLORATION
 def screen(out: str | os.PathLike = "results/exploration", seeds=range(5)) -> tuple[dict, dict, dict]:
     """The whole screen as the rule reads it: the first choice on EXPLORATION, then, in every setting where it fell
     on an edge, the choice again on that setting's grown grids. -> (choice, per-seed differences as
-    screen_differences gives them, the cells still to train: the grown grids' new values); a choice made again on
-    grown grids keeps the first one as "first_grid" ({"chosen", "edge"})."""
-    choice, diffs = choose_exploration(out, seeds), screen_differences(out, seeds)
+    screen_differences gives them, each setting's values in its grid's order, from less exploration to more; the
+    cells still to train: the grown grids' new values); a choice made again on grown grids keeps the first one as
+    "first_grid" ({"chosen", "edge"})."""
+    choice = choose_exploration(out, seeds)
     first_grid = {k: {"chosen": c["chosen"], "edge": c["edge"]} for k, c in choice.items()}
+    grown = extended_exploration(choice)
+    diffs = {k: d for s in SCREEN_SETTINGS for k, d in screen_differences(out, seeds, grown.get(s, EXPLORATION)).items()
+             if k[0] == s}
     to_train = {}
-    for setting, grids in extended_exploration(choice).items():
+    for setting, grids in grown.items():
         choice.update({k: c | {"first_grid": first_grid[k]} for k, c in choose_exploration(out, seeds, grids).items()
                        if k[0] == setting})
-        diffs.update({k: d for k, d in screen_differences(out, seeds, grids).items() if k[0] == setting})
         first = {f"/{v}" for grid_ in EXPLORATION.values() for v in grid_}
         to_train.update({name: cell for name, cell in exploration_cells(grids).items()
                          if name.startswith(f"{setting}/") and not name.endswith(tuple(first))})

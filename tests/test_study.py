@@ -751,6 +751,10 @@ def test_the_screen_grows_the_grids_of_an_edge_choice_and_reports_every_seed(tmp
                   {(d, "madqn", "eps-0.005-100"): [7, 7] for d in ("low", "high")})
     choice, diffs, _ = study.screen(out, seeds=range(2))
     assert choice["default", "noisynet"]["chosen"] == "sigma0-0.1"  # 9.5 against 4 one step further
+    assert [k[3] for k in diffs if k[1:3] == ("low", "noisynet")] == [  # from less noise to more, for the figure
+        "sigma0-0.05", "sigma0-0.1", "sigma0-0.25", "sigma0-0.5"]
+    assert [k[3] for k in diffs if k[1:3] == ("high", "madqn")] == ["eps-0.005-100", "eps-0.01-100", "eps-0.05-100",
+                                                                     "eps-0.1-100"]
     assert choice["default", "madqn"]["chosen"] == "eps-0.005-100" and choice["default", "madqn"]["edge"] == "less"
     summary = study.format_screen(choice, diffs)
     import matplotlib.pyplot as plt
