@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from platoon.env import DENSITIES
-from platoon.evaluation import HELD_OUT_SEEDS, REFERENCE_POLICIES, evaluate, greedy_policy, reference_policy
+from platoon.evaluation import REFERENCE_POLICIES, evaluate, greedy_policy, reference_policy
 from platoon.madqn import ALGOS, TrainConfig, load_network, train, untrained_network
 from platoon.runs import PRESETS, CheckpointError, merge
 
@@ -284,7 +284,8 @@ def main_study(argv: list[str] | None = None) -> int:
     summary = out / ("summary.md" if not sb3 else "summary-sb3-dqn.md")
     if args.cells is None and args.densities is None and args.algos is None:  # the whole study, not a selection
         summary.write_text(f"Held-out evaluation on env seeds {study.HELD_OUT_SEEDS[0]}-"
-                           f"{study.HELD_OUT_SEEDS[-1]}: median [95% bootstrap CI] over seeds (a screen's summary; the learned test below uses t intervals).\n\n{text}\n")
+                           f"{study.HELD_OUT_SEEDS[-1]}: median [95% bootstrap CI] over seeds (a screen's summary; "
+                           f"the learned test below uses t intervals).\n\n{text}\n")
     else:
         print(f"\n(a selection of the study: {summary} is written only for the whole of it)")
     return 0

@@ -223,7 +223,8 @@ def format_table2(runs: list[Run], source: str = "training", training_refs: dict
                 m, lo, hi = t_interval(column)
                 cells.append(f"{m:.0f} [{lo:.0f}, {hi:.0f}]")
             paper = PAPER_TABLE2[(density, algo)][-1]
-            lines.append(f"| {density} | {ALGO_NAMES[algo]} | {len(group)} | " + " | ".join(cells) + f" | {paper:.2f} |")
+            lines.append(f"| {density} | {ALGO_NAMES[algo]} | {len(group)} | " + " | ".join(cells)
+                         + f" | {paper:.2f} |")
         ref = (training_refs or {}).get(density)
         if ref and source == "training" and all(str(k) in ref["returns"] for k in seeds):
             returns = np.array([ref["returns"][str(k)] for k in seeds])  # (seeds, episodes)
@@ -325,8 +326,9 @@ def verdicts(runs: list[Run], reps: int = 2000, tests: dict | None = None) -> li
             sx, sy = get(x), get(y)
             diff, lo, hi = welch_interval(sx, sy)
             verdict = "NoisyNet-MADQN better" if lo > 0 else "MADQN better" if hi < 0 else "no clear difference"
-            rows.append({"density": density, "score": score, "seeds": (len(sx), len(sy)), "noisynet": float(np.mean(sx)),
-                         "madqn": float(np.mean(sy)), "diff": diff, "diff_ci": (lo, hi), "verdict": verdict,
+            rows.append({"density": density, "score": score, "seeds": (len(sx), len(sy)),
+                         "noisynet": float(np.mean(sx)), "madqn": float(np.mean(sy)), "diff": diff,
+                         "diff_ci": (lo, hi), "verdict": verdict,
                          "compares": compares(tests or {}, density)} | rliable_scores(sx, sy, reps))
     return rows
 
@@ -339,7 +341,8 @@ def format_verdicts(rows: list[dict]) -> str:
         lines.append(
             f"| {r['density']} | {r['score']} | {r['seeds'][0]}+{r['seeds'][1]} | {r['noisynet']:.0f} "
             f"({r['iqm_x']:.0f} [{r['iqm_x_ci'][0]:.0f}, {r['iqm_x_ci'][1]:.0f}]) | {r['madqn']:.0f} "
-            f"({r['iqm_y']:.0f} [{r['iqm_y_ci'][0]:.0f}, {r['iqm_y_ci'][1]:.0f}]) | {r['diff']:+.0f} [{lo:+.0f}, {hi:+.0f}] "
+            f"({r['iqm_y']:.0f} [{r['iqm_y_ci'][0]:.0f}, {r['iqm_y_ci'][1]:.0f}]) | "
+            f"{r['diff']:+.0f} [{lo:+.0f}, {hi:+.0f}] "
             f"| {r['poi']:.2f} [{r['poi_ci'][0]:.2f}, {r['poi_ci'][1]:.2f}] | {r['verdict']} | "
             f"{r.get('compares', 'untested')} |")
     return "\n".join(lines)
@@ -536,7 +539,8 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
     figures = Path(figures)
     groups = finished(runs)
     if not groups:
-        raise ValueError(f"no finished runs under {runs[0].folder.parents[2]}; run the comparison first (without --report)")
+        raise ValueError(f"no finished runs under {runs[0].folder.parents[2]}; run the comparison first "
+                         "(without --report)")
     out = runs[0].folder.parents[2]
     complete(runs, workers, progress, shields=True)
     scenes, unshielded_scenes = {}, {}

@@ -48,7 +48,8 @@ from platoon.env import DEFAULT_ENV_CONFIG, DENSITIES, make_env
 from platoon.evaluation import (EPISODE_FIELDS, EVAL_METRICS, HELD_OUT_SEEDS, REFERENCE_POLICIES, evaluate,
                                 greedy_policy, play, reference_policy, summarise_episodes)
 from platoon.madqn import TrainConfig, load_network, train, untrained_network
-from platoon.runs import EVAL_FIELDS, PRESETS, REMOVED, merge, removed_variants, with_defaults, write_atomically, write_json
+from platoon.runs import (EVAL_FIELDS, PRESETS, REMOVED, merge, removed_variants, with_defaults, write_atomically,
+                          write_json)
 
 RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt", "untrained_eval.json",
              "pretrained.pt", "pretrained_eval.json")
@@ -357,8 +358,8 @@ STUDY_CELLS = {name: {"episodes": 600, "env_config": env_config} for name, env_c
         **SLOW_HDVS, **GAP_KEEPING, "reward": {"penalty_only": True, "weights": [200.0, 1.0, 4.0, 5.0 * k]}}
        for k in (4, 10)},
 }.items()}
-# "default" in a cell's name is the default setting before step 6's first choice, frozen here so that the committed cells
-# keep their meaning when the defaults change: the scene of docs/deviations.md deviation 17, no demonstrations.
+# "default" in a cell's name is the default setting before step 6's first choice, frozen here so that the committed
+# cells keep their meaning when the defaults change: the scene of docs/deviations.md deviation 17, no demonstrations.
 SCREEN_SCENE = {"hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True, "reward": {"penalty_only": True}}
 # The hyperparameters Alg. 1 leaves open, one at a time from the default setting (SCREEN_SCENE, 200 episodes).
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": SCREEN_SCENE, **values} for name, values in {
@@ -374,33 +375,36 @@ STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": SCREEN_SCENE,
 STUDY_CELLS |= {f"default+gamma-{g}+target-period-{n}": {"episodes": 200, "env_config": SCREEN_SCENE,
                                                           "gamma": g, "target_period": n}
                 for g in (0.8, 0.9, 0.95, 0.99) for n in (50, 100, 500) if (g, n) != (0.99, 500)}
-# The second screen: Rainbow's parts beside NoisyNet (docs/deviations.md deviations 19-20): double DQN targets, a dueling head, both.
+# The second screen: Rainbow's parts beside NoisyNet (docs/deviations.md deviations 19-20): double DQN targets, a
+# dueling head, both.
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": SCREEN_SCENE, **values} for name, values in {
     "double": {"double": True}, "dueling": {"dueling": True}, "double+dueling": {"double": True, "dueling": True},
 }.items()}
-# The second screen: exploration that commits (docs/deviations.md deviations 22-23 where they leave Alg. 1): more noise (σ0 1 and 2), each
-# acting sample held for 10 steps or a whole episode, one sample shared by the whole platoon.
+# The second screen: exploration that commits (docs/deviations.md deviations 22-23 where they leave Alg. 1): more noise
+# (σ0 1 and 2), each acting sample held for 10 steps or a whole episode, one sample shared by the whole platoon.
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": SCREEN_SCENE, "algo": "noisynet", **values}
                 for name, values in {
     "sigma0-1": {"sigma0": 1.0}, "sigma0-2": {"sigma0": 2.0}, "noise-hold-10": {"noise_hold": 10},
     "noise-hold-100": {"noise_hold": 100}, "shared-noise": {"per_agent_noise": "shared"},
 }.items()}
-# The second screen: our MADQN moved toward SB3's DQN one difference at a time (docs/deviations.md deviations 24-26), and all together.
+# The second screen: our MADQN moved toward SB3's DQN one difference at a time (docs/deviations.md deviations 24-26),
+# and all together.
 SB3_SETTINGS = {"loss": "huber", "reward_scale": 1.0, "network": "flat", "eps_decay_steps": 10_000}
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": SCREEN_SCENE, "algo": "madqn", **values}
                 for name, values in {
     "huber": {"loss": "huber"}, "reward-scale-1": {"reward_scale": 1.0}, "flat-mlp": {"network": "flat"},
     "eps-steps": {"eps_decay_steps": 10_000}, "sb3-settings": SB3_SETTINGS,
 }.items()}
-# The second screen: what an agent sees and what it is paid (docs/deviations.md deviations 27-28): which observed vehicles are AVs; the
-# team reward (the mean over all AVs) instead of Eq. 1's local reward.
+# The second screen: what an agent sees and what it is paid (docs/deviations.md deviations 27-28): which observed
+# vehicles are AVs; the team reward (the mean over all AVs) instead of Eq. 1's local reward.
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, "env_config": {**SCREEN_SCENE, key: True}}
                 for name, key in {"av-flags": "av_flags", "team-reward": "team_reward"}.items()}
 # The second screen: V = 8 observed vehicles (the ego and its 7 nearest).
 STUDY_CELLS |= {"default+vehicles-8": {"episodes": 200, "env_config": {**SCREEN_SCENE, "vehicles_count": 8}}}
-# The second screen: a lateral safety supervisor after [chen2021]'s (docs/deviations.md deviation 29), and learning from demonstrations,
-# DQfD (Hester et al. 2018; docs/deviations.md deviation 30): 20 scripted-platoon episodes kept in replay, a large-margin loss
-# and 5,000 pre-training steps; alone, with the supervisor, with the AV flags, and with both.
+# The second screen: a lateral safety supervisor after [chen2021]'s (docs/deviations.md deviation 29), and learning from
+# demonstrations, DQfD (Hester et al. 2018; docs/deviations.md deviation 30): 20 scripted-platoon episodes kept in
+# replay, a large-margin loss and 5,000 pre-training steps; alone, with the supervisor, with the AV flags, and with
+# both.
 SUPERVISOR = {**SCREEN_SCENE, "safety_supervisor": True}
 DQFD = {"demo_episodes": 20, "demo_pretrain_steps": 5_000, "demo_fraction": 0.25}
 STUDY_CELLS |= {f"default+{name}": {"episodes": 200, **values} for name, values in {
@@ -705,10 +709,10 @@ def format_learned(rows: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-# The target for the default setting (the first screen's), and the rule that picks it, stated before the study's results:
-# the cheapest cell (fewest training episodes, then fewest departures from the paper's scene) whose medians over
-# seeds meet every target; if none does, the cell that meets the most targets, then the smallest total shortfall
-# (a tie there, an addition once the screening showed one: the cheaper cell, as above).
+# The target for the default setting (the first screen's), and the rule that picks it, stated before the study's
+# results: the cheapest cell (fewest training episodes, then fewest departures from the paper's scene) whose medians
+# over seeds meet every target; if none does, the cell that meets the most targets, then the smallest total shortfall (a
+# tie there, an addition once the screening showed one: the cheaper cell, as above).
 TARGET = {"collision_rate": ("<=", 0.10), "overtake_rate": (">=", 0.6), "cohesion": (">=", 0.5)}
 
 
@@ -724,8 +728,9 @@ def choose(rows: list[dict], target: dict = TARGET) -> tuple[dict, bool]:
     met = [r for r in rows if not any(shortfalls(r, target).values())]
     if met:
         return min(met, key=lambda r: (r["episodes"], r["deviations"])), True
-    return min(rows, key=lambda r: (sum(v > 0 for v in shortfalls(r, target).values()),
-                                    round(sum(shortfalls(r, target).values()), 9), r["episodes"], r["deviations"])), False
+    best = min(rows, key=lambda r: (sum(v > 0 for v in shortfalls(r, target).values()),
+                                    round(sum(shortfalls(r, target).values()), 9), r["episodes"], r["deviations"]))
+    return best, False
 
 
 # ----- the learner target, and the frontier of the cells that miss it ---------------------------------

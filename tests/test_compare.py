@@ -101,7 +101,8 @@ def test_statistics_by_hand():
     # Welch by hand: variances of the means 1/3 each, se √(2/3), (2/3)² / (2 (1/3)² / 2) = 4 degrees of freedom,
     # t(0.975, 4) = 2.7764
     d, lo, hi = compare.welch_interval([10.0, 11.0, 12.0], [0.0, 1.0, 2.0])
-    assert (d, lo, hi) == pytest.approx((10.0, 10.0 - 2.7764 * (2 / 3) ** 0.5, 10.0 + 2.7764 * (2 / 3) ** 0.5), abs=1e-3)
+    half = 2.7764 * (2 / 3) ** 0.5
+    assert (d, lo, hi) == pytest.approx((10.0, 10.0 - half, 10.0 + half), abs=1e-3)
     s = compare.rliable_scores([1.0, 2.0, 3.0, 10.0], [0.0, 0.0, 5.0, 5.0], reps=200)
     assert s["iqm_x"] == pytest.approx(2.5)  # the middle half of 1, 2, 3, 10
     assert s["iqm_y"] == pytest.approx(2.5)  # the middle half of 0, 0, 5, 5
@@ -316,7 +317,8 @@ def test_training_reference_returns_are_the_constant_platoon_on_the_training_see
                             workers=1, progress=False)
     training = compare.training_references(runs, refs, out / "results", workers=1, progress=False)["low"]
     for run in runs[:2]:
-        rows = play(reference_policy(training["policy"]), "low", training_seeds(run.config.seed, run.config.episodes), run.config.env_config)
+        rows = play(reference_policy(training["policy"]), "low", training_seeds(run.config.seed, run.config.episodes),
+                    run.config.env_config)
         assert training["returns"][str(run.seed)] == [r["return"] for r in rows]
 
 

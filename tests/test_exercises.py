@@ -443,7 +443,8 @@ def test_06_target_by_hand_against_study_target_check():
             checked += 1
     assert checked >= 30
     keys = ("mean_return", "collision_rate", "own_lane_overtake_rate", "cohesion", "train_wall_s")
-    evals = [dict(zip(keys, v)) for v in ((181.0, 0.06, 0.29, 0.49, 901), (182.0, 0.0, 0.5, 0.6, 1), (183.0, 0.1, 0.2, 0.3, 1))]
+    evals = [dict(zip(keys, v)) for v in ((181.0, 0.06, 0.29, 0.49, 901), (182.0, 0.0, 0.5, 0.6, 1),
+                                          (183.0, 0.1, 0.2, 0.3, 1))]
     refs = {p: {"mean_return": 0.0} for p in study.REFERENCE_POLICIES}
     refs["constant:IDLE"]["mean_return"], refs["scripted"]["mean_return"], refs["two-phase"]["mean_return"] = \
         152.1, 214.2, 182.0
@@ -452,7 +453,8 @@ def test_06_target_by_hand_against_study_target_check():
         assert same_check(mine, theirs), density
     assert [met for _, met in step06.target_by_hand(evals, refs, "high").values()] == [False] * 7
     # every clause exactly at its bound is met: +30 (every seed above the constant), 0.05, 0.5, 0.5, 900 s
-    at = [dict(zip(keys, v)) for v in ((180.0, 0.0, 0.4, 0.4, 10), (183.0, 0.05, 0.5, 0.5, 900), (190.0, 0.1, 0.6, 0.6, 1))]
+    at = [dict(zip(keys, v)) for v in ((180.0, 0.0, 0.4, 0.4, 10), (183.0, 0.05, 0.5, 0.5, 900),
+                                       (190.0, 0.1, 0.6, 0.6, 1))]
     refs["constant:IDLE"]["mean_return"], refs["scripted"]["mean_return"] = 153.0, 200.0
     assert [met for _, met in step06.target_by_hand(at, refs, "low").values()] == [True] * 7
     assert same_check(step06.target_by_hand(at, refs, "low"), study.target_check(at, refs, "low"))

@@ -384,7 +384,8 @@ def test_evaluate_defaults_to_the_checkpoints_density_and_env_config(tmp_path, c
     capsys.readouterr()
     assert main(["evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--seeds", "100-101", "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
-    assert same(got, evaluation.evaluate(evaluation.greedy_policy(result["q_net"]), "high", [100, 101], {"duration": 4}))
+    assert same(got, evaluation.evaluate(evaluation.greedy_policy(result["q_net"]), "high", [100, 101],
+                                         {"duration": 4}))
     assert main(["evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 2}']) == 0
     assert same(json.loads(capsys.readouterr().out), evaluation.evaluate(
@@ -399,9 +400,11 @@ def test_evaluate_reference_policies_take_an_env_config(capsys):
     assert main(["evaluate", "--policy", "scripted", "--density", "high", "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 3}']) == 0
     got = json.loads(capsys.readouterr().out)
-    assert same(got, evaluation.evaluate(evaluation.scripted_policy, "high", [100], {**penv.DEFAULT_ENV_CONFIG, "duration": 3}))
+    assert same(got, evaluation.evaluate(evaluation.scripted_policy, "high", [100],
+                                         {**penv.DEFAULT_ENV_CONFIG, "duration": 3}))
     assert not same(got, evaluation.evaluate(evaluation.scripted_policy, "high", [100], {"duration": 3}))
-    assert not same(got, evaluation.evaluate(evaluation.scripted_policy, "high", [100], {}))  # make_env's own: the paper's
+    # make_env's own scene: the paper's
+    assert not same(got, evaluation.evaluate(evaluation.scripted_policy, "high", [100], {}))
     # no env_config: the default scene
     assert same(evaluation.evaluate(evaluation.scripted_policy, "high", [100]),
                 evaluation.evaluate(evaluation.scripted_policy, "high", [100], penv.DEFAULT_ENV_CONFIG))

@@ -318,7 +318,8 @@ def test_budget_reads_the_periodic_evaluations_before_each_budget(tmp_path):
         with open(run.folder / "evals.csv", "w", newline="") as f:
             w = csv.DictWriter(f, ["episode", *study.METRICS])
             w.writeheader()
-            w.writerows({"episode": e, **{m: e / 1000 + [0, 1, 5][k] for m in study.METRICS}} for e in range(20, 81, 20))
+            w.writerows({"episode": e, **{m: e / 1000 + [0, 1, 5][k] for m in study.METRICS}}
+                        for e in range(20, 81, 20))
     rows = study.budget(runs, budgets=(40, 80, 100, 120))  # 100: beyond the 80-episode runs, though 80 is in its window
     assert [(r["budget"], r["seeds"]) for r in rows] == [(40, 3), (80, 3)]
     assert rows[0]["collision_rate"] == pytest.approx(0.03 + 1)  # seeds add 0, 1, 5: the median adds 1 (the mean 2)
@@ -372,9 +373,9 @@ def test_t_interval_covers_95_percent_at_5_seeds_where_the_percentile_bootstrap_
 def test_learned_test_pairs_scenes_and_each_seed_with_its_own_start():
     """By hand. Learner seeds with mean returns 10, 11, 12 against untrained 9, 10, 11: every paired difference is
     +1, so the interval is [1, 1] and it has learned, although the two groups' spreads overlap; the same learner
-    against untrained 11, 9, 10 (the same values, other pairs: -1, 2, 2, t interval 1 ± 4.3 x 1) has not. Equal to the best constant
-    platoon: not learned. One seed: no interval, not learned. Scene by scene: d_k is the mean over the episodes of
-    the per-scene differences; evaluations on other scenes are refused."""
+    against untrained 11, 9, 10 (the same values, other pairs: -1, 2, 2, t interval 1 ± 4.3 x 1) has not. Equal to
+    the best constant platoon: not learned. One seed: no interval, not learned. Scene by scene: d_k is the mean over
+    the episodes of the per-scene differences; evaluations on other scenes are refused."""
     learner = [ev(9.0, 11.0), ev(10.0, 12.0), ev(11.0, 13.0)]
     constant = ev(4.0, 6.0)
     test = study.learned_test(learner, constant, [ev(8.0, 10.0), ev(9.0, 11.0), ev(10.0, 12.0)])
