@@ -225,7 +225,7 @@ def format_table2(runs: list[Run], source: str = "training", training_refs: dict
             paper = PAPER_TABLE2[(density, algo)][-1]
             lines.append(f"| {density} | {ALGO_NAMES[algo]} | {len(group)} | " + " | ".join(cells)
                          + f" | {paper:.2f} |")
-        ref = (training_refs or {}).get(density)
+        ref = (training_refs or {}).get(density) if seeds else None  # no reference row before a run is done
         if ref and source == "training" and all(str(k) in ref["returns"] for k in seeds):
             returns = np.array([ref["returns"][str(k)] for k in seeds])  # (seeds, episodes)
             cells = []
@@ -578,7 +578,7 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
                       + "\n\nThe learner target (`study.LearnerTarget`), medians over seeds, the collision clause "
                         "judged unshielded; the scripted platoon and the two-phase plan (LANE_LEFT once, then "
                         "FASTER) are in the first table\n\n" + format_target(runs, refs),
-        "verdict.md": "Has each learner learned? Its held-out return against the best constant platoon of its scene "
+        "verdict.md": progress_line(runs) + "Has each learner learned? Its held-out return against the best constant platoon of its scene "
                       "and against its start, the better of its own training seeds' untrained and pre-trained "
                       "networks: per seed the mean over scenes of the scene-paired difference, then the mean over "
                       "seeds with its Student-t 95% interval (learned: both intervals above 0). Did: learned; "
@@ -607,6 +607,14 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
     return "\n\n".join(sections.values())
 
 
+def progress_line(runs: list[Run]) -> str:
+    """"" when every run of the comparison is finished, else a line saying how many are, for a report drawn
+    mid-sweep."""
+    done = sum(is_done(r) for r in runs)
+    return "" if done == len(runs) else (f"Runs finished: {done} of {len(runs)}; this report reads only those (the "
+                                         "same command without --report trains the rest)\n\n")
+
+
 def render_key(run: Run) -> dict:
     """What Fig. 5 of a run depends on: the network's bytes, its settings, the view and the simulator's version.
     Pixels of the same episode can differ across machines (fonts, SDL builds), so an unchanged key is not
@@ -622,7 +630,7 @@ def summary(figures: str | os.PathLike) -> str:
     """The report in a few lines, read from `<figures>/verdict.md`: each cell's learned test and each held-out
     comparison, and where the full report is."""
     text = (Path(figures) / "verdict.md").read_text()
-    lines = []
+    lines = [text.splitlines()[0]] if text.startswith("Runs finished") else []
     for row in (line for line in text.splitlines() if line.startswith("| ") and not line.startswith("| cell")
                 and not line.startswith("| density")):
         cells = [c.strip() for c in row.strip("|").split("|")]

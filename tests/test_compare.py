@@ -235,6 +235,21 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
     assert f"| low | {best}, the same env seeds | 2 | {first:.0f} [" in text
 
 
+def test_a_report_drawn_mid_sweep_says_how_many_runs_it_reads(tiny):
+    """The tiny comparison's 4 finished runs and 2 planned at high density, not trained: the report reads the 4
+    and says so in verdict.md and in the summary; the whole comparison's report has no such line."""
+    runs, out = tiny
+    todo = compare.comparison("default", ("high",), ("noisynet", "madqn"), [0], out / "results", TINY,
+                              scenes=runs[0].scenes)
+    compare.report(runs + todo, out / "partial", gifs=False, reps=50, progress=False)
+    verdict = (out / "partial" / "verdict.md").read_text()
+    assert verdict.startswith("Runs finished: 4 of 6; ") and "| high" not in verdict
+    assert "Runs finished: 4 of 6; " in compare.summary(out / "partial")
+    assert "| high |" not in (out / "partial" / "table2.md").read_text()
+    compare.report(runs, out / "whole", gifs=False, reps=50, progress=False)
+    assert "Runs finished" not in (out / "whole" / "verdict.md").read_text() + compare.summary(out / "whole")
+
+
 def test_report_refuses_without_finished_runs(tmp_path):
     runs = compare.comparison("default", ("low",), ("madqn",), [0], tmp_path / "r", TINY)
     with pytest.raises(ValueError, match="no finished runs"):
@@ -374,6 +389,11 @@ def test_table2_reference_row_by_hand(tmp_path):
     assert lines[3].startswith("| low | constant:IDLE, the same env seeds | 2 | 2 [") and "| 14 [" in lines[3]
     assert compare.format_table2(runs, "eval", ref).splitlines()[3] == \
         "| low | constant:IDLE, the same eval seeds | | 7 | 7 | 7 | 7 | 7 | |"
+    # mid-sweep: a density whose reference row is cached but with no finished run yet gets neither row
+    ref["high"] = {"policy": "constant:IDLE", "returns": {"5": [1.0] * 10}, "eval": 3.0}
+    for source in ("training", "eval"):
+        table = compare.format_table2(runs, source, ref)
+        assert "| low | constant:IDLE" in table and "| high |" not in table
 
 
 def test_the_main_job_in_a_clean_clone_leaves_git_status_empty_and_prints_no_error(tmp_path):
