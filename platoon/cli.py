@@ -306,8 +306,9 @@ def main_compare(argv: list[str] | None = None) -> int:
                              "300-349 for a confirmation)")
     parser.add_argument("--preset", choices=list(PRESETS), default="default",
                         help="the setting compared (paper: the paper-literal one; paper-before-screen: it with the "
-                             "exploration before step 6's screen, the record; dqfd-20: the default before step "
-                             "6's second choice)")
+                             "exploration before step 6's exploration screen, its record; default-before-screen: the "
+                             "default with that exploration, its record; dqfd-20: the default before step 6's "
+                             "second choice)")
     parser.add_argument("--figures", type=Path, default=None,
                         help="where the report goes (default figures/, or figures/<preset>/)")
     parser.add_argument("--no-gif", action="store_true", help="skip the animated Fig. 5 (faster report)")

@@ -71,6 +71,7 @@ PLANS = {  # preset -> (training seeds, held-out scenes) of its comparison
     "default": (RECORD_SEEDS, HELD_OUT_SEEDS),
     "paper": (CONFIRMATION_SEEDS, CONFIRMATION_SCENES),
     "paper-before-screen": (RECORD_SEEDS, HELD_OUT_SEEDS),
+    "default-before-screen": (RECORD_SEEDS, HELD_OUT_SEEDS),
     "dqfd-20": (RECORD_SEEDS, HELD_OUT_SEEDS),
 }
 
@@ -578,8 +579,9 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
                       + "\n\nThe learner target (`study.LearnerTarget`), medians over seeds, the collision clause "
                         "judged unshielded; the scripted platoon and the two-phase plan (LANE_LEFT once, then "
                         "FASTER) are in the first table\n\n" + format_target(runs, refs),
-        "verdict.md": progress_line(runs) + "Has each learner learned? Its held-out return against the best constant platoon of its scene "
-                      "and against its start, the better of its own training seeds' untrained and pre-trained "
+        "verdict.md": progress_line(runs)
+                      + "Has each learner learned? Its held-out return against the best constant platoon of its "
+                      "scene and against its start, the better of its own training seeds' untrained and pre-trained "
                       "networks: per seed the mean over scenes of the scene-paired difference, then the mean over "
                       "seeds with its Student-t 95% interval (learned: both intervals above 0). Did: learned; "
                       "imitated (below its teacher, the scripted platoon, and not above its own pre-trained "

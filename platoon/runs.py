@@ -181,6 +181,7 @@ def check_same_run(path: Path, saved: dict, current: dict) -> None:
 # "<setting>-before-screen": a setting with the exploration it had before step 6's exploration screen chose (σ0 0.5,
 # ε 1 -> 0.05 over 100 episodes), the settings of the earlier comparison kept as its record. "paper" explores as
 # step 6's exploration screen chose for it (results/exploration/summary.md): σ0 0.05, ε 1 -> 0.1 over 100 episodes.
+# "dqfd-20" ran before that screen too, so it keeps BEFORE_SCREEN whatever TrainConfig's exploration is.
 BEFORE_SCREEN = {"sigma0": 0.5, "eps_end": 0.05, "eps_decay_episodes": 100}
 PAPER = {"episodes": 200, "demo_episodes": 0, "env_config": PAPER_ENV_CONFIG}
 PAPER_EXPLORATION = {"sigma0": 0.05, "eps_end": 0.1, "eps_decay_episodes": 100}
@@ -188,7 +189,8 @@ PRESETS = {
     "default": {},
     "paper": {**PAPER, **PAPER_EXPLORATION},
     "paper-before-screen": {**PAPER, **BEFORE_SCREEN},
-    "dqfd-20": {"demo_episodes": 20, "demo_fraction": 0.25},
+    "default-before-screen": dict(BEFORE_SCREEN),
+    "dqfd-20": {"demo_episodes": 20, "demo_fraction": 0.25, **BEFORE_SCREEN},
 }
 
 

@@ -48,8 +48,8 @@ from platoon.env import DEFAULT_ENV_CONFIG, DENSITIES, make_env
 from platoon.evaluation import (EPISODE_FIELDS, EVAL_METRICS, HELD_OUT_SEEDS, REFERENCE_POLICIES, evaluate,
                                 greedy_policy, play, reference_policy, summarise_episodes)
 from platoon.madqn import TrainConfig, load_network, train, untrained_network
-from platoon.runs import (EVAL_FIELDS, PRESETS, REMOVED, merge, removed_variants, with_defaults, write_atomically,
-                          write_json)
+from platoon.runs import (BEFORE_SCREEN, EVAL_FIELDS, PRESETS, REMOVED, merge, removed_variants, with_defaults,
+                          write_atomically, write_json)
 
 RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt", "untrained_eval.json",
              "pretrained.pt", "pretrained_eval.json")
@@ -435,8 +435,9 @@ CHOSEN = f"{FINALIST}+demos-100+demo-fraction-0.5"
 # The reference learner: SB3's DQN (`--learner sb3-dqn`) beside ours, in the scene the screen started from
 # (the default before step 6's first choice), 200 episodes.
 STUDY_CELLS |= {"reference-learner": {"episodes": 200, "algo": "madqn", "env_config": SCREEN_SCENE}}
-# Every cell that names no demonstrations has none, whatever TrainConfig's default.
-STUDY_CELLS = {name: {"demo_episodes": 0, **values} for name, values in STUDY_CELLS.items()}
+# Every cell that names no demonstrations has none, and every cell explores as before the exploration screen
+# (runs.BEFORE_SCREEN, where it sets no value of its own), whatever TrainConfig's defaults.
+STUDY_CELLS = {name: {"demo_episodes": 0, **BEFORE_SCREEN, **values} for name, values in STUDY_CELLS.items()}
 METRICS = ("collision_rate", "overtake_rate", "mean_overtakes", "own_lane_overtake_rate", "mean_own_lane_overtakes",
            "cohesion", "mean_speed", "mean_return")
 # The table headings of the pass counts, named for what they count (`summarise_episodes`).
@@ -866,7 +867,7 @@ def plot_frontier(checks: dict[str, tuple[int, dict]], path: str | os.PathLike, 
 # results/compare, results/compare-paper-before-screen), so they are not trained again. A screen only chooses: its
 # runs are never reported as results.
 SCREEN_SETTINGS = {  # setting -> (the preset of its values before the screen, the comparison that ran them)
-    "default": ("default", "results/compare"),
+    "default": ("default-before-screen", "results/compare"),
     "paper": ("paper-before-screen", "results/compare-paper-before-screen"),
 }
 SCREEN_DENSITIES = ("low", "high")

@@ -55,9 +55,15 @@ def test_a_confirmation_plans_fresh_seeds_and_scenes_and_its_record_keeps_the_ea
     c = record[0].config
     assert (c.sigma0, c.eps_start, c.eps_end, c.eps_decay_episodes) == (0.5, 1.0, 0.05, 100)
     assert (c.env_config, c.demo_episodes, c.episodes) == (paper[0].config.env_config, 0, 200)
+    default_record = compare.comparison("default-before-screen", ("high",), ("noisynet",), out=tmp_path / "d")
+    assert [r.seed for r in default_record] == [0, 1, 2, 3, 4] and default_record[0].scenes == tuple(range(200, 220))
+    c = default_record[0].config
+    assert (c.sigma0, c.eps_end, c.eps_decay_episodes, c.demo_episodes, c.env_config["safety_supervisor"]) == (
+        0.5, 0.05, 100, 100, True)
     given = compare.comparison("paper", ("low",), ("madqn",), [7], tmp_path / "g", scenes=[400, 401])
     assert [(r.seed, r.scenes) for r in given] == [(7, (400, 401))]
-    assert not any(p.exists() for p in (tmp_path / "p", tmp_path / "r", tmp_path / "g"))  # planning writes nothing
+    planned = (tmp_path / "p", tmp_path / "r", tmp_path / "d", tmp_path / "g")
+    assert not any(p.exists() for p in planned)  # planning writes nothing
 
 
 @pytest.mark.parametrize("kwargs, match", [

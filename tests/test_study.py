@@ -116,13 +116,18 @@ def test_a_run_without_demonstrations_is_the_same_run_whatever_its_dqfd_fields(t
 
 
 def test_the_default_setting_is_the_second_choice_and_every_committed_run_keeps_its_settings():
-    """Step 6's second choice: TrainConfig's defaults are the cell `study.CHOSEN` (100 demonstration episodes,
-    half of each minibatch), so its study runs and the comparison's are the same runs; the previous default is the
-    preset dqfd-20. Every committed study cell and comparison plans against its saved config.json unchanged."""
+    """Step 6's second choice: TrainConfig's defaults, with the exploration before the exploration screen (preset
+    default-before-screen), are the cell `study.CHOSEN` (100 demonstration episodes, half of each minibatch), so its
+    study runs and the record's are the same runs; the previous default is the preset dqfd-20. Every committed study
+    cell and comparison plans against its saved config.json unchanged."""
     chosen = TrainConfig.from_dict(study.merge(study.STUDY_CELLS[study.CHOSEN], {}))
-    assert study._comparable(asdict(chosen)) == study._comparable(asdict(TrainConfig()))
+    before_screen = TrainConfig.from_dict(study.merge(PRESETS["default-before-screen"], {}))
+    assert study._comparable(asdict(chosen)) == study._comparable(asdict(before_screen))
     assert (TrainConfig().demo_episodes, TrainConfig().demo_fraction) == (100, 0.5)
-    assert PRESETS["dqfd-20"] == {"demo_episodes": 20, "demo_fraction": 0.25}
+    assert PRESETS["dqfd-20"] == {"demo_episodes": 20, "demo_fraction": 0.25, "sigma0": 0.5, "eps_end": 0.05,
+                                  "eps_decay_episodes": 100}  # as trained, before the exploration screen
+    assert PRESETS["default-before-screen"] == {"sigma0": 0.5, "eps_end": 0.05, "eps_decay_episodes": 100}
+    assert all(study.STUDY_CELLS[c]["sigma0"] == 0.5 for c in study.STUDY_CELLS if "sigma0-" not in c)
     assert study.STUDY_CELLS[study.FINALIST]["demo_fraction"] == 0.25  # frozen at the value it was trained with
     results = ROOT / "results"
     cells = {name: values for name, values in study.grid(study.STUDY_CELLS, ("low", "middle", "high"),
