@@ -1041,7 +1041,8 @@ def format_exploration(choice: dict[tuple[str, str], dict]) -> str:
                     f"{c['chosen']}: the grids do not grow" if c["chosen"] else "not yet")
         else:
             grew = (f"{first['chosen']}, at the {first['edge']} edge: the grids grew" if first["edge"] else
-                    f"{first['chosen']}: the other algorithm's grew them")
+                    f"{first['chosen']}: the other algorithm's grew them" if first["chosen"] else
+                    "not yet: the other algorithm's grew them")
         lines.append(f"| {setting} | {algo} | {scores} | {c['chosen'] or 'not yet'} | {c['edge'] or 'no'} | {grew} |")
     return "\n".join(lines)
 

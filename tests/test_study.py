@@ -752,6 +752,10 @@ def test_the_screen_grows_the_grids_of_an_edge_choice_and_reports_every_seed(tmp
     assert rows[2].startswith("| default | noisynet |") and rows[2].endswith(
         "| not yet | no | sigma0-0.1, at the less edge: the grids grew |")
     assert rows[3].endswith("| eps-0.05-100: the other algorithm's grew them |")
+    unmade = {("default", "madqn"): {"scores": {"eps-0.01-100": None}, "chosen": None, "edge": None,
+                                     "first_grid": {"chosen": None, "edge": None}}}  # its first grid not all run
+    assert study.format_exploration(unmade).splitlines()[2].endswith(
+        "| not yet | no | not yet: the other algorithm's grew them |")
     assert diffs["default", "low", "noisynet", "sigma0-0.05"] == {}
     _screen_files(out / "default", {(d, "noisynet", "sigma0-0.05"): [4, 4] for d in ("low", "high")} |
                   {(d, "madqn", "eps-0.005-100"): [7, 7] for d in ("low", "high")})
