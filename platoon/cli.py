@@ -161,7 +161,8 @@ def main_evaluate(argv: list[str] | None = None) -> int:
 
 
 def main_diagnose(argv: list[str] | None = None) -> int:
-    """``python -m platoon diagnose --checkpoint results/compare/low/noisynet/seed0/network.pt [--seeds 200-204]``"""
+    """``python -m platoon diagnose --checkpoint results/compare-default-before-screen/low/noisynet/seed0/network.pt
+    [--seeds 200-204]``"""
     from platoon import diagnostics
 
     parser = Parser(prog="python -m platoon diagnose", description="Step 6's diagnostics of a trained network: its "

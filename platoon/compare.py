@@ -68,7 +68,7 @@ CONFIRMATION_SEEDS = range(5, 13)
 CONFIRMATION_SCENES = tuple(range(300, 350))
 RECORD_SEEDS = range(5)
 PLANS = {  # preset -> (training seeds, held-out scenes) of its comparison
-    "default": (RECORD_SEEDS, HELD_OUT_SEEDS),
+    "default": (CONFIRMATION_SEEDS, CONFIRMATION_SCENES),
     "paper": (CONFIRMATION_SEEDS, CONFIRMATION_SCENES),
     "paper-before-screen": (RECORD_SEEDS, HELD_OUT_SEEDS),
     "default-before-screen": (RECORD_SEEDS, HELD_OUT_SEEDS),

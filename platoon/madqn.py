@@ -63,12 +63,12 @@ class TrainConfig:
     """Env steps before the first gradient step (about 10 episodes) [chen2021: 10 episodes]."""
     target_period: int = 500
     """N⁻: env steps between hard copies ζ⁻ <- ζ [ours]."""
-    sigma0: float = 0.5
-    """σ0 of the factorised noisy layers [fortunato2018]."""
+    sigma0: float = 0.05
+    """σ0 of the factorised noisy layers, as step 6's exploration screen chose [ours]; 0.5 before [fortunato2018]."""
     eps_start: float = 1.0
     """MADQN: ε at episode 0 [ours]."""
-    eps_end: float = 0.05
-    """MADQN: ε floor [chen2021]."""
+    eps_end: float = 0.1
+    """MADQN: ε floor, chosen by step 6's exploration screen [ours]; 0.05 before it [chen2021]."""
     eps_decay_episodes: int = 100
     """MADQN: episodes over which ε falls linearly to its floor (half the paper's 200) [ours]."""
     reward_scale: float = 0.01

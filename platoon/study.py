@@ -863,11 +863,11 @@ def plot_frontier(checks: dict[str, tuple[int, dict]], path: str | os.PathLike, 
 
 # ----- the exploration screen: σ0 for NoisyNet-MADQN, the ε schedule for MADQN, tuned equally ------------------
 # Three values per algorithm, in the paper-literal and the default setting, at low and high density, training seeds
-# 0-4, held-out scenes HELD_OUT_SEEDS. The current value's runs are the earlier comparisons' seeds 0-4 (the record:
-# results/compare, results/compare-paper-before-screen), so they are not trained again. A screen only chooses: its
-# runs are never reported as results.
+# 0-4, held-out scenes HELD_OUT_SEEDS. The current value's runs are the earlier comparisons' seeds 0-4 (the records:
+# results/compare-default-before-screen, results/compare-paper-before-screen), so they are not trained again. A
+# screen only chooses: its runs are never reported as results.
 SCREEN_SETTINGS = {  # setting -> (the preset of its values before the screen, the comparison that ran them)
-    "default": ("default-before-screen", "results/compare"),
+    "default": ("default-before-screen", "results/compare-default-before-screen"),
     "paper": ("paper-before-screen", "results/compare-paper-before-screen"),
 }
 SCREEN_DENSITIES = ("low", "high")

@@ -174,7 +174,8 @@ def test_verdict_names_the_winner_only_when_the_ci_of_the_difference_excludes_ze
 def tiny(tmp_path_factory):
     """A real tiny comparison: low density, both algorithms, 2 seeds, 5 episodes of 4 decisions."""
     out = tmp_path_factory.mktemp("compare")
-    runs = compare.comparison("default", ("low",), ("noisynet", "madqn"), [0, 1], out / "results", TINY)
+    runs = compare.comparison("default", ("low",), ("noisynet", "madqn"), [0, 1], out / "results", TINY,
+                              scenes=study.HELD_OUT_SEEDS)
     study.sweep(runs, workers=2, progress=False)
     return runs, out
 
@@ -427,7 +428,7 @@ def test_committed_evaluations_keep_per_episode_records_that_a_re_evaluation_rep
     from platoon.evaluation import greedy_policy, play, reference_policy
     from platoon.madqn import load_network
 
-    out = ROOT / "results" / "compare"
+    out = ROOT / "results" / "compare-default-before-screen"
     files = sorted(out.glob("*/*/seed*/*_eval.json"))
     assert len(files) >= 60
     for path in files:
