@@ -47,8 +47,8 @@ from platoon.env import DENSITIES
 from platoon.evaluation import EVAL_METRICS, HELD_OUT_SEEDS, summarise_episodes, training_seeds
 from platoon.madqn import ALGOS
 from platoon.runs import PRESETS, merge, write_json
-from platoon.study import (LABELS, Job, Run, best_constant, complete, final_eval, is_done, learned_row, plan,
-                           play_all, pretrained_eval, references, t_interval, unshielded, untrained_eval,
+from platoon.study import (LABELS, Job, Run, best_constant, complete, final_eval, format_interval, is_done, learned_row,
+                           plan, play_all, pretrained_eval, references, t_interval, unshielded, untrained_eval,
                            welch_interval)
 
 ALGO_NAMES = {"noisynet": "NoisyNet-MADQN", "madqn": "MADQN"}
@@ -326,7 +326,8 @@ def verdicts(runs: list[Run], reps: int = 2000, tests: dict | None = None) -> li
                            ("held-out evaluation return", lambda g: [e["mean_return"] for e in final_evals(g)])):
             sx, sy = get(x), get(y)
             diff, lo, hi = welch_interval(sx, sy)
-            verdict = "NoisyNet-MADQN better" if lo > 0 else "MADQN better" if hi < 0 else "no clear difference"
+            verdict = ("undecided (1 seed)" if lo != lo else "NoisyNet-MADQN better" if lo > 0 else
+                       "MADQN better" if hi < 0 else "no clear difference")
             rows.append({"density": density, "score": score, "seeds": (len(sx), len(sy)),
                          "noisynet": float(np.mean(sx)), "madqn": float(np.mean(sy)), "diff": diff,
                          "diff_ci": (lo, hi), "verdict": verdict,
@@ -343,7 +344,7 @@ def format_verdicts(rows: list[dict]) -> str:
             f"| {r['density']} | {r['score']} | {r['seeds'][0]}+{r['seeds'][1]} | {r['noisynet']:.0f} "
             f"({r['iqm_x']:.0f} [{r['iqm_x_ci'][0]:.0f}, {r['iqm_x_ci'][1]:.0f}]) | {r['madqn']:.0f} "
             f"({r['iqm_y']:.0f} [{r['iqm_y_ci'][0]:.0f}, {r['iqm_y_ci'][1]:.0f}]) | "
-            f"{r['diff']:+.0f} [{lo:+.0f}, {hi:+.0f}] "
+            f"{format_interval((r['diff'], lo, hi), 0)} "
             f"| {r['poi']:.2f} [{r['poi_ci'][0]:.2f}, {r['poi_ci'][1]:.2f}] | {r['verdict']} | "
             f"{r.get('compares', 'untested')} |")
     return "\n".join(lines)

@@ -618,6 +618,14 @@ def t_interval(values, level: float = 0.95) -> tuple[float, float, float]:
     return mean, mean - half, mean + half
 
 
+def format_interval(interval: tuple[float, float, float], digits: int = 1) -> str:
+    """(mean, low, high) -> "+6.0 [+1.0, +11.0]"; one seed has no interval: "+6.0 [1 seed: no interval]"."""
+    mean, low, high = interval
+    if low != low:  # nan
+        return f"{mean:+.{digits}f} [1 seed: no interval]"
+    return f"{mean:+.{digits}f} [{low:+.{digits}f}, {high:+.{digits}f}]"
+
+
 def welch_interval(x, y, level: float = 0.95) -> tuple[float, float, float]:
     """mean(x) - mean(y) of two independent groups of per-seed values, with Welch's t interval (unequal variances,
     Welch-Satterthwaite degrees of freedom; nan bounds with fewer than 2 seeds in a group)."""
@@ -677,7 +685,9 @@ def learned_test(learner: list[dict], constant: dict, untrained: list[dict],
 def what_it_did(test: dict, teacher: float) -> str:
     """"learned" (the learned test passed); "imitated": it has demonstrations, its return is below its teacher's
     (`teacher`, the scripted platoon's return on the same scenes) and not above its own pre-trained network (the
-    interval of learner - pre-trained reaches 0); else "not learned"."""
+    interval of learner - pre-trained reaches 0); else "not learned". One seed has no interval: "undecided"."""
+    if test["seeds"] < 2:
+        return "undecided (1 seed)"
     if test["learned"]:
         return "learned"
     if test["vs_pretrained"] is not None and test["learner"] < teacher and not test["vs_pretrained"][1] > 0:
@@ -701,11 +711,11 @@ def format_learned(rows: dict[str, dict]) -> str:
     lines = ["| cell | seeds | learner return | best constant platoon (return) | untrained networks | after "
              "pre-training | learner - best constant [95% t] | learner - its start [95% t] | learned? | did |",
              "|" + "---|" * 10]
-    ci = lambda t: f"{t[0]:+.1f} [{t[1]:+.1f}, {t[2]:+.1f}]"  # noqa: E731
     for name, r in rows.items():
         pre = "n/a" if r["pretrained"] is None else f"{r['pretrained']:.1f}"
         lines.append(f"| {name} | {r['seeds']} | {r['learner']:.1f} | {r['best_constant']} ({r['constant']:.1f}) | "
-                     f"{r['untrained']:.1f} | {pre} | {ci(r['vs_constant'])} | {ci(r['vs_start'])} ({r['start']}) | "
+                     f"{r['untrained']:.1f} | {pre} | {format_interval(r['vs_constant'])} | "
+                     f"{format_interval(r['vs_start'])} ({r['start']}) | "
                      f"{'yes' if r['learned'] else 'no'} | {r.get('did', '')} |")
     return "\n".join(lines)
 

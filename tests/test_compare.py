@@ -168,6 +168,12 @@ def test_verdict_names_the_winner_only_when_the_ci_of_the_difference_excludes_ze
         assert [r["score"] for r in rows] == ["last-interval training return", "held-out evaluation return"]
         assert {r["verdict"] for r in rows} == {verdict}, name
         assert rows[1]["diff"] == pytest.approx(np.mean(noisynet) - 1.0)
+    one = compare.comparison("default", ("low",), ("noisynet", "madqn"), [0], tmp_path / "d", {"episodes": 5})
+    write(one[:1], [10.0])
+    write(one[1:], [0.0])
+    rows = compare.verdicts(one, reps=200)  # one seed each: no interval, so no verdict however large the gap
+    assert {r["verdict"] for r in rows} == {"undecided (1 seed)"}
+    assert "+10 [1 seed: no interval]" in compare.format_verdicts(rows)
 
 
 @pytest.fixture(scope="module")

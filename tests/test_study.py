@@ -427,6 +427,17 @@ def test_learned_test_starts_from_the_better_of_untrained_and_pre_trained_and_na
     none = study.learned_test(learner, ev(-5.0), untrained)
     assert none["start"] == "untrained" and study.what_it_did(none | {"learned": False}, 25.0) == "not learned"
 
+def test_one_seed_is_undecided_and_prints_no_interval():
+    """With one training seed there is no t interval: the row says so and decides nothing, however large the
+    difference (by hand: 20 - (-5) = +25.0)."""
+    test = study.learned_test([ev(20.0)], ev(-5.0), [ev(0.0)], [ev(19.0)])
+    assert test["seeds"] == 1 and not test["learned"]
+    assert study.what_it_did(test, teacher=25.0) == "undecided (1 seed)"
+    line = study.format_learned({"a": test | {"best_constant": "constant:IDLE", "did": "x"}}).splitlines()[2]
+    assert "+25.0 [1 seed: no interval]" in line and "nan" not in line
+    assert study.format_interval((6.0, 1.0, 11.04)) == "+6.0 [+1.0, +11.0]"
+
+
 def test_references_are_every_reference_platoon_cached_per_scene(tmp_path):
     """Oracle: evaluate() of each reference policy in the cell's scene. A second call reads the cache (the file is
     not rewritten); a changed scene, or a cache without the scene (the old format), is evaluated again."""
