@@ -254,15 +254,16 @@ def _number(metric: str, value: float) -> str:
 
 
 def format_metrics(runs: list[Run], refs: dict[str, dict]) -> str:
-    """The held-out evaluation per (density, algo): mean [95% CI] over seeds; below each density the runs'
-    untrained networks (mean [CI] over the same seeds) and the reference platoons, the best constant one marked."""
+    """The held-out evaluation per (density, algo): mean [95% CI] over seeds (the mean alone with one seed); below
+    each density the runs' untrained networks (mean [CI] over the same seeds) and the reference platoons, the best
+    constant one marked."""
     groups = finished(runs)
     lines = ["| density | policy | seeds | " + " | ".join(LABELS.get(m, m) for m in METRICS) + " |",
              "|" + "---|" * (len(METRICS) + 3)]
 
     def row(density, name, evals):
-        cells = [f"{_number(k, m)} [{_number(k, lo)}, {_number(k, hi)}]" for k, (m, lo, hi) in
-                 ((k, t_interval([e.get(k, np.nan) for e in evals])) for k in METRICS)]
+        cells = [_number(k, m) if lo != lo else f"{_number(k, m)} [{_number(k, lo)}, {_number(k, hi)}]"
+                 for k, (m, lo, hi) in ((k, t_interval([e.get(k, np.nan) for e in evals])) for k in METRICS)]
         return f"| {density} | {name} | {len(evals)} | " + " | ".join(cells) + " |"
 
     for density in DENSITIES:

@@ -176,6 +176,19 @@ def test_verdict_names_the_winner_only_when_the_ci_of_the_difference_excludes_ze
     assert "+10 [1 seed: no interval]" in compare.format_verdicts(rows)
 
 
+def test_metrics_table_shows_the_mean_alone_for_one_seed_and_the_t_interval_for_two(tmp_path):
+    """By hand: returns 10 and 14 -> mean 12, t_{1, 0.975} = 12.706, s = 2.828, half-width 12.706 * 2 = 25.4."""
+    runs = compare.comparison("default", ("low",), ("noisynet",), [0, 1], tmp_path)
+    for run, value in zip(runs, (10.0, 14.0)):
+        run.folder.mkdir(parents=True)
+        for name in ("final_eval.json", "untrained_eval.json"):
+            (run.folder / name).write_text(json.dumps({k: value for k in compare.METRICS}))
+    one = compare.format_metrics(runs[:1], {}).splitlines()[2]
+    assert one.startswith("| low | NoisyNet-MADQN | 1 | 10 | 10.00 |") and "nan" not in one
+    two = compare.format_metrics(runs, {}).splitlines()[2]
+    assert two.startswith("| low | NoisyNet-MADQN | 2 | 12 [-13, 37] | 12.00 [-13.41, 37.41] |"), two
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """A real tiny comparison: low density, both algorithms, 2 seeds, 5 episodes of 4 decisions."""
