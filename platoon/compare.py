@@ -262,7 +262,7 @@ def format_metrics(runs: list[Run], refs: dict[str, dict]) -> str:
              "|" + "---|" * (len(METRICS) + 3)]
 
     def row(density, name, evals):
-        cells = [_number(k, m) if lo != lo else f"{_number(k, m)} [{_number(k, lo)}, {_number(k, hi)}]"
+        cells = [_number(k, m) if np.isnan(lo) else f"{_number(k, m)} [{_number(k, lo)}, {_number(k, hi)}]"
                  for k, (m, lo, hi) in ((k, t_interval([e.get(k, np.nan) for e in evals])) for k in METRICS)]
         return f"| {density} | {name} | {len(evals)} | " + " | ".join(cells) + " |"
 
@@ -327,7 +327,7 @@ def verdicts(runs: list[Run], reps: int = 2000, tests: dict | None = None) -> li
                            ("held-out evaluation return", lambda g: [e["mean_return"] for e in final_evals(g)])):
             sx, sy = get(x), get(y)
             diff, lo, hi = welch_interval(sx, sy)
-            verdict = ("undecided (1 seed)" if lo != lo else "NoisyNet-MADQN better" if lo > 0 else
+            verdict = ("undecided (1 seed)" if np.isnan(lo) else "NoisyNet-MADQN better" if lo > 0 else
                        "MADQN better" if hi < 0 else "no clear difference")
             rows.append({"density": density, "score": score, "seeds": (len(sx), len(sy)),
                          "noisynet": float(np.mean(sx)), "madqn": float(np.mean(sy)), "diff": diff,

@@ -620,8 +620,10 @@ def t_interval(values, level: float = 0.95) -> tuple[float, float, float]:
 
 def format_interval(interval: tuple[float, float, float], digits: int = 1) -> str:
     """(mean, low, high) -> "+6.0 [+1.0, +11.0]"; one seed has no interval: "+6.0 [1 seed: no interval]"."""
+    import math
+
     mean, low, high = interval
-    if low != low:  # nan
+    if math.isnan(low):
         return f"{mean:+.{digits}f} [1 seed: no interval]"
     return f"{mean:+.{digits}f} [{low:+.{digits}f}, {high:+.{digits}f}]"
 

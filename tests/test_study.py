@@ -427,6 +427,7 @@ def test_learned_test_starts_from_the_better_of_untrained_and_pre_trained_and_na
     none = study.learned_test(learner, ev(-5.0), untrained)
     assert none["start"] == "untrained" and study.what_it_did(none | {"learned": False}, 25.0) == "not learned"
 
+
 def test_one_seed_is_undecided_and_prints_no_interval():
     """With one training seed there is no t interval: the row says so and decides nothing, however large the
     difference (by hand: 20 - (-5) = +25.0)."""
