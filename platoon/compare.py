@@ -261,9 +261,12 @@ def format_metrics(runs: list[Run], refs: dict[str, dict]) -> str:
     lines = ["| density | policy | seeds | " + " | ".join(LABELS.get(m, m) for m in METRICS) + " |",
              "|" + "---|" * (len(METRICS) + 3)]
 
+    def cell(key, values):
+        m, lo, hi = t_interval(values)
+        return _number(key, m) if np.isnan(lo) else f"{_number(key, m)} [{_number(key, lo)}, {_number(key, hi)}]"
+
     def row(density, name, evals):
-        cells = [_number(k, m) if np.isnan(lo) else f"{_number(k, m)} [{_number(k, lo)}, {_number(k, hi)}]"
-                 for k, (m, lo, hi) in ((k, t_interval([e.get(k, np.nan) for e in evals])) for k in METRICS)]
+        cells = [cell(k, [e.get(k, np.nan) for e in evals]) for k in METRICS]
         return f"| {density} | {name} | {len(evals)} | " + " | ".join(cells) + " |"
 
     for density in DENSITIES:
