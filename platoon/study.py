@@ -36,6 +36,7 @@ run's small files, which this driver writes into its own `<out>`. Ray is optiona
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from collections.abc import Iterator
@@ -620,8 +621,6 @@ def t_interval(values, level: float = 0.95) -> tuple[float, float, float]:
 
 def format_interval(interval: tuple[float, float, float], digits: int = 1) -> str:
     """(mean, low, high) -> "+6.0 [+1.0, +11.0]"; one seed has no interval: "+6.0 [1 seed: no interval]"."""
-    import math
-
     mean, low, high = interval
     if math.isnan(low):
         return f"{mean:+.{digits}f} [1 seed: no interval]"
