@@ -1061,8 +1061,6 @@ def format_exploration(choice: dict[tuple[str, str], dict]) -> str:
 def format_screen(choice: dict[tuple[str, str], dict], diffs: dict[tuple[str, str, str, str], dict]) -> str:
     """The screen's summary in markdown: the rule, its choice per (setting, algo), and every cell's per-seed
     (learner - best constant) with its mean and Student-t 95% interval over the seeds."""
-    import numpy as np
-
     lines = ["# The exploration screen (it only chooses; its runs are never reported as results)", "",
              "Rule (`study.choose_exploration`, committed before the runs): for each setting and algorithm, the value "
              "with the highest mean, over low and high density, of the per-seed mean over the scenes of (learner - "
@@ -1073,8 +1071,7 @@ def format_screen(choice: dict[tuple[str, str], dict], diffs: dict[tuple[str, st
              "|---|---|---|---|---|---|---|"]
     for (setting, density, algo, value), per_seed in diffs.items():
         values = list(per_seed.values())
-        ci = "n/a" if not values else f"{np.mean(values):+.1f}" if len(values) < 2 else \
-            "{:+.1f} [{:+.1f}, {:+.1f}]".format(*t_interval(values))
+        ci = format_interval(t_interval(values)) if values else "n/a"
         shown = ", ".join(f"{k}: {v:+.1f}" for k, v in per_seed.items()) or "not run yet"
         lines.append(f"| {setting} | {density} | {algo} | {value} | {len(values)} | {shown} | {ci} |")
     return "\n".join(lines)
