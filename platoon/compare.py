@@ -383,8 +383,8 @@ def plot_eval_curves(runs: list[Run], path: Path) -> None:
 
 
 def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
-    """The held-out metrics: one panel per metric, per density the learners (mean, CI bars, seeds as dots) and
-    the reference policies (crosses)."""
+    """The held-out metrics: one panel per metric, per density the learners (mean, CI bars, seeds as dots), their
+    untrained networks (rings), their networks after pre-training (diamonds) and the reference policies."""
     import matplotlib.pyplot as plt
 
     groups = finished(runs)
@@ -398,12 +398,16 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
                 if not values:
                     continue
                 m, lo, hi = t_interval(values)
-                ax.errorbar(i - 0.3 + 0.15 * k, m, yerr=[[m - lo], [hi - m]], fmt="o", color=colour, capsize=3,
+                ax.errorbar(i - 0.3 + 0.2 * k, m, yerr=[[m - lo], [hi - m]], fmt="o", color=colour, capsize=3,
                             label=ALGO_NAMES[algo] if i == 0 else None)
-                ax.scatter(np.full(len(values), i - 0.3 + 0.15 * k + 0.05), values, s=8, color=colour, alpha=0.5)
+                ax.scatter(np.full(len(values), i - 0.3 + 0.2 * k + 0.05), values, s=8, color=colour, alpha=0.5)
                 untrained = np.mean([untrained_eval(r).get(metric, np.nan) for r in group])
-                ax.scatter(i - 0.3 + 0.15 * k, untrained, marker="o", facecolors="none", edgecolors=colour, s=40,
+                ax.scatter(i - 0.3 + 0.2 * k, untrained, marker="o", facecolors="none", edgecolors=colour, s=40,
                            label=f"untrained {ALGO_NAMES[algo]} (mean)" if i == 0 else None)
+                if all(pretrained := [pretrained_eval(r) for r in group]):
+                    ax.scatter(i - 0.35 + 0.2 * k, np.mean([e.get(metric, np.nan) for e in pretrained]), marker="D",
+                               facecolors="none", edgecolors=colour, s=30,
+                               label=f"{ALGO_NAMES[algo]} after pre-training (mean)" if i == 0 else None)
         best = {d: best_constant(refs[d]) for d in DENSITIES if d in refs}
         for policy, marker in (("scripted", "x"), ("random", "+"), ("two-phase", "^"), ("best constant", "s")):
             ys = [refs.get(d, {}).get(best.get(d) if policy == "best constant" else policy, {}).get(metric, np.nan)
@@ -415,7 +419,9 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
         ax.set_axis_off()
     fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="lower center", ncol=7, fontsize=8, frameon=False)
     fig.suptitle(f"Held-out greedy evaluation (env seeds {scene_range(runs)}): learners (mean, Student-t 95% "
-                 "interval over seeds, seeds as dots) beside their untrained networks and the reference platoons")
+                 "interval over seeds, seeds as dots)\nbeside their untrained "
+                 + ("and pre-trained " if any(pretrained_eval(r) for g in groups.values() for r in g) else "")
+                 + "networks and the reference platoons")
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -261,6 +261,24 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
     assert f"| low | {best}, the same env seeds | 2 | {first:.0f} [" in text
 
 
+def test_the_metrics_figure_marks_each_learners_untrained_and_pre_trained_networks(tiny, tmp_path, monkeypatch):
+    """Oracle: the means over seeds of each run's untrained_eval.json and pretrained_eval.json, read here."""
+    import matplotlib.pyplot as plt
+
+    runs, _ = tiny
+    drawn = []
+    monkeypatch.setattr(plt, "close", drawn.append)  # keep the figure to read its points
+    compare.plot_metrics(runs, {}, tmp_path / "metrics.png")
+    ax = drawn[0].axes[compare.METRICS.index("mean_return")]
+    points = {c.get_label(): c.get_offsets()[0] for c in ax.collections if not c.get_label().startswith("_")}
+    for algo in ("noisynet", "madqn"):
+        group = [r for r in runs if r.config.algo == algo]
+        for label, name in ((f"untrained {compare.ALGO_NAMES[algo]} (mean)", "untrained_eval.json"),
+                            (f"{compare.ALGO_NAMES[algo]} after pre-training (mean)", "pretrained_eval.json")):
+            expected = np.mean([json.loads((r.folder / name).read_text())["mean_return"] for r in group])
+            assert points[label][1] == pytest.approx(expected), label
+
+
 def test_a_report_drawn_mid_sweep_says_how_many_runs_it_reads(tiny):
     """The tiny comparison's 4 finished runs and 2 planned at high density, not trained: the report reads the 4
     and says so in verdict.md and in the summary; the whole comparison's report has no such line."""
