@@ -388,6 +388,8 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     groups = finished(runs)
+    untrained = {key: [untrained_eval(r) for r in group] for key, group in groups.items()}
+    pretrained = {key: evals for key, group in groups.items() if all(evals := [pretrained_eval(r) for r in group])}
     fig, axes = plt.subplots(-(-len(METRICS) // 3), 3, figsize=(13, 3.2 * -(-len(METRICS) // 3)))
     x = np.arange(len(DENSITIES))
     for ax, metric in zip(axes.flat, METRICS):
@@ -401,11 +403,11 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
                 ax.errorbar(i - 0.3 + 0.2 * k, m, yerr=[[m - lo], [hi - m]], fmt="o", color=colour, capsize=3,
                             label=ALGO_NAMES[algo] if i == 0 else None)
                 ax.scatter(np.full(len(values), i - 0.3 + 0.2 * k + 0.05), values, s=8, color=colour, alpha=0.5)
-                untrained = np.mean([untrained_eval(r).get(metric, np.nan) for r in group])
-                ax.scatter(i - 0.3 + 0.2 * k, untrained, marker="o", facecolors="none", edgecolors=colour, s=40,
+                ax.scatter(i - 0.3 + 0.2 * k, np.mean([e.get(metric, np.nan) for e in untrained[(density, algo)]]),
+                           marker="o", facecolors="none", edgecolors=colour, s=40,
                            label=f"untrained {ALGO_NAMES[algo]} (mean)" if i == 0 else None)
-                if all(pretrained := [pretrained_eval(r) for r in group]):
-                    ax.scatter(i - 0.35 + 0.2 * k, np.mean([e.get(metric, np.nan) for e in pretrained]), marker="D",
+                if evals := pretrained.get((density, algo)):
+                    ax.scatter(i - 0.35 + 0.2 * k, np.mean([e.get(metric, np.nan) for e in evals]), marker="D",
                                facecolors="none", edgecolors=colour, s=30,
                                label=f"{ALGO_NAMES[algo]} after pre-training (mean)" if i == 0 else None)
         best = {d: best_constant(refs[d]) for d in DENSITIES if d in refs}
@@ -420,7 +422,7 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
     fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="lower center", ncol=7, fontsize=8, frameon=False)
     fig.suptitle(f"Held-out greedy evaluation (env seeds {scene_range(runs)}): learners (mean, Student-t 95% "
                  "interval over seeds, seeds as dots)\nbeside their untrained "
-                 + ("and pre-trained " if any(pretrained_eval(r) for g in groups.values() for r in g) else "")
+                 + ("and pre-trained " if pretrained else "")
                  + "networks and the reference platoons")
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(path, dpi=110)
