@@ -75,6 +75,43 @@ DEFAULT_ENV_CONFIG = {"hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True, 
 # The paper-literal scene: its HDV speeds, no AV safety layer, the literal r_h (the preset "paper").
 PAPER_ENV_CONFIG = {"hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False, "reward": {"penalty_only": False}}
 SCENES = {"default": DEFAULT_ENV_CONFIG, "paper": PAPER_ENV_CONFIG}
+# What each key of this env accepts (`check_config`): (kind, low, high); ranges are [low, high], a pair is [lo, hi].
+INT, NUMBER, PAIR, BOOL = "a whole number", "a finite number", "a pair [low, high] of finite numbers", "true or false"
+CONFIG_RULES = {
+    "controlled_vehicles": (INT, 1, 8), "lanes_count": (INT, 2, 6), "duration": (INT, 1, 10_000),
+    "policy_frequency": (INT, 1, 100), "simulation_frequency": (INT, 1, 100), "platoon_lane": (INT, 0, 5),
+    "vehicles_count": (INT, 1, 64), "platoon_start_x": (NUMBER, 0.0, 1e4), "platoon_speed": (NUMBER, 0.0, 40.0),
+    "hdv_beside_share": (NUMBER, 0.0, 1.0), "hdv_min_gap": (NUMBER, 0.0, 1e3), "platoon_gap": (PAIR, 0.0, 1e3),
+    "hdv_speed": (PAIR, 0.0, 40.0), "hdv_target_speed": (PAIR, 0.0, 40.0), "hdv_ahead": (PAIR, -1e4, 1e4),
+    **dict.fromkeys(("fast_observation", "terminate_on_crash", "av_gap_keeping", "av_flags", "team_reward",
+                     "safety_supervisor"), (BOOL, None, None)),
+}
+
+
+def check_config(config: dict) -> None:
+    """ValueError, in one line naming the key and what it accepts, for a value of this env's own keys that is of
+    the wrong type or out of range (CONFIG_RULES; target_speeds: increasing speeds in [0, 40] m/s)."""
+    import math
+
+    number = lambda v: isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and math.isfinite(v)  # noqa
+    for key, (kind, low, high) in CONFIG_RULES.items():
+        v = config[key]
+        if kind == BOOL:
+            ok = isinstance(v, (bool, np.bool_))
+        elif kind == PAIR:
+            ok = isinstance(v, (list, tuple)) and len(v) == 2 and all(map(number, v)) and low <= v[0] <= v[1] <= high
+        else:
+            ok = number(v) and (kind != INT or v == int(v)) and low <= v <= high
+        if not ok:
+            where = "" if kind == BOOL else f" in [{low:g}, {high:g}]"
+            raise ValueError(f"env_config {key} must be {kind}{where}, got {v!r}")
+    speeds = config["target_speeds"]
+    if not (isinstance(speeds, (list, tuple)) and speeds and all(map(number, speeds))
+            and all(0 <= a < b <= 40 for a, b in zip(speeds, speeds[1:])) and 0 <= speeds[0] <= 40):
+        raise ValueError(f"env_config target_speeds must be increasing speeds in [0, 40] m/s, got {speeds!r}")
+    if config["platoon_lane"] >= config["lanes_count"]:
+        raise ValueError(f"env_config platoon_lane must be a lane of the road, 0-{config['lanes_count'] - 1}, got "
+                         f"{config['platoon_lane']}")
 
 
 class FastKinematicObservation(ObservationType):
@@ -264,6 +301,7 @@ class PlatoonOvertakingEnv(AbstractEnv):
                             f"got {type(self.config['reward']).__name__}")
         if self.config["density"] not in DENSITIES:
             raise ValueError(f"invalid density {self.config['density']!r}; valid densities: {list(DENSITIES)}")
+        check_config(self.config)
 
     # ----- spaces -------------------------------------------------------------------------------------------
     def kinematics_config(self) -> dict:

@@ -19,6 +19,7 @@ written. Evaluation is `platoon.evaluation`'s; checkpoints, logs and resuming ar
 from __future__ import annotations
 
 import copy
+import math
 import os
 import sys
 import time
@@ -39,6 +40,28 @@ from platoon.noisy import NoisyLinear, mean_abs_sigma, reset_noise
 from platoon.replay import ReplayBuffer
 
 ALGOS = ("noisynet", "madqn")
+SEED_STRIDE = 10_000  # env seeds between two training seeds' first episodes (`training_seeds`)
+MAX_SEED = 2**31  # training and env seeds are below it
+MAX_BUFFER = 10_000_000  # agent transitions; a 10^4-episode run of 4 AVs makes at most 4 x 10^6
+
+
+def _typed(name: str, value, kind: str):
+    """`value` as the field's type ("int", "float", "str", "dict", "tuple[int, ...]"), or ValueError naming the
+    field and what is valid: a bool is no number, an int-valued float (1e3) is an int, a float must be finite."""
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind == "int" and number and math.isfinite(value) and value == int(value):
+        return int(value)
+    if kind == "float" and number and math.isfinite(value):
+        return float(value)
+    if kind == "str" and isinstance(value, str) or kind == "dict" and isinstance(value, dict):
+        return value
+    if kind.startswith("tuple") and isinstance(value, (list, tuple)):
+        return tuple(_typed(f"{name}[{i}]", v, "int") for i, v in enumerate(value))
+    valid = {"int": "a whole number", "float": "a finite number", "str": "a string", "dict": "a JSON object of "
+             "platoon.env keys such as {\"duration\": 20}"}.get(kind, "a list of whole numbers such as [100, 101]")
+    raise ValueError(f"{name} must be {valid}, got {value!r}")
+
+
 @dataclass
 class TrainConfig:
     """Every hyperparameter of a run; source in brackets: paper, [chen2021], or ours."""
@@ -96,20 +119,25 @@ class TrainConfig:
     choice; DQfD: prioritised replay with a bonus for demonstrations]."""
 
     def __post_init__(self):
-        self.eval_seeds = tuple(int(s) for s in self.eval_seeds)
+        for f in dataclass_fields(self):  # types first: a JSON value of the wrong type is named, with what is valid
+            setattr(self, f.name, _typed(f.name, getattr(self, f.name), f.type))
         positive = ("episodes", "lr", "batch_size", "target_period", "eps_decay_episodes", "reward_scale",
-                    "grad_clip", "checkpoint_every")
+                    "grad_clip", "checkpoint_every", "torch_threads")
         at_least_0 = ("warmup_steps", "sigma0", "eval_every", "demo_pretrain_steps", "demo_margin")
         checks = [
-            (isinstance(self.env_config, dict), f"env_config must be a JSON object of platoon.env keys such as "
-                                                f"{{\"duration\": 20}}, got {self.env_config!r}"),
             (self.algo in ALGOS, f"algo must be one of {ALGOS}, got {self.algo!r}"),
             (self.density in DENSITIES, f"density must be one of {list(DENSITIES)}, got {self.density!r}"),
             *((getattr(self, k) > 0, f"{k} must be > 0, got {getattr(self, k)}") for k in positive),
             *((getattr(self, k) >= 0, f"{k} must be >= 0, got {getattr(self, k)}") for k in at_least_0),
+            (0 <= self.seed < MAX_SEED, f"seed must be in [0, {MAX_SEED}), got {self.seed}"),
+            (self.episodes <= SEED_STRIDE, f"episodes must be <= {SEED_STRIDE} (a training seed's env seeds end "
+                                           f"where the next seed's begin), got {self.episodes}"),
             (0 < self.gamma <= 1, f"gamma must be in (0, 1], got {self.gamma}"),
+            (self.buffer_capacity <= MAX_BUFFER, f"buffer_capacity must be <= {MAX_BUFFER:_} agent transitions "
+                                                 f"(about 2 GB), got {self.buffer_capacity:_}"),
             (self.batch_size <= self.buffer_capacity,
              f"batch_size ({self.batch_size}) must not exceed buffer_capacity ({self.buffer_capacity})"),
+            (self.torch_threads <= 256, f"torch_threads must be in [1, 256], got {self.torch_threads}"),
             (0 <= self.eps_end <= self.eps_start <= 1,
              f"need 0 <= eps_end <= eps_start <= 1, got {self.eps_end}, {self.eps_start}"),
             (0 <= self.demo_episodes <= DEMO_SEED_OFFSET,
@@ -118,7 +146,9 @@ class TrainConfig:
              f"with demonstrations, episodes must be <= {DEMO_SEED_OFFSET} (their env seeds follow the training "
              f"episodes'), got {self.episodes}"),
             (0 < self.demo_fraction < 1, f"demo_fraction must be in (0, 1), got {self.demo_fraction}"),
-            (not set(self.eval_seeds) & set(training_seeds(self.seed, self.episodes)),
+            (len(self.eval_seeds) > 0, "eval_seeds must be a non-empty list of env seeds, e.g. [100, 101]"),
+            (all(0 <= s < MAX_SEED for s in self.eval_seeds), f"eval_seeds must be env seeds in [0, {MAX_SEED})"),
+            (not any(s in training_seeds(self.seed, self.episodes) for s in self.eval_seeds),
              "eval_seeds overlap the training episodes' seeds"),
         ]
         failed = [message for ok, message in checks if not ok]
@@ -183,9 +213,14 @@ def untrained_network(config: TrainConfig) -> QNetwork:
 def load_network(path: str | os.PathLike) -> tuple[QNetwork, TrainConfig]:
     """The trained Q-network of a network.pt or checkpoint.pt (read safely) -> (QNetwork in train mode, config)."""
     state = runs.load_checkpoint(path)
-    config = TrainConfig.from_saved(state["config"])
-    q_net = q_network(config)
-    q_net.load_state_dict(state["q_net"])
+    try:
+        config = TrainConfig.from_saved(state["config"])
+        make_env(config.density, **config.env_config)  # its scene's keys and values are checked here
+        q_net = q_network(config)
+        q_net.load_state_dict(state["q_net"])
+    except (KeyError, ValueError, TypeError, RuntimeError) as err:  # RuntimeError: tensors of the wrong shapes
+        first = (str(err.args[0] if isinstance(err, KeyError) else err).strip().splitlines() or ["?"])[0]
+        raise runs.CheckpointError(f"{path} is not a network this code can load: {first[:160]}") from None
     return q_net, config
 
 
@@ -249,11 +284,21 @@ def learn(q_net: QNetwork, target_net: QNetwork, optimizer: torch.optim.Optimize
 # ----- the training loop (Alg. 1) ----------------------------------------------------------------------------
 def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None = None, progress: bool = True) -> dict:
     """Run Alg. 1 for ``config.episodes`` episodes, resuming from ``out_dir/checkpoint.pt`` if there is one (with
-    ``out_dir`` None nothing is written) -> {"config", "episodes" (rows), "evals" (rows), "q_net", "out_dir",
-    "seconds" (this call's wall time per part: demonstrations, pretrain, act, env, learn, diagnostics, evaluate)}."""
+    ``out_dir`` None nothing is written; else one process at a time writes it, `runs.RunLock`) -> {"config",
+    "episodes" (rows), "evals" (rows), "q_net", "out_dir", "seconds" (this call's wall time per part:
+    demonstrations, pretrain, act, env, learn, diagnostics, evaluate)}."""
     config = config or TrainConfig()
+    make_env(config.density, **config.env_config)  # the scene's keys and values are checked before any file
+    if out_dir is None:
+        return _train(config, None, progress)
+    out = runs.writable_folder(out_dir)
+    with runs.RunLock(out):
+        return _train(config, out, progress)
+
+
+def _train(config: TrainConfig, out: Path | None, progress: bool) -> dict:
+    """`train`'s loop, Alg. 1."""
     torch.set_num_threads(config.torch_threads)
-    out = Path(out_dir) if out_dir is not None else None
     torch.manual_seed(config.seed)
     env = make_env(config.density, **config.env_config)
     n_agents, vehicles = env.config["controlled_vehicles"], env.config["vehicles_count"]
@@ -283,7 +328,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
         if out:  # the network imitation alone gives, before any RL
             runs.write_atomically(out / "pretrained.pt", {"config": asdict(config), "q_net": q_net.state_dict()})
     if out:
-        runs.start_logs(out, asdict(config), fields, counters["episode"])
+        runs.start_logs(out, asdict(config), fields, episodes_log, evals_log)
     seeds = training_seeds(config.seed, config.episodes)
     wall0 = clock() - (episodes_log[-1]["wall_s"] if episodes_log else 0.0)
     bar = tqdm(total=config.episodes, initial=counters["episode"], disable=not progress, desc=config.algo,

@@ -8,8 +8,10 @@ sweep runner (step 6) and the comparison (step 7) read its named settings (`PRES
     evals.csv      the periodic greedy evaluations (`EVAL_FIELDS`; the paper's Fig. 4)
     checkpoint.pt  everything needed to go on exactly where the run stopped, every `checkpoint_every` episodes
 
-Resuming truncates the CSVs to the episodes of the checkpoint, so a resumed run logs what an uninterrupted one
-would. Checkpoints are read with ``torch.load(..., weights_only=True)``: a file from elsewhere can hold tensors,
+One process writes a run folder at a time (`RunLock`, `writer.lock`). Resuming rewrites the CSVs from the
+checkpoint's own logs, so a resumed run logs what an uninterrupted one would, whatever a kill left in them.
+Every file is checked before it is used: a bad one is a `RunFileError`, one line naming the file, what is wrong
+and what to do. Checkpoints are read with ``torch.load(..., weights_only=True)``: a file from elsewhere can hold tensors,
 numbers, strings and containers of them, never code. numpy arrays are stored as tensors (`save_checkpoint`);
 checkpoints written before that hold numpy arrays, and exactly the numpy types they need are allowed.
 """
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 from dataclasses import asdict
 from pathlib import Path
@@ -45,16 +48,14 @@ def write_json(path: Path, data: dict) -> None:
     os.replace(Path(path).with_suffix(".tmp"), path)
 
 
-def truncate_csv(path: Path, fields: list[str], episodes_done: int) -> None:
-    """Keep the header and the rows of episodes <= episodes_done (rows logged after the last checkpoint go)."""
-    rows = []
-    if path.exists():
-        with open(path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if int(r["episode"]) <= episodes_done]
-    with open(path, "w", newline="") as f:
+def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
+    """The header and `rows`, atomically: a kill mid-write leaves the previous file."""
+    tmp = Path(path).with_suffix(".tmp")
+    with open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fields)
         writer.writeheader()
         writer.writerows(rows)
+    os.replace(tmp, path)
 
 
 def append_row(path: Path, fields: list[str], row: dict) -> None:
@@ -63,9 +64,124 @@ def append_row(path: Path, fields: list[str], row: dict) -> None:
         f.flush()
 
 
-# ----- checkpoints ---------------------------------------------------------------------------------------------
-class CheckpointError(RuntimeError):
+# ----- reading a run's files -----------------------------------------------------------------------------------
+class RunFileError(RuntimeError):
+    """A file a command reads that is missing, damaged or not what it should be; its message is one line."""
+
+
+class CheckpointError(RunFileError):
     """A checkpoint that cannot be read, or that belongs to another run."""
+
+
+def read_json(path: str | os.PathLike, numbers: tuple[str, ...] = (), lists: tuple[str, ...] = ()) -> dict:
+    """A JSON object from `path` whose `numbers` keys are finite numbers and whose `lists` keys are lists of
+    finite numbers (an evaluation's "returns", "seeds"); RunFileError, naming the file, otherwise."""
+    path = Path(path)
+    fix = "delete it to have it made again, or restore it (git checkout)"
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise RunFileError(f"{path} cannot be read as JSON ({str(err).splitlines()[0][:100]}); {fix}") from None
+    if not isinstance(data, dict):
+        raise RunFileError(f"{path} should hold a JSON object, holds a {type(data).__name__}; {fix}")
+    number = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)  # noqa: E731
+    bad = [k for k in numbers if not number(data.get(k))]
+    bad += [k for k in lists if k in data and not (isinstance(data[k], list) and all(map(number, data[k])))]
+    if bad:
+        raise RunFileError(f"{path}: {bad[0]!r} is missing or not a finite number{' list' if bad[0] in lists else ''}"
+                           f"; {fix}")
+    return data
+
+
+# ----- one writer per run folder --------------------------------------------------------------------------------
+class RunLocked(RunFileError):
+    """Another process is writing the run folder."""
+
+
+class RunLock:
+    """``with RunLock(folder):`` one writer per run folder. An exclusive flock on ``<folder>/writer.lock``, which
+    holds the writer's PID; the kernel drops it when the writer dies, however it dies, so a lock left by a killed
+    writer is stale and the next writer takes it. A second writer gets RunLocked. Re-entrant within one process
+    (`study.run_one` holds it around `madqn.train`, which takes it too). POSIX only; elsewhere it does nothing."""
+
+    _held: dict[str, list] = {}  # this process's locks: resolved folder -> [file descriptor, depth]
+
+    def __init__(self, folder: str | os.PathLike):
+        self.folder = Path(folder)
+        self.path = self.folder / "writer.lock"
+
+    def __enter__(self) -> "RunLock":
+        key = str(self.folder.resolve())
+        if key in self._held:
+            self._held[key][1] += 1
+            return self
+        try:
+            import fcntl
+        except ImportError:  # not POSIX
+            return self
+        self.created = not self.folder.exists()
+        self.folder.mkdir(parents=True, exist_ok=True)
+        while True:  # a lock file unlinked by its last holder between our open and flock is not the lock: again
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                pid = os.read(fd, 32).decode(errors="replace").strip() or "?"
+                os.close(fd)
+                raise RunLocked(f"{self.folder} is being written by another process (PID {pid}); wait for it to "
+                                "finish or stop it, then run the command again (it resumes)") from None
+            if self.path.exists() and os.stat(self.path).st_ino == os.fstat(fd).st_ino:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._held[key] = [fd, 1]
+        return self
+
+    def __exit__(self, *exc) -> None:
+        key = str(self.folder.resolve())
+        if key not in self._held:
+            return
+        self._held[key][1] -= 1
+        if self._held[key][1]:
+            return
+        fd, _ = self._held.pop(key)
+        self.path.unlink(missing_ok=True)  # unlinked while still locked: a waiting writer sees a new file
+        os.close(fd)
+        if self.created and not any(self.folder.iterdir()):  # a run that wrote nothing leaves no folder
+            self.folder.rmdir()
+
+
+def writable_folder(path: str | os.PathLike, what: str = "--out") -> Path:
+    """`path` as an output folder: ValueError in one line if it is empty, a file, under a file, or cannot be
+    created or written; nothing is left behind by the check."""
+    if str(path).strip() == "":
+        raise ValueError(f"{what} is empty; give a folder, e.g. {what} runs/x")
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{what} {path} is a file; give a folder")
+    first = next(p for p in (path, *path.parents) if p.exists() or p == Path(p.anchor))
+    if first.exists() and not first.is_dir():
+        raise ValueError(f"{what} {path} is under {first}, which is a file; give a folder")
+    import tempfile
+
+    created = [p for p in (path, *path.parents) if not p.exists()]
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=path).close()
+    except OSError as err:
+        raise ValueError(f"{what} {path} cannot be written ({err.strerror or err}); give a folder you can write to") \
+            from None
+    finally:
+        for p in created:  # the check leaves no folder behind
+            try:
+                p.rmdir()
+            except OSError:
+                pass
+    return path
+
+
+# ----- checkpoints ---------------------------------------------------------------------------------------------
 
 
 _ARRAY = "__numpy__"  # a numpy array stored as {_ARRAY: tensor}
@@ -139,7 +255,8 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
                                   "nothing in it was run") from None
         raise CheckpointError(f"{path} is not a platoon checkpoint or network, or it is damaged (torch cannot "
                               f"read it: {type(err).__name__}: {first[:120]})") from None
-    if not isinstance(state, dict) or "config" not in state or "q_net" not in state:
+    if not isinstance(state, dict) or not isinstance(state.get("config"), dict) or \
+            not isinstance(state.get("q_net"), dict):
         raise CheckpointError(f"{path} is not a platoon checkpoint or network (it lacks a config and a q_net)")
     if removed_variants(state["config"]):
         raise CheckpointError(f"{path} is a network of a variant this code no longer builds "
@@ -151,18 +268,41 @@ def resume(path: Path, config, parts: dict, read_config) -> tuple[dict, list, li
     """Load the checkpoint at `path` into `parts`, after checking it is of the run `config` (a dataclass;
     ``read_config(saved dict)`` reads the saved one) -> (counters, episodes_log, evals_log)."""
     state = load_checkpoint(path)
-    check_same_run(path, asdict(read_config(state["config"])), asdict(config))
-    restore(state, parts)
-    torch.set_rng_state(state["torch_rng"])
-    return state["counters"], state["episodes_log"], state["evals_log"]
+    missing = [k for k in ("counters", "torch_rng", "episodes_log", "evals_log", *parts)
+               if k not in state and parts.get(k) is not None]
+    if missing:
+        what = "a network.pt (a trained network only)" if set(state) <= {"config", "q_net"} else "damaged"
+        raise CheckpointError(f"{path} is {what}, not a checkpoint to resume from (it lacks {', '.join(missing)});"
+                              " delete it to start the run over, or use another --out folder")
+    try:
+        saved = read_config(state["config"])
+    except (KeyError, ValueError, TypeError) as err:
+        raise CheckpointError(f"{path}: its config is invalid ({err.args[0] if isinstance(err, KeyError) else err})"
+                              "; delete it to start the run over") from None
+    check_same_run(path, asdict(saved), asdict(config))
+    counters, logs = state["counters"], (state["episodes_log"], state["evals_log"])
+    if not (isinstance(counters, dict) and all(isinstance(counters.get(k), int) and counters[k] >= 0
+                                               for k in ("episode", "step", "gradient_steps"))
+            and all(isinstance(log, list) and all(isinstance(r, dict) for r in log) for log in logs)
+            and len(logs[0]) == counters["episode"]):
+        raise CheckpointError(f"{path}: its counters or logs are damaged; delete it to start the run over")
+    try:
+        restore(state, parts)
+        torch.set_rng_state(state["torch_rng"])
+    except Exception as err:  # wrong shapes, dtypes or RNG states: torch and numpy raise many kinds
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise CheckpointError(f"{path}: its saved state does not fit this run ({type(err).__name__}: {first[:120]})"
+                              "; delete it to start the run over") from None
+    return counters, *logs
 
 
-def start_logs(out: Path, config: dict, fields: list[str], episodes_done: int) -> None:
-    """A run folder ready to log: config.json written, the CSVs cut to the episodes of its checkpoint."""
+def start_logs(out: Path, config: dict, fields: list[str], episodes_log: list[dict], evals_log: list[dict]) -> None:
+    """A run folder ready to log: config.json written, the CSVs rewritten from the checkpoint's own logs (rows
+    logged after the last checkpoint go; rows a kill cut off or doubled come back as they were)."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(config, indent=2))
-    truncate_csv(out / "episodes.csv", fields, episodes_done)
-    truncate_csv(out / "evals.csv", EVAL_FIELDS, episodes_done)
+    write_json(out / "config.json", config)
+    write_csv(out / "episodes.csv", fields, episodes_log)
+    write_csv(out / "evals.csv", EVAL_FIELDS, evals_log)
 
 
 def check_same_run(path: Path, saved: dict, current: dict) -> None:
