@@ -41,7 +41,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"unknown command {command!r}; {usage}", file=sys.stderr)
         return 2
     module_name, function = COMMANDS[command]
-    return int(getattr(importlib.import_module(module_name), function)(rest) or 0)
+    from platoon.runs import RunFileError
+
+    try:
+        return int(getattr(importlib.import_module(module_name), function)(rest) or 0)
+    except RunFileError as err:  # a file a command read is not what it should be: one line, exit 2
+        print(f"python -m platoon {command}: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

@@ -15,7 +15,6 @@ where possible), and the minimum or best of several repeats is kept.
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import cProfile
 import functools
@@ -32,7 +31,7 @@ from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
-from platoon.cli import Parser
+from platoon.cli import Parser, at_least
 from platoon.env import ACTIONS, DENSITIES, FastKinematicObservation, PlatoonOvertakingEnv, make_env
 from platoon.evaluation import training_seeds
 from platoon.madqn import ALGOS, QNetwork, TrainConfig, act, learn, td_target, train
@@ -134,13 +133,13 @@ def format_table(result: dict) -> str:
 
 def bench_noise(argv: list[str]) -> int:
     """`python -m platoon bench noise [--repeats R] [--target-ms T] [--threads N] [--seed S]`."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m platoon bench noise",
         description="time reset_noise() + forward, factorised vs independent noise")
-    parser.add_argument("--repeats", type=int, default=7, help="repeats per measurement; the minimum is kept")
+    parser.add_argument("--repeats", type=at_least(1), default=7, help="repeats per measurement; the minimum is kept")
     parser.add_argument("--target-ms", type=float, default=50.0, help="length of one repeat in milliseconds")
-    parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads during the benchmark")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the layers' parameters and inputs")
+    parser.add_argument("--threads", type=at_least(1), default=1, help="torch.set_num_threads during the benchmark")
+    parser.add_argument("--seed", type=at_least(0), default=0, help="seed of the layers' parameters and inputs")
     args = parser.parse_args(argv)
     try:
         result = time_noise(repeats=args.repeats, target_s=args.target_ms / 1000, threads=args.threads,
@@ -195,10 +194,10 @@ def profile_step(density: str = "high", steps: int = 300, seed: int = 0) -> dict
 
 def bench_env(argv: list[str] | None = None) -> int:
     """``python -m platoon bench env``: steps/s with the numpy and with highway-env's observation, and the ratio."""
-    parser = argparse.ArgumentParser(prog="python -m platoon bench env", description=bench_env.__doc__)
+    parser = Parser(prog="python -m platoon bench env", description=bench_env.__doc__)
     parser.add_argument("--density", default="high", choices=list(DENSITIES))
-    parser.add_argument("--steps", type=int, default=500, help="env steps per measurement")
-    parser.add_argument("--repeats", type=int, default=3, help="alternating measurements of each; the best is kept")
+    parser.add_argument("--steps", type=at_least(1), default=500, help="env steps per measurement")
+    parser.add_argument("--repeats", type=at_least(1), default=3, help="alternating measurements of each; the best is kept")
     parser.add_argument("--no-profile", action="store_true", help="skip the breakdown of a step")
     args = parser.parse_args(argv)
     best = {True: 0.0, False: 0.0}
@@ -222,10 +221,10 @@ def bench_env(argv: list[str] | None = None) -> int:
 def bench_train(argv: list[str] | None = None) -> int:
     """``python -m platoon bench train``: Alg. 1's loop vs the same env steps with random actions; the
     demonstrations and pre-training (DQfD, step 5b) and the periodic evaluations on lines of their own."""
-    parser = argparse.ArgumentParser(prog="python -m platoon bench train", description=bench_train.__doc__)
+    parser = Parser(prog="python -m platoon bench train", description=bench_train.__doc__)
     parser.add_argument("--algo", choices=ALGOS, default="noisynet")
     parser.add_argument("--density", choices=list(DENSITIES), default="low")
-    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--episodes", type=at_least(1), default=200)
     parser.add_argument("--preset", choices=list(PRESETS), default="default")
     args = parser.parse_args(argv)
     config = TrainConfig.from_dict(merge(PRESETS[args.preset], {"algo": args.algo, "density": args.density,
@@ -409,9 +408,9 @@ def time_learn(calls: int = 200, repeats: int = 5, compile_: bool = True, seed: 
 
 def bench_learn(argv: list[str] | None = None) -> int:
     """``python -m platoon bench learn``: a gradient step's parts, and what torch.compile or fewer ops would save."""
-    parser = argparse.ArgumentParser(prog="python -m platoon bench learn", description=bench_learn.__doc__)
+    parser = Parser(prog="python -m platoon bench learn", description=bench_learn.__doc__)
     parser.add_argument("--no-compile", action="store_true", help="skip torch.compile (it takes ~30 s to compile)")
-    parser.add_argument("--steps", type=int, default=12_700, help="gradient steps of a run, for the break-even")
+    parser.add_argument("--steps", type=at_least(1), default=12_700, help="gradient steps of a run, for the break-even")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     result = time_learn(compile_=not args.no_compile)

@@ -1,7 +1,9 @@
 """Command line of step 5: `python -m platoon train` and `python -m platoon evaluate` (run bookkeeping, not Alg. 1).
 
 Every error is one line on stderr that says what is wrong and what to do, with exit status 2; nothing in an output
-folder changes unless the run goes ahead.
+folder changes unless the run goes ahead. Every setting is checked before anything is written, every file read
+is checked before it is used (`platoon.runs.RunFileError`, turned into one line by `platoon.__main__`), and a
+report never replaces one that read more finished runs unless --force is given.
 """
 from __future__ import annotations
 
@@ -13,7 +15,9 @@ from pathlib import Path
 from platoon.env import DENSITIES
 from platoon.evaluation import REFERENCE_POLICIES, evaluate, greedy_policy, reference_policy
 from platoon.madqn import ALGOS, TrainConfig, load_network, train, untrained_network
-from platoon.runs import PRESETS, CheckpointError, merge
+from platoon.runs import PRESETS, CheckpointError, check_not_fewer, merge, writable_folder, write_stamp
+
+MAX_SEEDS = 100_000  # env seeds one command evaluates at most
 
 
 class Parser(argparse.ArgumentParser):
@@ -24,16 +28,37 @@ class Parser(argparse.ArgumentParser):
 
 
 def parse_seeds(text: str) -> list[int]:
-    """"100-119" -> [100, ..., 119]; "1,5,9" -> [1, 5, 9]."""
+    """"100-119" -> [100, ..., 119]; "1,5,9" -> [1, 5, 9]: at most MAX_SEEDS seeds, each in [0, 2^31)."""
+    from platoon.runs import MAX_SEED
+
     try:
         if "-" in text:
             lo, hi = (int(t) for t in text.split("-"))
             if hi < lo:
                 raise ValueError
-            return list(range(lo, hi + 1))
-        return [int(t) for t in text.split(",")]
+            seeds = range(lo, hi + 1)
+        else:
+            seeds = [int(t) for t in text.split(",")]
     except ValueError:
         raise argparse.ArgumentTypeError(f"seeds must look like 100-119 or 1,5,9; got {text!r}") from None
+    if len(seeds) > MAX_SEEDS or not all(0 <= s < MAX_SEED for s in (min(seeds), max(seeds))):
+        raise argparse.ArgumentTypeError(f"seeds must be at most {MAX_SEEDS:_} seeds, each in [0, {MAX_SEED}); got "
+                                         f"{text!r}")
+    return list(seeds)
+
+
+def at_least(low: int):
+    """An argparse type: a whole number >= `low`, else a one-line error saying so."""
+    def whole(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            n = None
+        if n is None or n < low:
+            raise argparse.ArgumentTypeError(f"must be a whole number >= {low}, got {text!r}")
+        return n
+
+    return whole
 
 
 def workers_count(text: str) -> int:
@@ -88,8 +113,6 @@ def main_train(argv: list[str] | None = None) -> int:
         result = train(config, args.out)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
-    except CheckpointError as err:
-        parser.error(str(err))
     last = result["episodes"][-1]
     print(f"done: {len(result['episodes'])} episodes, last return {last['return']:.1f}; logs in {args.out}")
     return 0
@@ -205,10 +228,33 @@ def sweep_parser(prog: str, description: str, seeds: str, out: str) -> Parser:
                         help="TrainConfig fields applied to every run; an env_config merges into each run's")
     parser.add_argument("--workers", type=workers_count, default=None, help="parallel runs (default: one per core)")
     parser.add_argument("--backend", choices=BACKENDS, default="process")
-    parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local one)")
+    parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local one); Ray "
+                        "sends pickles: join only a cluster you trust")
     parser.add_argument("--out", type=Path, default=None, help=f"results folder (default {out})")
     parser.add_argument("--report", action="store_true", help="only report the finished runs; train nothing")
+    parser.add_argument("--force", action="store_true", help="let the report replace one that read more finished "
+                        "runs")
     return parser
+
+
+def check_sweep_args(parser: Parser, args, out: Path, *folders: Path) -> None:
+    """What a sweep's options need before anything runs: Ray, for --backend ray; --out and the other output
+    `folders` writable folders; with --report, a results folder that exists."""
+    if args.episodes is not None and args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            parser.error("--backend ray needs Ray: pip install -r requirements-ray.txt")
+    if args.report and not out.is_dir():
+        parser.error(f"no finished runs in {out}: no such folder; run the sweep first (without --report) or give "
+                     "its --out")
+    for folder, what in ((out, "--out"), *((f, "--figures") for f in folders)):
+        try:
+            writable_folder(folder, what)
+        except ValueError as err:
+            parser.error(str(err))
 
 
 def pick(parser: Parser, text: str | None, valid, what: str, default) -> list[str]:
@@ -235,6 +281,7 @@ def main_study(argv: list[str] | None = None) -> int:
                              "without --cells, the reference-learner cell")
     args = parser.parse_args(argv)
     out = args.out or Path("results/study")
+    check_sweep_args(parser, args, out)
     sb3 = args.learner == "sb3-dqn"
     # the whole study of a learner: every cell for ours, the reference-learner cell for SB3's
     names = pick(parser, args.cells, study.STUDY_CELLS, "cell(s)", ["reference-learner"] if sb3 else study.STUDY_CELLS)
@@ -255,15 +302,18 @@ def main_study(argv: list[str] | None = None) -> int:
                           pick(parser, args.densities, DENSITIES, "density", ["low"]), algos)
     if sb3:  # SB3's DQN is ε-greedy: the madqn cells, named for their learner
         grid = {name.replace("-madqn-", "-sb3-dqn-", 1): v for name, v in grid.items() if v["algo"] == "madqn"}
-    overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes else {})
+    overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes is not None else {})
     try:
         if args.seeds is None:  # a sweep trains the default seeds; the report reads every seed on disk
             args.seeds = (args.report and study.seeds_on_disk(grid, out)) or args.default_seeds
         runs = study.plan(grid, args.seeds, out, overrides, args.learner)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
-    if args.report and not out.is_dir():
-        parser.error(f"no study at {out}; run it first (without --report) or give its --out")
+    whole = args.cells is None and args.densities is None and args.algos is None  # the whole study, no selection
+    summary = out / ("summary.md" if not sb3 else "summary-sb3-dqn.md")
+    stamp = summary.with_suffix(".runs.json")
+    if args.report and whole:
+        check_not_fewer(stamp, [str(r.folder.relative_to(out)) for r in runs if study.is_done(r)], args.force)
     if not args.report:
         study.sweep(runs, args.workers, args.backend, args.address)
     study.complete(runs, args.workers)
@@ -282,11 +332,13 @@ def main_study(argv: list[str] | None = None) -> int:
         "medians over seeds), per cell: the frontier, the cells that meet the most clauses first\n\n" + \
         study.format_target_check(study.frontier(runs, refs))
     print(text)
-    summary = out / ("summary.md" if not sb3 else "summary-sb3-dqn.md")
-    if args.cells is None and args.densities is None and args.algos is None:  # the whole study, not a selection
+    if whole:
+        finished = [str(r.folder.relative_to(out)) for r in runs if study.is_done(r)]
+        check_not_fewer(stamp, finished, args.force)
         summary.write_text(f"Held-out evaluation on env seeds {study.HELD_OUT_SEEDS[0]}-"
                            f"{study.HELD_OUT_SEEDS[-1]}: median [95% bootstrap CI] over seeds (a screen's summary; "
                            f"the learned test below uses t intervals).\n\n{text}\n")
+        write_stamp(stamp, finished)
     else:
         print(f"\n(a selection of the study: {summary} is written only for the whole of it)")
     return 0
@@ -316,18 +368,23 @@ def main_compare(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     out = args.out or compare.default_out(args.preset)
     figures = args.figures or compare.default_figures(args.preset)
-    overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes else {})
+    check_sweep_args(parser, args, out, figures)
+    overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes is not None else {})
     try:
         runs = compare.comparison(args.preset, pick(parser, args.densities, DENSITIES, "density", DENSITIES),
                                   pick(parser, args.algos, ALGOS, "algo", ALGOS),
                                   args.seeds, out, overrides, args.scenes)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
-    if args.report and not any(study.is_done(r) for r in runs):
-        parser.error(f"no finished runs in {out}; run the comparison first (without --report) or give its --out")
-    if not args.report:
+    stamp = figures / "report.runs.json"
+    if args.report:
+        check_not_fewer(stamp, [str(r.folder.relative_to(out)) for r in runs if study.is_done(r)], args.force)
+    else:
         study.sweep(runs, args.workers, args.backend, args.address)
+    finished = [str(r.folder.relative_to(out)) for r in runs if study.is_done(r)]
+    check_not_fewer(stamp, finished, args.force)
     compare.report(runs, figures, gifs=not args.no_gif, workers=args.workers)
+    write_stamp(stamp, finished)
     print(compare.summary(figures))
     return 0
 
@@ -350,6 +407,7 @@ def main_explore(argv: list[str] | None = None) -> int:
                      "setting's preset); valid options here: --seeds, --workers, --backend, --address, --out, "
                      "--figures, --report")
     out = args.out or Path("results/exploration")
+    check_sweep_args(parser, args, out, args.figures)
     seeds = args.default_seeds if args.seeds is None else args.seeds
     try:
         runs = study.plan(study.exploration_cells(), seeds, out)
@@ -361,10 +419,14 @@ def main_explore(argv: list[str] | None = None) -> int:
     if grown and not args.report:  # a first choice at an edge: both algorithms' grids of its setting, one step on
         study.sweep(study.plan(grown, seeds, out), args.workers, args.backend, args.address)
         choice, diffs, grown = study.screen(out, seeds)
+    finished = [f"{'/'.join(cell)}/seed{k}" for cell, per_seed in diffs.items() for k in per_seed]
+    stamp = Path(out) / "summary.runs.json"
+    check_not_fewer(stamp, finished, args.force)
     Path(out).mkdir(parents=True, exist_ok=True)
     (Path(out) / "summary.md").write_text(study.format_screen(choice, diffs) + "\n")
     args.figures.mkdir(parents=True, exist_ok=True)
     study.plot_exploration(choice, diffs, args.figures / "exploration.png")
+    write_stamp(stamp, finished)
     print(study.format_exploration(choice))
     print(f"The screen's summary is in {Path(out) / 'summary.md'}, its figure in {args.figures / 'exploration.png'}")
     return 0

@@ -19,7 +19,6 @@ written. Evaluation is `platoon.evaluation`'s; checkpoints, logs and resuming ar
 from __future__ import annotations
 
 import copy
-import math
 import os
 import sys
 import time
@@ -34,34 +33,12 @@ from torch import nn
 
 from platoon import dqfd, runs
 from platoon.env import ACTIONS, DEFAULT_ENV_CONFIG, DENSITIES, make_env
-from platoon.evaluation import (DEMO_SEED_OFFSET, PERIODIC_EVAL_SEEDS, TRAIN_SEED_BASE, evaluate, greedy_policy,
-                                q_diagnostics, training_seeds)
+from platoon.evaluation import (PERIODIC_EVAL_SEEDS, TRAIN_SEED_BASE, evaluate, greedy_policy, q_diagnostics,
+                                training_seeds)
 from platoon.noisy import NoisyLinear, mean_abs_sigma, reset_noise
 from platoon.replay import ReplayBuffer
 
 ALGOS = ("noisynet", "madqn")
-SEED_STRIDE = 10_000  # env seeds between two training seeds' first episodes (`training_seeds`)
-MAX_SEED = 2**31  # training and env seeds are below it
-MAX_BUFFER = 10_000_000  # agent transitions; a 10^4-episode run of 4 AVs makes at most 4 x 10^6
-
-
-def _typed(name: str, value, kind: str):
-    """`value` as the field's type ("int", "float", "str", "dict", "tuple[int, ...]"), or ValueError naming the
-    field and what is valid: a bool is no number, an int-valued float (1e3) is an int, a float must be finite."""
-    number = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if kind == "int" and number and math.isfinite(value) and value == int(value):
-        return int(value)
-    if kind == "float" and number and math.isfinite(value):
-        return float(value)
-    if kind == "str" and isinstance(value, str) or kind == "dict" and isinstance(value, dict):
-        return value
-    if kind.startswith("tuple") and isinstance(value, (list, tuple)):
-        return tuple(_typed(f"{name}[{i}]", v, "int") for i, v in enumerate(value))
-    valid = {"int": "a whole number", "float": "a finite number", "str": "a string", "dict": "a JSON object of "
-             "platoon.env keys such as {\"duration\": 20}"}.get(kind, "a list of whole numbers such as [100, 101]")
-    raise ValueError(f"{name} must be {valid}, got {value!r}")
-
-
 @dataclass
 class TrainConfig:
     """Every hyperparameter of a run; source in brackets: paper, [chen2021], or ours."""
@@ -119,41 +96,7 @@ class TrainConfig:
     choice; DQfD: prioritised replay with a bonus for demonstrations]."""
 
     def __post_init__(self):
-        for f in dataclass_fields(self):  # types first: a JSON value of the wrong type is named, with what is valid
-            setattr(self, f.name, _typed(f.name, getattr(self, f.name), f.type))
-        positive = ("episodes", "lr", "batch_size", "target_period", "eps_decay_episodes", "reward_scale",
-                    "grad_clip", "checkpoint_every", "torch_threads")
-        at_least_0 = ("warmup_steps", "sigma0", "eval_every", "demo_pretrain_steps", "demo_margin")
-        checks = [
-            (self.algo in ALGOS, f"algo must be one of {ALGOS}, got {self.algo!r}"),
-            (self.density in DENSITIES, f"density must be one of {list(DENSITIES)}, got {self.density!r}"),
-            *((getattr(self, k) > 0, f"{k} must be > 0, got {getattr(self, k)}") for k in positive),
-            *((getattr(self, k) >= 0, f"{k} must be >= 0, got {getattr(self, k)}") for k in at_least_0),
-            (0 <= self.seed < MAX_SEED, f"seed must be in [0, {MAX_SEED}), got {self.seed}"),
-            (self.episodes <= SEED_STRIDE, f"episodes must be <= {SEED_STRIDE} (a training seed's env seeds end "
-                                           f"where the next seed's begin), got {self.episodes}"),
-            (0 < self.gamma <= 1, f"gamma must be in (0, 1], got {self.gamma}"),
-            (self.buffer_capacity <= MAX_BUFFER, f"buffer_capacity must be <= {MAX_BUFFER:_} agent transitions "
-                                                 f"(about 2 GB), got {self.buffer_capacity:_}"),
-            (self.batch_size <= self.buffer_capacity,
-             f"batch_size ({self.batch_size}) must not exceed buffer_capacity ({self.buffer_capacity})"),
-            (self.torch_threads <= 256, f"torch_threads must be in [1, 256], got {self.torch_threads}"),
-            (0 <= self.eps_end <= self.eps_start <= 1,
-             f"need 0 <= eps_end <= eps_start <= 1, got {self.eps_end}, {self.eps_start}"),
-            (0 <= self.demo_episodes <= DEMO_SEED_OFFSET,
-             f"demo_episodes must be in [0, {DEMO_SEED_OFFSET}], got {self.demo_episodes}"),
-            (self.demo_episodes == 0 or self.episodes <= DEMO_SEED_OFFSET,
-             f"with demonstrations, episodes must be <= {DEMO_SEED_OFFSET} (their env seeds follow the training "
-             f"episodes'), got {self.episodes}"),
-            (0 < self.demo_fraction < 1, f"demo_fraction must be in (0, 1), got {self.demo_fraction}"),
-            (len(self.eval_seeds) > 0, "eval_seeds must be a non-empty list of env seeds, e.g. [100, 101]"),
-            (all(0 <= s < MAX_SEED for s in self.eval_seeds), f"eval_seeds must be env seeds in [0, {MAX_SEED})"),
-            (not any(s in training_seeds(self.seed, self.episodes) for s in self.eval_seeds),
-             "eval_seeds overlap the training episodes' seeds"),
-        ]
-        failed = [message for ok, message in checks if not ok]
-        if failed:
-            raise ValueError(failed[0])
+        runs.check_config(self, ALGOS)  # every field's type, finiteness and range; ValueError in one line
 
     @classmethod
     def from_dict(cls, values: dict) -> "TrainConfig":

@@ -1,7 +1,7 @@
 """Step 5, its bookkeeping: a training run's folder, its CSV logs, its checkpoints, and configs saved by older code.
 
-Nothing here is Alg. 1; `platoon.madqn.train` calls it so that a run survives a crash or Ctrl-C, and the
-sweep runner (step 6) and the comparison (step 7) read its named settings (`PRESETS`). A run folder holds
+Nothing here is Alg. 1; `platoon.madqn.train` calls it so that a run survives a crash or Ctrl-C and its settings
+are checked before anything runs (`check_config`), and the sweep runner (step 6) and the comparison (step 7) read its named settings (`PRESETS`). A run folder holds
 
     config.json    the run's TrainConfig
     episodes.csv   one row per training episode (`episode_fields`), appended and flushed as it ends
@@ -181,6 +181,26 @@ def writable_folder(path: str | os.PathLike, what: str = "--out") -> Path:
     return path
 
 
+def check_not_fewer(stamp: str | os.PathLike, finished: list[str], force: bool = False) -> None:
+    """Before a report replaces its files: RunFileError if it would read no finished run, or (unless `force`) fewer
+    than the report already there read, as its `stamp` (a JSON list of the runs it read) records."""
+    stamp = Path(stamp)
+    if not finished:
+        raise RunFileError(f"no finished runs for {stamp.parent}; run the sweep first (without --report), or give "
+                           "the options (--out, --seeds, ...) of the one that made it; nothing was written")
+    before = read_json(stamp).get("finished_runs", []) if stamp.exists() else []
+    if len(finished) < len(before) and not force:
+        lost = sorted(set(before) - set(finished))
+        raise RunFileError(f"the report in {stamp.parent} read {len(before)} finished runs, these options find "
+                           f"{len(finished)} (not {lost[0]}{' ...' if len(lost) > 1 else ''}); nothing was written: "
+                           "give the options that made it, or --force to replace it with less")
+
+
+def write_stamp(stamp: str | os.PathLike, finished: list[str]) -> None:
+    """Record which finished runs a report read (`check_not_fewer` reads it back)."""
+    write_json(stamp, {"finished_runs": sorted(finished)})
+
+
 # ----- checkpoints ---------------------------------------------------------------------------------------------
 
 
@@ -314,7 +334,73 @@ def check_same_run(path: Path, saved: dict, current: dict) -> None:
                               "or the same settings")
 
 
-# ----- a run's settings: named presets, merging, and configs saved by older code -------------------------------
+# ----- a run's settings: checked, named presets, merging, and configs saved by older code ----------------------
+SEED_STRIDE = 10_000  # env seeds between two training seeds' first episodes (`evaluation.training_seeds`)
+MAX_SEED = 2**31  # training and env seeds are below it
+MAX_BUFFER = 10_000_000  # agent transitions; a 10^4-episode run of 4 AVs makes at most 4 x 10^6
+
+
+def as_type(name: str, value, kind: str):
+    """`value` as a field's type ("int", "float", "str", "dict", "tuple[int, ...]"), or ValueError naming the
+    field and what is valid: a bool is no number, an int-valued float (1e3) is an int, a float must be finite."""
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind == "int" and number and math.isfinite(value) and value == int(value):
+        return int(value)
+    if kind == "float" and number and math.isfinite(value):
+        return float(value)
+    if kind == "str" and isinstance(value, str) or kind == "dict" and isinstance(value, dict):
+        return value
+    if kind.startswith("tuple") and isinstance(value, (list, tuple)):
+        return tuple(as_type(f"{name}[{i}]", v, "int") for i, v in enumerate(value))
+    valid = {"int": "a whole number", "float": "a finite number", "str": "a string", "dict": "a JSON object of "
+             "platoon.env keys such as {\"duration\": 20}"}.get(kind, "a list of whole numbers such as [100, 101]")
+    raise ValueError(f"{name} must be {valid}, got {value!r}")
+
+
+def check_config(c, algos: tuple[str, ...]) -> None:
+    """A `madqn.TrainConfig` (a dataclass) checked in place: each field made its declared type (`as_type`), then
+    every range; ValueError with the first thing wrong, in one line that says what is valid."""
+    from dataclasses import fields
+
+    from platoon.env import DENSITIES
+    from platoon.evaluation import DEMO_SEED_OFFSET, training_seeds
+
+    for f in fields(c):  # types first: a JSON value of the wrong type is named, with what is valid
+        setattr(c, f.name, as_type(f.name, getattr(c, f.name), f.type))
+    positive = ("episodes", "lr", "batch_size", "target_period", "eps_decay_episodes", "reward_scale", "grad_clip",
+                "checkpoint_every", "torch_threads")
+    at_least_0 = ("warmup_steps", "sigma0", "eval_every", "demo_pretrain_steps", "demo_margin")
+    checks = [  # (ok, what is wrong), in order
+        (c.algo in algos, f"algo must be one of {algos}, got {c.algo!r}"),
+        (c.density in DENSITIES, f"density must be one of {list(DENSITIES)}, got {c.density!r}"),
+        *((getattr(c, k) > 0, f"{k} must be > 0, got {getattr(c, k)}") for k in positive),
+        *((getattr(c, k) >= 0, f"{k} must be >= 0, got {getattr(c, k)}") for k in at_least_0),
+        (0 <= c.seed < MAX_SEED, f"seed must be in [0, {MAX_SEED}), got {c.seed}"),
+        (c.episodes <= SEED_STRIDE, f"episodes must be <= {SEED_STRIDE} (a training seed's env seeds end where the "
+                                    f"next seed's begin), got {c.episodes}"),
+        (0 < c.gamma <= 1, f"gamma must be in (0, 1], got {c.gamma}"),
+        (c.buffer_capacity <= MAX_BUFFER, f"buffer_capacity must be <= {MAX_BUFFER:_} agent transitions (about "
+                                          f"2 GB), got {c.buffer_capacity:_}"),
+        (c.batch_size <= c.buffer_capacity,
+         f"batch_size ({c.batch_size}) must not exceed buffer_capacity ({c.buffer_capacity})"),
+        (c.torch_threads <= 256, f"torch_threads must be in [1, 256], got {c.torch_threads}"),
+        (0 <= c.eps_end <= c.eps_start <= 1, f"need 0 <= eps_end <= eps_start <= 1, got {c.eps_end}, {c.eps_start}"),
+        (0 <= c.demo_episodes <= DEMO_SEED_OFFSET,
+         f"demo_episodes must be in [0, {DEMO_SEED_OFFSET}], got {c.demo_episodes}"),
+        (c.demo_episodes == 0 or c.episodes <= DEMO_SEED_OFFSET,
+         f"with demonstrations, episodes must be <= {DEMO_SEED_OFFSET} (their env seeds follow the training "
+         f"episodes'), got {c.episodes}"),
+        (0 < c.demo_fraction < 1, f"demo_fraction must be in (0, 1), got {c.demo_fraction}"),
+        (len(c.eval_seeds) > 0, "eval_seeds must be a non-empty list of env seeds, e.g. [100, 101]"),
+        (all(0 <= s < MAX_SEED for s in c.eval_seeds), f"eval_seeds must be env seeds in [0, {MAX_SEED})"),
+        (not any(s in training_seeds(c.seed, c.episodes) for s in c.eval_seeds),
+         "eval_seeds overlap the training episodes' seeds"),
+    ]
+    failed = [message for ok, message in checks if not ok]
+    if failed:
+        raise ValueError(failed[0])
+
+
 # Named settings, as TrainConfig fields on top of the defaults. "paper": the paper-literal setting (its scene, the
 # literal r_h, no AV safety layer, no demonstrations), spelled out so that it stays reproducible when defaults
 # change. "dqfd-20": the default of step 6's first choice (20 demonstration episodes, a quarter of each minibatch).

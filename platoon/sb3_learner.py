@@ -8,7 +8,7 @@ transitions, each agent's own observation and local reward (Eq. 1). A run lands 
     episodes.csv         episode, return (the mean of the agents' returns, as `train` logs it), steps, wall_s
     untrained_eval.json  the held-out evaluation of the DQN before training
     final_eval.json      the held-out evaluation after training (greedy: deterministic=True), written last
-    sb3_model.zip        the trained model (`stable_baselines3.DQN.load`)
+    sb3_model.zip        the trained model (SB3's `model.save`); read back by `load_model`, its weights only
 
 The TrainConfig fields map onto SB3's DQN: lr, gamma, batch_size, buffer_capacity (in agent transitions),
 warmup_steps and target_period (env steps, times 4 agent-envs in SB3's count), eps_end, grad_clip; the budget is
@@ -17,12 +17,15 @@ linearly over the first half of it (SB3's schedule counts steps, ours episodes).
 its loss (Huber), its network (a flat MLP of 192 and 128 units on the flattened V x 5 observation, not Fig. 3's
 branches) and its unscaled rewards. An interrupted SB3 run starts over; the sweep skips finished ones.
 
+A model zip is never given to `DQN.load`: SB3 unpickles its `data` entries with cloudpickle, so a crafted zip runs
+code. `load_model` builds the run's DQN from its config.json and reads only the zip's `policy.pth`, with
+``torch.load(..., weights_only=True)``: tensors, never code.
+
 Optional: `pip install -r requirements-sb3.txt`.
 """
 from __future__ import annotations
 
 import csv
-import json
 import os
 import time
 import warnings
@@ -30,11 +33,11 @@ from dataclasses import asdict
 
 import numpy as np
 
-from platoon.evaluation import HELD_OUT_SEEDS, TRAIN_SEED_BASE, evaluate
+from platoon.evaluation import TRAIN_SEED_BASE, evaluate
 from platoon.madqn import TrainConfig
 from platoon.pettingzoo_env import parallel_env
+from platoon.runs import CheckpointError, RunLock, write_json
 
-LEARNERS = ("platoon", "sb3-dqn")  # `study --learner`: this repo's MADQN / NoisyNet-MADQN, or SB3's DQN
 NET_ARCH = [192, 128]  # Fig. 3's concatenated width and hidden layer, as a flat MLP
 
 
@@ -70,23 +73,47 @@ def build(config: TrainConfig):
     return model, vec
 
 
+def load_model(path, config: TrainConfig):
+    """The trained model of an SB3 run, safely: a fresh DQN of the run's `config` (`build`) with the policy weights
+    of the zip's policy.pth, read with weights_only=True; nothing else in the zip is read. CheckpointError, in one
+    line, if the file is no such model or its weights do not fit the run's network."""
+    import io
+    import zipfile
+
+    import torch
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            state = torch.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu", weights_only=True)
+        model, _ = build(config)
+        model.policy.load_state_dict(state)
+    except Exception as err:  # zipfile, torch and load_state_dict raise many kinds for a damaged or crafted file
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise CheckpointError(f"{path} is not an SB3 model of its run ({type(err).__name__}: {first[:120]}); "
+                              "nothing in it was run") from None
+    return model
+
+
 def run_sb3(run) -> dict:
-    """Train (from the start) one run with SB3's DQN, evaluate it and its untrained model on HELD_OUT_SEEDS,
-    write the run's files; -> its final_eval dict. `run` is a `study.Run` whose config.algo is "madqn"."""
+    """Train (from the start) one run with SB3's DQN, evaluate it and its untrained model on the run's scenes,
+    write the run's files (the only writer of its folder: `RunLock`); -> its final_eval dict. `run` is a
+    `study.Run` whose config.algo is "madqn"."""
+    if run.config.algo != "madqn":
+        raise ValueError(f"the sb3-dqn learner is ε-greedy DQN: give algo 'madqn', got {run.config.algo!r}")
+    with RunLock(run.folder):
+        return _train_sb3(run)
+
+
+def _train_sb3(run) -> dict:
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from platoon.runs import write_json
-
-    config = run.config
-    if config.algo != "madqn":
-        raise ValueError(f"the sb3-dqn learner is ε-greedy DQN: give algo 'madqn', got {config.algo!r}")
+    config, scenes = run.config, list(run.scenes)
     torch.set_num_threads(config.torch_threads)
     start = time.perf_counter()
-    run.folder.mkdir(parents=True, exist_ok=True)
-    (run.folder / "config.json").write_text(json.dumps(asdict(config), indent=2))
+    write_json(run.folder / "config.json", asdict(config))
     model, vec = build(config)
-    untrained = evaluate(policy_of(model), config.density, HELD_OUT_SEEDS, config.env_config)
+    untrained = evaluate(policy_of(model), config.density, scenes, config.env_config)
     log = run.folder / "episodes.csv"
 
     class EpisodeLog(BaseCallback):
@@ -111,13 +138,14 @@ def run_sb3(run) -> dict:
 
     budget = config.episodes * _duration(config)  # env steps: the most `train` could take
     model.learn(total_timesteps=budget * vec.num_envs, callback=EpisodeLog())
-    metrics = evaluate(policy_of(model), config.density, HELD_OUT_SEEDS, config.env_config)
-    episodes = sum(1 for _ in open(log)) - 1
-    metrics |= {"cell": run.cell, "seed": run.seed, "eval_seeds": list(HELD_OUT_SEEDS), "learner": "sb3-dqn",
+    metrics = evaluate(policy_of(model), config.density, scenes, config.env_config)
+    with open(log) as f:
+        episodes = sum(1 for _ in f) - 1
+    metrics |= {"cell": run.cell, "seed": run.seed, "eval_seeds": scenes, "learner": "sb3-dqn",
                 "training_episodes": episodes, "train_wall_s": round(time.perf_counter() - start, 1)}
     model.save(run.folder / "sb3_model.tmp.zip")
     os.replace(run.folder / "sb3_model.tmp.zip", run.folder / "sb3_model.zip")
-    write_json(run.folder / "untrained_eval.json", untrained | {"eval_seeds": list(HELD_OUT_SEEDS)})
+    write_json(run.folder / "untrained_eval.json", untrained | {"eval_seeds": scenes})
     write_json(run.folder / "final_eval.json", metrics)  # written last: its presence marks the run as finished
     return metrics
 

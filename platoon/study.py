@@ -49,8 +49,8 @@ from platoon.env import DEFAULT_ENV_CONFIG, DENSITIES, make_env
 from platoon.evaluation import (EPISODE_FIELDS, EVAL_METRICS, HELD_OUT_SEEDS, REFERENCE_POLICIES, evaluate,
                                 greedy_policy, play, reference_policy, summarise_episodes)
 from platoon.madqn import TrainConfig, load_network, train, untrained_network
-from platoon.runs import (BEFORE_SCREEN, EVAL_FIELDS, PRESETS, REMOVED, merge, removed_variants, with_defaults,
-                          write_atomically, write_json)
+from platoon.runs import (BEFORE_SCREEN, EVAL_FIELDS, PRESETS, REMOVED, RunFileError, RunLock, merge, read_json,
+                          removed_variants, with_defaults, write_atomically, write_json)
 
 RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt", "untrained_eval.json",
              "pretrained.pt", "pretrained_eval.json")
@@ -106,8 +106,7 @@ def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict 
                 raise ValueError(f"cell {name!r}: the sb3-dqn learner is ε-greedy DQN; give algo madqn")
             run = Run(name, seed, config, out / name / f"seed{seed}", learner, retired, scenes)
             saved = run.folder / "config.json"
-            before = _comparable(with_defaults(json.loads(saved.read_text()), asdict(TrainConfig()))) \
-                if saved.exists() else None
+            before = _comparable(with_defaults(read_json(saved), asdict(TrainConfig()))) if saved.exists() else None
             if before is not None and before != _comparable(asdict(config)):
                 raise ValueError(f"{run.folder} holds a run of other settings; use another --out folder, or "
                                  "delete that run to start it over")
@@ -119,26 +118,37 @@ def is_done(run: Run) -> bool:
     return (run.folder / "final_eval.json").exists()
 
 
+def read_eval(path: str | os.PathLike) -> dict:
+    """An evaluation file (final_eval.json and the files beside it), checked: its mean return a finite number, its
+    per-episode records lists of numbers; RunFileError naming the file otherwise."""
+    return read_json(path, numbers=("mean_return",), lists=("returns", "seeds", "eval_seeds"))
+
+
 def final_eval(run: Run) -> dict:
     """A finished run's held-out evaluation (its final_eval.json)."""
-    return json.loads((run.folder / "final_eval.json").read_text())
+    return read_eval(run.folder / "final_eval.json")
 
 
 def untrained_eval(run: Run) -> dict:
     """A finished run's held-out evaluation of the network it started from (its untrained_eval.json)."""
-    return json.loads((run.folder / "untrained_eval.json").read_text())
+    return read_eval(run.folder / "untrained_eval.json")
 
 
 def pretrained_eval(run: Run) -> dict | None:
     """A finished run's held-out evaluation of its network after DQfD pre-training (pretrained_eval.json), the
     network imitation alone gave; None for a run without demonstrations (or one trained before it was saved)."""
     path = run.folder / "pretrained_eval.json"
-    return json.loads(path.read_text()) if path.exists() else None
+    return read_eval(path) if path.exists() else None
 
 
 def run_one(run: Run) -> dict:
     """Train (or resume) one run, evaluate it, its untrained network and (with demonstrations) its pre-trained one
-    on `run.scenes`, write its files; -> its final_eval dict."""
+    on `run.scenes`, write its files (the only writer of its folder: `RunLock`); -> its final_eval dict."""
+    with RunLock(run.folder):
+        return _train_and_evaluate(run)
+
+
+def _train_and_evaluate(run: Run) -> dict:
     torch.set_num_threads(run.config.torch_threads)
     start = time.perf_counter()
     result = train(run.config, run.folder, progress=False)
@@ -176,12 +186,11 @@ def _play(job: Job) -> list[dict]:
         policy = greedy_policy(untrained_network(TrainConfig.from_dict(job.config)))
     elif job.policy == "network":
         policy = greedy_policy(load_network(job.path)[0])
-    elif job.policy == "sb3":
-        from stable_baselines3 import DQN
+    elif job.policy in ("sb3", "sb3-untrained"):  # an SB3 run's trained model (its weights only) or its initial one
+        from platoon.sb3_learner import build, load_model, policy_of
 
-        from platoon.sb3_learner import policy_of
-
-        policy = policy_of(DQN.load(job.path, device="cpu"))
+        config = TrainConfig.from_dict(job.config)
+        policy = policy_of(load_model(job.path, config) if job.policy == "sb3" else build(config)[0])
     else:
         policy = reference_policy(job.policy)
     return play(policy, job.density, job.seeds, job.env_config)
@@ -196,10 +205,7 @@ def play_all(jobs: list[Job], workers: int | None = None, progress: bool = True)
     if workers == 1 or len(jobs) <= 1:
         yield from (_play(job) for job in tqdm(jobs, desc="evaluate", unit="job", disable=not progress or not jobs))
         return
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
-
-    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=get_context("spawn"))
+    pool = worker_pool(min(workers, len(jobs)))
     try:
         yield from tqdm(pool.map(_play, jobs), total=len(jobs), desc="evaluate", unit="job", disable=not progress)
     finally:  # a caller that stops early (an error) does not wait for the jobs not yet started
@@ -222,52 +228,82 @@ def _stale(metrics: dict | None) -> bool:
 
 def complete(runs: list[Run], workers: int | None = None, progress: bool = True, shields: bool = False) -> int:
     """Bring the finished runs' evaluations up to date -> how many runs it changed. Each of final_eval.json (from
-    network.pt or sb3_model.zip), untrained_eval.json (from the config) and pretrained_eval.json (from
-    pretrained.pt, where there is one) that is missing, or lacks a metric or per-episode field `evaluate` now
-    reports, is evaluated on the run's eval_seeds; the metrics it had must come out the same (else RuntimeError).
-    A run whose network.pt is not kept is left as it is (but gets a missing untrained_eval.json), and so is a file
-    whose network is not kept. With `shields`, each also gets "unshielded": the same
-    evaluation with both safety layers off (`unshielded`), where the run's scene has one on."""
+    network.pt, or an SB3 run's sb3_model.zip), untrained_eval.json (from the config; an SB3 run's initial model)
+    and pretrained_eval.json (from pretrained.pt, where there is one) that is missing, or lacks a metric or
+    per-episode field `evaluate` now reports, is evaluated on the run's eval_seeds; the metrics it had must come
+    out the same (else RuntimeError), and nothing is written until all of them have. A run whose
+    network is not kept is left as it is (but gets a missing untrained_eval.json), and so is a file whose network
+    is not kept. With `shields`, each also gets "unshielded": the same evaluation with both safety layers off
+    (`unshielded`), where the run's scene has one on."""
     jobs, todo = [], []
     for run in (r for r in runs if is_done(r) and not r.retired):
-        final = final_eval(run)
-        seeds = tuple(final.get("eval_seeds", HELD_OUT_SEEDS))
-        sb3 = run.learner == "sb3-dqn"
-        sources = {"final_eval.json": Job("sb3" if sb3 else "network", run.config.density, run.config.env_config,
-                                          seeds, path=str(run.folder / ("sb3_model.zip" if sb3 else "network.pt"))),
-                   "untrained_eval.json": Job("untrained", run.config.density, run.config.env_config, seeds,
-                                              asdict(run.config)),
-                   "pretrained_eval.json": Job("network", run.config.density, run.config.env_config, seeds,
-                                               path=str(run.folder / "pretrained.pt"))}
+        seeds = tuple(final_eval(run).get("eval_seeds", HELD_OUT_SEEDS))
+        sb3, scene, config = run.learner == "sb3-dqn", (run.config.density, run.config.env_config), asdict(run.config)
+        sources = {"final_eval.json": Job("sb3" if sb3 else "network", *scene, seeds, config,
+                                          path=str(run.folder / ("sb3_model.zip" if sb3 else "network.pt"))),
+                   "untrained_eval.json": Job("sb3-untrained" if sb3 else "untrained", *scene, seeds, config),
+                   "pretrained_eval.json": Job("network", *scene, seeds, path=str(run.folder / "pretrained.pt"))}
         kept = Path(sources["final_eval.json"].path).exists()
         for name, job in sources.items():
             path = run.folder / name
             # a run whose network is not kept stays as it is (but gets a missing untrained_eval.json)
             if (not kept and path.exists()) or (job.path is not None and not Path(job.path).exists()):
                 continue
-            saved = json.loads(path.read_text()) if path.exists() else None
+            saved = read_eval(path) if path.exists() else None
             if _stale(saved):
                 jobs.append(job)
                 todo.append((run, name, None))
-            scene = unshielded(run.config.env_config)
-            if shields and scene is not None and _stale((saved or {}).get("unshielded")):
-                jobs.append(Job(job.policy, job.density, scene, seeds, job.config, job.path))
+            twin = unshielded(run.config.env_config)
+            if shields and twin is not None and _stale((saved or {}).get("unshielded")):
+                jobs.append(Job(job.policy, job.density, twin, seeds, job.config, job.path))
                 todo.append((run, name, "unshielded"))
-    for (run, name, key), rows in zip(todo, play_all(jobs, workers, progress)):
+    # the re-evaluations first, all checked before any is written; then the unshielded twins, each written as it
+    # finishes, so that a crash keeps the finished ones
+    order = sorted(range(len(todo)), key=lambda i: todo[i][2] is not None)
+    todo, jobs, checked = [todo[i] for i in order], [jobs[i] for i in order], sum(k is None for _, _, k in todo)
+    updated = {}  # path -> its new content, not yet written
+    for i, ((run, name, key), rows) in enumerate(zip(todo, play_all(jobs, workers, progress))):
         path = run.folder / name
-        base = json.loads(path.read_text()) if path.exists() else {"eval_seeds": [r["seed"] for r in rows]}
+        base = updated.get(path) or (read_eval(path) if path.exists() else {"eval_seeds": [r["seed"] for r in rows]})
         metrics = summarise_episodes(rows)
         if key is None:
             drift = {k: (base[k], v) for k, v in metrics.items()
                      if k in EVAL_METRICS and k in base and abs(v - base[k]) > 1e-9 * (1 + abs(v))}
             if drift:
                 raise RuntimeError(f"{run.folder}: its network no longer gives its {name} "
-                                   f"({', '.join(f'{k}: {a} then, {b} now' for k, (a, b) in drift.items())})")
+                                   f"({', '.join(f'{k}: {a} then, {b} now' for k, (a, b) in drift.items())}); "
+                                   "nothing was rewritten")
             base |= metrics
         else:
             base[key] = metrics
-        write_json(path, base)
+        updated[path] = base
+        if i + 1 >= checked:  # every re-evaluation has come out as its file said
+            for done, content in updated.items():
+                write_json(done, content)
+            updated = {}
     return len({run.folder for run, _, _ in todo})
+
+
+def _die_with_parent(parent: int) -> None:
+    """A pool worker's start: a thread that ends the worker as soon as its parent is gone, so that a sweep killed
+    by SIGKILL (which it cannot catch) leaves no worker training on beside its rerun."""
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.2)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="die-with-parent").start()
+
+
+def worker_pool(workers: int):
+    """A pool of `workers` fresh processes (spawned: no state copied from this one) that die with this process."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    return ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_die_with_parent,
+                               initargs=(os.getpid(),))
 
 
 def _run_and_return_files(run: Run) -> dict[str, bytes]:
@@ -296,24 +332,25 @@ def runner(run: Run):
 
 def sweep(runs: list[Run], workers: int | None = None, backend: str = "process", address: str | None = None,
           progress: bool = True) -> list[dict]:
-    """Run every unfinished run (finished ones are skipped) -> the final_eval dicts of all runs, in order."""
+    """Run every unfinished run (finished ones are skipped; runs of retired variants are left out, in one line)
+    -> the final_eval dicts of the finished runs, in order."""
     from tqdm import tqdm
 
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     workers = workers or os.cpu_count() or 1
     todo = [r for r in runs if not is_done(r)]
-    retired = next((r for r in todo if r.retired), None)
-    if retired is not None:
-        raise ValueError(f"cell {retired.cell!r} is a variant the code no longer has ({dict(retired.retired)}); "
-                         "its finished runs are read (--report), no new ones are trained")
+    retired = sorted({r.cell for r in todo if r.retired})
+    if retired:  # variants the code no longer has: their finished runs are read, no new ones are trained
+        print(f"leaving out {len(retired)} cell(s) of variants the code no longer has (their finished runs are "
+              f"read by --report, none is trained): {', '.join(retired)}", flush=True)
+        todo = [r for r in todo if not r.retired]
     bar = tqdm(total=len(runs), initial=len(runs) - len(todo), desc="sweep", unit="run", disable=not progress)
     try:
         if backend == "process" and todo:
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-            from multiprocessing import get_context
+            from concurrent.futures import as_completed
 
-            pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=get_context("spawn"))
+            pool = worker_pool(min(workers, len(todo)))
             try:
                 for future in as_completed([pool.submit(runner(r), r) for r in todo]):
                     future.result()
@@ -339,7 +376,7 @@ def sweep(runs: list[Run], workers: int | None = None, backend: str = "process",
                 bar.update(1)
     finally:
         bar.close()
-    return [final_eval(r) for r in runs]
+    return [final_eval(r) for r in runs if is_done(r)]
 
 
 # ----- the study of step 6: what makes a platoon learn to overtake --------------------------------------------
@@ -549,7 +586,7 @@ def references(cells: dict[str, dict], out: str | os.PathLike, seeds=HELD_OUT_SE
     cache lacks it (or a metric `evaluate` now reports)."""
     path = Path(out) / "references.json"
     before = path.read_text() if path.exists() else ""
-    saved = json.loads(before) if before else {}
+    saved = _read_references(path)
     complete = lambda metrics: not _stale(metrics)  # noqa: E731
     known = {}  # (scene, policy) -> metrics already cached for any cell of that scene
     for entry in saved.values():
@@ -577,12 +614,29 @@ def references(cells: dict[str, dict], out: str | os.PathLike, seeds=HELD_OUT_SE
     return {name: {p: saved[name]["policies"][p] for p in REFERENCE_POLICIES} for name in cells}
 
 
+def _read_references(path: Path) -> dict:
+    """references.json, checked: {cell: {"scene": {...}, "policies": {policy: metrics with a finite mean_return}}}
+    ({} if there is none); RunFileError naming the file otherwise."""
+    import math
+
+    if not path.exists():
+        return {}
+    saved = read_json(path)
+    for name, entry in saved.items():
+        policies = entry.get("policies") if isinstance(entry, dict) else None
+        ok = isinstance(entry, dict) and isinstance(entry.get("scene"), dict) and isinstance(policies, dict) and all(
+            isinstance(m, dict) and isinstance(m.get("mean_return"), (int, float)) and math.isfinite(m["mean_return"])
+            for m in policies.values())
+        if not ok:
+            raise RunFileError(f"{path}: the entry {name!r} is not a scene and its policies' metrics; delete the file "
+                               "to have the references computed again")
+    return saved
+
+
 def read_references(out: str | os.PathLike) -> dict[str, dict]:
     """The cached reference platoons of a results folder, computing nothing -> {cell: {policy: metrics}} ({} if
     there is no cache yet)."""
-    path = Path(out) / "references.json"
-    saved = json.loads(path.read_text()) if path.exists() else {}
-    return {name: entry["policies"] for name, entry in saved.items() if "policies" in entry}
+    return {name: entry["policies"] for name, entry in _read_references(Path(out) / "references.json").items()}
 
 
 def best_constant(policies: dict[str, dict]) -> str:
@@ -927,7 +981,7 @@ def screen_differences(out: str | os.PathLike = "results/exploration", seeds=ran
                 for value in grid_:
                     folder = screen_folder(setting, density, algo, value, out)
                     files = {k: folder / f"seed{k}" / "final_eval.json" for k in seeds}
-                    diffs[setting, density, algo, value] = {k: json.loads(f.read_text())["mean_return"] - constant
+                    diffs[setting, density, algo, value] = {k: read_eval(f)["mean_return"] - constant
                                                             for k, f in files.items() if f.exists()}
     return diffs
 

@@ -27,10 +27,14 @@ def test_time_noise_runs_and_restores_threads(capsys):
     assert "tiny" in format_table(result)
     with pytest.raises(ValueError, match="repeats must be a positive int"):
         time_noise(repeats=0)
-    for argv in (["--repeats", "x"], ["--repeats", "0"], ["--target-ms", "-1"]):
-        with pytest.raises(SystemExit):
+    for argv, message in ((["--repeats", "x"], "--repeats: must be a whole number >= 1, got 'x'"),
+                          (["--repeats", "0"], "--repeats: must be a whole number >= 1, got '0'"),
+                          (["--target-ms", "-1"], "target_s must be > 0 seconds")):
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exit_info:
             bench_noise(argv)
-    assert "repeats must be a positive int" in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
 
 
 

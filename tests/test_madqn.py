@@ -704,16 +704,17 @@ def test_learn_returns_eq_8s_squared_td_error_by_hand():
 
 def test_configs_of_removed_variants_read_as_today_or_are_retired(tmp_path, capsys):
     """A saved config that sets a removed field (runs.REMOVED) to today's behaviour reads as today's config; one
-    with another value is a retired variant: planned for reading, refused for training, its network refused in one
-    line; and the field is an unknown key for a new run."""
+    with another value is a retired variant: planned for reading, left out of training in one line, its network
+    refused in one line; and the field is an unknown key for a new run."""
     from platoon import study
 
     today = asdict(TrainConfig(**TINY))
     assert TrainConfig.from_saved({**today, "dueling": False, "optimizer": "adam"}) == TrainConfig(**TINY)
     (cell,) = study.plan({"a": {"dueling": True, **TINY}}, [0], tmp_path)
     assert cell.retired == (("dueling", True),) and cell.config == TrainConfig(**{**TINY, "seed": 0})
-    with pytest.raises(ValueError, match="no longer has"):
-        study.sweep([cell], workers=1, progress=False)
+    capsys.readouterr()
+    assert study.sweep([cell], workers=1, progress=False) == []  # left out, in one line, not trained
+    assert "leaving out 1 cell(s) of variants the code no longer has" in capsys.readouterr().out
     assert not (tmp_path / "a").exists()
     with pytest.raises(KeyError, match="unknown TrainConfig key"):
         TrainConfig.from_dict({"dueling": True})

@@ -607,17 +607,16 @@ def test_the_report_reads_every_seed_on_disk_unless_told_which(tmp_path):
     assert sorted(p.name for p in (out / "low-noisynet-today").iterdir()) == ["seed3"]  # nothing else trained
 
 
-def test_the_whole_study_of_the_sb3_learner_is_its_reference_learner_cell(tmp_path):
-    """Without --cells, `--learner sb3-dqn` means the reference-learner cell alone, and writes its own summary."""
+def test_the_whole_study_of_the_sb3_learner_on_a_folder_without_runs_writes_nothing(tmp_path):
+    """Without --cells, `--learner sb3-dqn` means the reference-learner cell alone (its report, on a copy of the
+    committed runs: tests/test_bad_inputs.py); on a folder without its runs the report says so and writes nothing."""
     pytest.importorskip("stable_baselines3", reason="optional: pip install -r requirements-sb3.txt")
     out = tmp_path / "o"
     out.mkdir()
     proc = subprocess.run([sys.executable, "-m", "platoon", "study", "--learner", "sb3-dqn", "--seeds", "0", "--out",
                            str(out), "--report", *TINY_ARGS], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
-    cells = [line.split(" | ")[0] for line in (out / "summary-sb3-dqn.md").read_text().splitlines()
-             if line.startswith("| low-")]
-    assert set(cells) == {"| low-sb3-dqn-reference-learner"} and not (out / "summary.md").exists()
+    assert proc.returncode == 2 and "no finished runs" in proc.stderr and len(proc.stderr.splitlines()) == 1
+    assert list(out.iterdir()) == []
 
 
 def test_sb3_dqn_learner_writes_a_run_in_the_study_layout(tmp_path):
