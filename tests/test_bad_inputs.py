@@ -379,8 +379,10 @@ def test_a_killed_sweep_leaves_no_worker_and_its_rerun_logs_one_row_per_episode(
 
 # ----- reports never replace one that read more -----------------------------------------------------------------
 def test_a_report_with_fewer_runs_than_the_one_there_writes_nothing_unless_forced(tmp_path, capsys, monkeypatch):
-    """The exploration screen's committed summary read every seed; `--seeds 0` finds fewer and is refused, and a
-    seed with no runs at all is refused too; --force replaces it. The same for the comparison's report."""
+    """The exploration screen's committed summary read 200 runs; a copy of it beside none of the screen's own runs
+    with `--seeds 0` finds only seed 0 of the current values (the comparisons' runs: 2 settings x 2 densities x 2
+    algorithms) and is refused, and a seed with no runs at all is refused too; --force replaces it. The same for
+    the comparison's report."""
     monkeypatch.chdir(ROOT)  # the screen reads the comparisons' folders by their relative paths
     out, figures = tmp_path / "exploration", tmp_path / "figures"
     out.mkdir()
@@ -388,7 +390,7 @@ def test_a_report_with_fewer_runs_than_the_one_there_writes_nothing_unless_force
     for name in ("summary.md", "summary.runs.json"):
         shutil.copy(ROOT / "results" / "exploration" / name, out / name)
     before = digest(tmp_path)
-    for seeds, message in (("0", "read 200 finished runs, these options find 40"), ("99", "no finished runs")):
+    for seeds, message in (("0", "read 200 finished runs, these options find 8"), ("99", "no finished runs")):
         err = one_line(capsys, ["explore", "--report", "--seeds", seeds, "--out", str(out), "--figures", str(figures)])
         assert message in err and digest(tmp_path) == before, err
     shutil.copy(ROOT / "figures" / "report.runs.json", figures / "report.runs.json")
@@ -397,7 +399,7 @@ def test_a_report_with_fewer_runs_than_the_one_there_writes_nothing_unless_force
     assert "read 48 finished runs, these options find 6" in err and digest(tmp_path) == before
     assert main(["explore", "--report", "--seeds", "0", "--force", "--out", str(out), "--figures", str(figures)]) == 0
     assert json.loads((out / "summary.runs.json").read_text())["finished_runs"][0].endswith("/seed0")
-    assert len(json.loads((out / "summary.runs.json").read_text())["finished_runs"]) == 40
+    assert len(json.loads((out / "summary.runs.json").read_text())["finished_runs"]) == 8
 
 
 def test_a_study_with_retired_cells_trains_the_others_and_names_the_retired_in_one_line(tmp_path, capsys):
