@@ -197,7 +197,8 @@ def bench_env(argv: list[str] | None = None) -> int:
     parser = Parser(prog="python -m platoon bench env", description=bench_env.__doc__)
     parser.add_argument("--density", default="high", choices=list(DENSITIES))
     parser.add_argument("--steps", type=at_least(1), default=500, help="env steps per measurement")
-    parser.add_argument("--repeats", type=at_least(1), default=3, help="alternating measurements of each; the best is kept")
+    parser.add_argument("--repeats", type=at_least(1), default=3,
+                        help="alternating measurements of each; the best is kept")
     parser.add_argument("--no-profile", action="store_true", help="skip the breakdown of a step")
     args = parser.parse_args(argv)
     best = {True: 0.0, False: 0.0}

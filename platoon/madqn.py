@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from platoon import dqfd, runs
-from platoon.env import ACTIONS, DEFAULT_ENV_CONFIG, DENSITIES, make_env
+from platoon.env import ACTIONS, DEFAULT_ENV_CONFIG, make_env
 from platoon.evaluation import (PERIODIC_EVAL_SEEDS, TRAIN_SEED_BASE, evaluate, greedy_policy, q_diagnostics,
                                 training_seeds)
 from platoon.noisy import NoisyLinear, mean_abs_sigma, reset_noise

@@ -1,7 +1,8 @@
-"""Step 5, its bookkeeping: a training run's folder, its CSV logs, its checkpoints, and configs saved by older code.
+"""Step 5, its bookkeeping: a run's settings checked, its folder, its CSV logs, its checkpoints, and old configs.
 
-Nothing here is Alg. 1; `platoon.madqn.train` calls it so that a run survives a crash or Ctrl-C and its settings
-are checked before anything runs (`check_config`), and the sweep runner (step 6) and the comparison (step 7) read its named settings (`PRESETS`). A run folder holds
+Nothing here is Alg. 1; `platoon.madqn.train` calls it so that a run's settings are checked before anything runs
+(`check_config`) and a run survives a crash or Ctrl-C; the sweep runner (step 6) and the comparison (step 7) read
+its named settings (`PRESETS`). A run folder holds
 
     config.json    the run's TrainConfig
     episodes.csv   one row per training episode (`episode_fields`), appended and flushed as it ends
@@ -11,8 +12,8 @@ are checked before anything runs (`check_config`), and the sweep runner (step 6)
 One process writes a run folder at a time (`RunLock`, `writer.lock`). Resuming rewrites the CSVs from the
 checkpoint's own logs, so a resumed run logs what an uninterrupted one would, whatever a kill left in them.
 Every file is checked before it is used: a bad one is a `RunFileError`, one line naming the file, what is wrong
-and what to do. Checkpoints are read with ``torch.load(..., weights_only=True)``: a file from elsewhere can hold tensors,
-numbers, strings and containers of them, never code. numpy arrays are stored as tensors (`save_checkpoint`);
+and what to do. Checkpoints are read with ``torch.load(..., weights_only=True)``: a file from elsewhere can hold
+tensors, numbers, strings and containers of them, never code. numpy arrays are stored as tensors (`save_checkpoint`);
 checkpoints written before that hold numpy arrays, and exactly the numpy types they need are allowed.
 """
 from __future__ import annotations

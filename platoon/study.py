@@ -18,9 +18,10 @@ All are small enough to commit. While a run is unfinished its folder also holds 
 optimiser, replay buffer, RNG states: about 21 MB, git-ignored); it is deleted once `final_eval.json` is written.
 
 Resuming: a second invocation skips finished runs and resumes unfinished ones from their last checkpoint (every
-`checkpoint_every` episodes), so Ctrl-C loses at most the episodes since then. Every input is checked before any
-work starts: an unknown key, density or algo, an empty seed list, or an output folder that holds a run of other
-settings is a one-line error and nothing is written.
+`checkpoint_every` episodes), so Ctrl-C loses at most the episodes since then. One process writes a run folder at
+a time (`platoon.runs.RunLock`), and the workers of a sweep die with it (`worker_pool`). Every input is checked
+before any work starts: an unknown key, density or algo, an empty seed list, or an output folder that holds a run
+of other settings is a one-line error and nothing is written.
 
 Has it learned? A trained network is read against the trivial platoons of its own scene: each
 constant platoon (every AV on one meta-action, every step), and its own untrained and (with demonstrations)

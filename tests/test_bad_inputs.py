@@ -20,6 +20,7 @@ import torch
 from platoon.__main__ import main
 from platoon.madqn import TrainConfig, train
 from platoon.runs import merge
+from test_madqn import one_line_error as one_line  # exit 2, one line on stderr, no traceback
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(demo_episodes=0, episodes=2, warmup_steps=5, batch_size=8, eval_every=0, checkpoint_every=1,
@@ -32,16 +33,6 @@ def digest(folder: Path) -> dict:
     """Every file under `folder` (a folder's own entry too), by relative path -> sha256."""
     return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir"
             for p in sorted(folder.rglob("*"))}
-
-
-def one_line(capsys, argv: list[str]) -> str:
-    """Run a command in this process: it must exit 2 with one line on stderr and no traceback -> that line."""
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exit_info:
-        main(argv)
-    err = capsys.readouterr().err
-    assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
-    return err
 
 
 @pytest.fixture(scope="module")
