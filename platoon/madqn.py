@@ -18,12 +18,12 @@ written. Evaluation is `platoon.evaluation`'s; checkpoints, logs and resuming ar
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field, fields as dataclass_fields
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -231,17 +231,8 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
     "episodes" (rows), "evals" (rows), "q_net", "out_dir", "seconds" (this call's wall time per part:
     demonstrations, pretrain, act, env, learn, diagnostics, evaluate)}."""
     config = config or TrainConfig()
-    make_env(config.density, **config.env_config)  # the scene's keys and values are checked before any file
-    if out_dir is None:
-        return _train(config, None, progress)
-    out = runs.writable_folder(out_dir)
-    with runs.RunLock(out):
-        return _train(config, out, progress)
-
-
-def _train(config: TrainConfig, out: Path | None, progress: bool) -> dict:
-    """`train`'s loop, Alg. 1."""
     torch.set_num_threads(config.torch_threads)
+    out = runs.writable_folder(out_dir) if out_dir is not None else None
     torch.manual_seed(config.seed)
     env = make_env(config.density, **config.env_config)
     n_agents, vehicles = env.config["controlled_vehicles"], env.config["vehicles_count"]
@@ -259,80 +250,81 @@ def _train(config: TrainConfig, out: Path | None, progress: bool) -> dict:
     ckpt, fields = out / "checkpoint.pt" if out else None, runs.episode_fields(n_agents)
     parts = lambda: {"q_net": q_net, "target_net": target_net, "optimizer": optimizer, "replay": replay,  # noqa: E731
                      "rng": rng, "noise": noise, "probe": probe, "demos": demos}  # what a checkpoint restores
-    if ckpt and ckpt.exists():  # resume; a checkpoint of other settings is refused before anything is written
-        counters, episodes_log, evals_log = runs.resume(ckpt, config, parts(), TrainConfig.from_saved)
-    elif demos is not None:  # DQfD (step 5b): the demonstrations, then pre-training on them alone
-        t0 = clock()
-        dqfd.fill_demonstrations(demos, config, make_env(config.density, **config.env_config))  # an env of its own
-        seconds["demonstrations"] = clock() - t0
-        step = lambda batch, is_demo: learn(q_net, target_net, optimizer, batch, config, noise, is_demo)  # noqa: E731
-        dqfd.pretrain(demos, config, step, lambda: update_target(q_net, target_net), progress)
-        seconds["pretrain"] = clock() - t0 - seconds["demonstrations"]
-        if out:  # the network imitation alone gives, before any RL
-            runs.write_atomically(out / "pretrained.pt", {"config": asdict(config), "q_net": q_net.state_dict()})
-    if out:
-        runs.start_logs(out, asdict(config), fields, episodes_log, evals_log)
-    seeds = training_seeds(config.seed, config.episodes)
-    wall0 = clock() - (episodes_log[-1]["wall_s"] if episodes_log else 0.0)
-    bar = tqdm(total=config.episodes, initial=counters["episode"], disable=not progress, desc=config.algo,
-               unit="ep", file=sys.stderr)
-    while counters["episode"] < config.episodes:  # line 2: for each episode
-        obs, info = env.reset(seed=seeds[counters["episode"]])
-        ret, local, losses, steps, seen = 0.0, np.zeros(n_agents), [], 0, []
-        while True:  # line 4: for each step
-            seen.append(obs)
+    with runs.RunLock(out) if out else contextlib.nullcontext():  # one writer per run folder
+        if ckpt and ckpt.exists():  # resume; a checkpoint of other settings is refused before anything is written
+            counters, episodes_log, evals_log = runs.resume(ckpt, config, parts(), TrainConfig.from_saved)
+        elif demos is not None:  # DQfD (step 5b): the demonstrations, then pre-training on them alone
             t0 = clock()
-            action = act(q_net, obs, config, counters["episode"], rng, noise)  # lines 6-7
-            t1 = clock()
-            next_obs, reward, terminated, truncated, info = env.step(action)  # line 8
-            t2 = clock()
-            seconds["act"], seconds["env"] = seconds["act"] + t1 - t0, seconds["env"] + t2 - t1
-            # line 9: the n agents' transitions (the actions the env executed); a crash ends the episode for all,
-            # truncation is not terminal
-            replay.push(obs, np.asarray(info["action"]), np.asarray(info["agents_rewards"], dtype=np.float32),
-                        next_obs, np.full(n_agents, terminated))
-            obs, ret, local = next_obs, ret + reward, local + info["agents_rewards"]
-            counters["step"], steps = counters["step"] + 1, steps + 1
-            if counters["step"] > config.warmup_steps and len(replay) >= config.batch_size:  # lines 10-20
-                if demos is None:
-                    batch, is_demo = replay.sample(config.batch_size).as_tensors(), None
-                else:
-                    batch, is_demo = dqfd.mixed_batch(replay, demos, config)
-                losses.append(learn(q_net, target_net, optimizer, batch, config, noise, is_demo))
-                counters["gradient_steps"] += 1
-                seconds["learn"] += clock() - t2
-            if counters["step"] % config.target_period == 0:  # lines 21-23: ζ⁻ <- ζ every N⁻ steps
-                update_target(q_net, target_net)
-            if terminated or truncated:
-                break
-        counters["episode"] += 1
-        t0 = clock()  # the episode's Q-values, read once at its end by the network it ended with
-        gaps, spreads = q_diagnostics(q_net, np.concatenate(seen), probe)  # (steps * n_agents,) each
-        seconds["diagnostics"] += clock() - t0
-        row = {"episode": counters["episode"], "return": ret,
-               **{f"r_av{i}": local[i] / steps for i in range(n_agents)},
-               "crashed": int(info["crashed"]), "overtakes": info["overtakes"], "mean_speed": info["mean_speed"],
-               "cohesion": info["cohesion"], "steps": steps,
-               "mean_loss": float(np.mean(losses)) if losses else np.nan,
-               "exploration": mean_abs_sigma(q_net) if q_net.noisy else epsilon(config, counters["episode"] - 1),
-               "action_gap": float(np.median(gaps)), "q_noise": float(np.mean(spreads)),
-               "wall_s": round(clock() - wall0, 3)}
-        episodes_log.append(row)
+            dqfd.fill_demonstrations(demos, config, make_env(config.density, **config.env_config))  # an env of its own
+            seconds["demonstrations"] = clock() - t0
+            step = lambda batch, is_demo: learn(q_net, target_net, optimizer, batch, config, noise, is_demo)  # noqa: E731
+            dqfd.pretrain(demos, config, step, lambda: update_target(q_net, target_net), progress)
+            seconds["pretrain"] = clock() - t0 - seconds["demonstrations"]
+            if out:  # the network imitation alone gives, before any RL
+                runs.write_atomically(out / "pretrained.pt", {"config": asdict(config), "q_net": q_net.state_dict()})
         if out:
-            runs.append_row(out / "episodes.csv", fields, row)
-        if config.eval_every and counters["episode"] % config.eval_every == 0:
-            t0 = clock()
-            metrics = evaluate(greedy_policy(q_net), config.density, config.eval_seeds, config.env_config)
-            seconds["evaluate"] += clock() - t0
-            eval_row = {"episode": counters["episode"], "step": counters["step"],
-                        **{k: metrics[k] for k in runs.EVAL_FIELDS[2:]}}
-            evals_log.append(eval_row)
+            runs.start_logs(out, asdict(config), fields, episodes_log, evals_log)
+        seeds = training_seeds(config.seed, config.episodes)
+        wall0 = clock() - (episodes_log[-1]["wall_s"] if episodes_log else 0.0)
+        bar = tqdm(total=config.episodes, initial=counters["episode"], disable=not progress, desc=config.algo,
+                   unit="ep", file=sys.stderr)
+        while counters["episode"] < config.episodes:  # line 2: for each episode
+            obs, info = env.reset(seed=seeds[counters["episode"]])
+            ret, local, losses, steps, seen = 0.0, np.zeros(n_agents), [], 0, []
+            while True:  # line 4: for each step
+                seen.append(obs)
+                t0 = clock()
+                action = act(q_net, obs, config, counters["episode"], rng, noise)  # lines 6-7
+                t1 = clock()
+                next_obs, reward, terminated, truncated, info = env.step(action)  # line 8
+                t2 = clock()
+                seconds["act"], seconds["env"] = seconds["act"] + t1 - t0, seconds["env"] + t2 - t1
+                # line 9: the n agents' transitions (the actions the env executed); a crash ends the episode for all,
+                # truncation is not terminal
+                replay.push(obs, np.asarray(info["action"]), np.asarray(info["agents_rewards"], dtype=np.float32),
+                            next_obs, np.full(n_agents, terminated))
+                obs, ret, local = next_obs, ret + reward, local + info["agents_rewards"]
+                counters["step"], steps = counters["step"] + 1, steps + 1
+                if counters["step"] > config.warmup_steps and len(replay) >= config.batch_size:  # lines 10-20
+                    if demos is None:
+                        batch, is_demo = replay.sample(config.batch_size).as_tensors(), None
+                    else:
+                        batch, is_demo = dqfd.mixed_batch(replay, demos, config)
+                    losses.append(learn(q_net, target_net, optimizer, batch, config, noise, is_demo))
+                    counters["gradient_steps"] += 1
+                    seconds["learn"] += clock() - t2
+                if counters["step"] % config.target_period == 0:  # lines 21-23: ζ⁻ <- ζ every N⁻ steps
+                    update_target(q_net, target_net)
+                if terminated or truncated:
+                    break
+            counters["episode"] += 1
+            t0 = clock()  # the episode's Q-values, read once at its end by the network it ended with
+            gaps, spreads = q_diagnostics(q_net, np.concatenate(seen), probe)  # (steps * n_agents,) each
+            seconds["diagnostics"] += clock() - t0
+            row = {"episode": counters["episode"], "return": ret,
+                   **{f"r_av{i}": local[i] / steps for i in range(n_agents)},
+                   "crashed": int(info["crashed"]), "overtakes": info["overtakes"], "mean_speed": info["mean_speed"],
+                   "cohesion": info["cohesion"], "steps": steps,
+                   "mean_loss": float(np.mean(losses)) if losses else np.nan,
+                   "exploration": mean_abs_sigma(q_net) if q_net.noisy else epsilon(config, counters["episode"] - 1),
+                   "action_gap": float(np.median(gaps)), "q_noise": float(np.mean(spreads)),
+                   "wall_s": round(clock() - wall0, 3)}
+            episodes_log.append(row)
             if out:
-                runs.append_row(out / "evals.csv", runs.EVAL_FIELDS, eval_row)
-        if ckpt and (counters["episode"] % config.checkpoint_every == 0 or counters["episode"] == config.episodes):
-            runs.save_checkpoint(ckpt, asdict(config), counters, parts(), episodes_log, evals_log)
-        bar.update(1)
-        bar.set_postfix(ret=f"{ret:.0f}", crashes=sum(r["crashed"] for r in episodes_log))
-    bar.close()
-    return {"config": config, "episodes": episodes_log, "evals": evals_log, "q_net": q_net, "out_dir": out,
-            "seconds": seconds}
+                runs.append_row(out / "episodes.csv", fields, row)
+            if config.eval_every and counters["episode"] % config.eval_every == 0:
+                t0 = clock()
+                metrics = evaluate(greedy_policy(q_net), config.density, config.eval_seeds, config.env_config)
+                seconds["evaluate"] += clock() - t0
+                eval_row = {"episode": counters["episode"], "step": counters["step"],
+                            **{k: metrics[k] for k in runs.EVAL_FIELDS[2:]}}
+                evals_log.append(eval_row)
+                if out:
+                    runs.append_row(out / "evals.csv", runs.EVAL_FIELDS, eval_row)
+            if ckpt and (counters["episode"] % config.checkpoint_every == 0 or counters["episode"] == config.episodes):
+                runs.save_checkpoint(ckpt, asdict(config), counters, parts(), episodes_log, evals_log)
+            bar.update(1)
+            bar.set_postfix(ret=f"{ret:.0f}", crashes=sum(r["crashed"] for r in episodes_log))
+        bar.close()
+        return {"config": config, "episodes": episodes_log, "evals": evals_log, "q_net": q_net, "out_dir": out,
+                "seconds": seconds}

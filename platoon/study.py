@@ -592,7 +592,7 @@ def references(cells: dict[str, dict], out: str | os.PathLike, seeds=HELD_OUT_SE
     known = {}  # (scene, policy) -> metrics already cached for any cell of that scene
     for entry in saved.values():
         for policy, metrics in entry.get("policies", {}).items():
-            if complete(metrics):
+            if complete(metrics) and "scene" in entry:
                 known[json.dumps(entry["scene"], sort_keys=True), policy] = metrics
     jobs, todo = [], {}  # todo: (scene, policy) -> the cells waiting for it
     for name, values in cells.items():
@@ -600,7 +600,10 @@ def references(cells: dict[str, dict], out: str | os.PathLike, seeds=HELD_OUT_SE
                                        "env_config": values.get("env_config", DEFAULT_ENV_CONFIG),
                                        "seeds": [int(s) for s in seeds]}))
         key = json.dumps(scene, sort_keys=True)
-        saved[name] = {"scene": scene, "policies": {p: known[key, p] for p in REFERENCE_POLICIES if (key, p) in known}}
+        kept = saved.get(name, {}).get("policies", {}) if saved.get(name, {}).get("scene") == scene else {}
+        # an entry being brought up to date keeps its old metrics until the new ones replace them (a crash loses none)
+        saved[name] = {"scene": scene, "policies": kept | {p: known[key, p] for p in REFERENCE_POLICIES
+                                                           if (key, p) in known}}
         for policy in (p for p in REFERENCE_POLICIES if (key, p) not in known):
             if (key, policy) not in todo:
                 jobs.append(Job(policy, scene["density"], scene["env_config"], tuple(scene["seeds"])))
@@ -617,17 +620,17 @@ def references(cells: dict[str, dict], out: str | os.PathLike, seeds=HELD_OUT_SE
 
 def _read_references(path: Path) -> dict:
     """references.json, checked: {cell: {"scene": {...}, "policies": {policy: metrics with a finite mean_return}}}
-    ({} if there is none); RunFileError naming the file otherwise."""
+    ({} if there is none; an entry may lack either key); RunFileError naming the file otherwise."""
     import math
 
     if not path.exists():
         return {}
     saved = read_json(path)
     for name, entry in saved.items():
-        policies = entry.get("policies") if isinstance(entry, dict) else None
-        ok = isinstance(entry, dict) and isinstance(entry.get("scene"), dict) and isinstance(policies, dict) and all(
-            isinstance(m, dict) and isinstance(m.get("mean_return"), (int, float)) and math.isfinite(m["mean_return"])
-            for m in policies.values())
+        policies = entry.get("policies", {}) if isinstance(entry, dict) else None
+        ok = isinstance(entry, dict) and isinstance(entry.get("scene", {}), dict) and isinstance(policies, dict)
+        ok = ok and all(isinstance(m, dict) and isinstance(m.get("mean_return"), (int, float))
+                        and math.isfinite(m["mean_return"]) for m in policies.values())
         if not ok:
             raise RunFileError(f"{path}: the entry {name!r} is not a scene and its policies' metrics; delete the file "
                                "to have the references computed again")
@@ -637,7 +640,8 @@ def _read_references(path: Path) -> dict:
 def read_references(out: str | os.PathLike) -> dict[str, dict]:
     """The cached reference platoons of a results folder, computing nothing -> {cell: {policy: metrics}} ({} if
     there is no cache yet)."""
-    return {name: entry["policies"] for name, entry in _read_references(Path(out) / "references.json").items()}
+    return {name: entry["policies"] for name, entry in _read_references(Path(out) / "references.json").items()
+            if "policies" in entry}
 
 
 def best_constant(policies: dict[str, dict]) -> str:
