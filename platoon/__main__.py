@@ -2,15 +2,16 @@
 
 Each command is the `main(argv)` of the module that owns it, so every module stays usable on its own.
 
-    bench noise     time reset_noise() + forward, factorised vs independent noise (platoon.bench)
+    bench noise     time reset_noise() + forward, factorised vs independent noise (platoon.bench_noise)
     bench env       env steps/s with the numpy vs highway-env observation, and where a step's time goes
-    bench train     a training run's wall time vs the same env steps with random actions
-    bench acting    each agent's noise sample agent by agent vs in one pass: time, and (--learning) who learns
+    bench train     Alg. 1's loop vs the same env steps with random actions, and where its time goes
+    bench acting    each agent's noise sample agent by agent vs in one pass
+    bench learn     a gradient step's parts, and what torch.compile or fewer operations would save
     train           train NoisyNet-MADQN or MADQN; resumes from --out (platoon.cli)
     evaluate        greedy evaluation of a checkpoint, the scripted platoon or a random policy (platoon.cli)
     study           step 6: train every study cell x seed in parallel (resumable), summarise (platoon.study)
     diagnose        step 6: a trained network's Q-values in canonical scenes, its action gaps (platoon.diagnostics)
-    explore         the exploration screen: sigma0 and the epsilon schedule, tuned equally (platoon.study)
+    explore         the exploration screen: sigma0 and the epsilon schedule, tuned equally (platoon.exploration)
     compare         step 7: NoisyNet-MADQN vs MADQN at three densities, then its report (platoon.compare)
 """
 from __future__ import annotations

@@ -11,124 +11,32 @@
     acting  each agent's own noise sample agent by agent or in one pass: the time of both (step 5)
 
 These machines are shared and noisy: every figure that is compared is measured inside one run (alternating
-where possible), and the minimum or best of several repeats is kept.
+where possible), and the minimum or best of several repeats is kept (`bench_noise.best_of`). The timings of step 1
+and step 3 live in `platoon.bench_noise` and `platoon.bench_env`; this module holds step 5's and the command line.
+No step module holds timing code: `PartTimer` times the parts of `madqn.train` by wrapping the functions it calls.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
-import cProfile
-import functools
-import math
-import pstats
 import sys
 import time
-import timeit
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from highway_env.road.road import Road
-from highway_env.vehicle.kinematics import Vehicle
-from highway_env.vehicle.objects import RoadObject
 
+from platoon import dqfd, madqn
+from platoon.bench_env import bench_steps, profile_step
+from platoon.bench_noise import best_of, format_table, time_noise
 from platoon.cli import Parser, at_least
-from platoon.env import ACTIONS, DENSITIES, FastKinematicObservation, PlatoonOvertakingEnv, make_env
+from platoon.env import ACTIONS, PlatoonOvertakingEnv, make_env, rollout
 from platoon.evaluation import training_seeds
 from platoon.madqn import ALGOS, QNetwork, TrainConfig, act, learn, td_target, train
-from platoon.runs import PRESETS, merge
-from platoon.noisy import NoisyLinear, _check_size, reset_noise
+from platoon.noisy import NoisyLinear, reset_noise
 from platoon.replay import Batch
-
-
-# ----- step 1: is factorised noise cheaper to generate? (§2.2) ----------------------------------------------
-# The Q-network of Fig. 3 (docs/paper.md §2) with V = 5 observed vehicles: presence, position and velocity
-# branches, the 128-unit layer and the 5 Q-values, as (in_features, out_features).
-QNET_LAYERS = ((5, 64), (10, 64), (10, 64), (192, 128), (128, 5))
-WIDE_LAYERS = ((512, 512),)
-BENCH_BATCHES = (1, 4, 128)  # acting with 1 agent, acting with 4 agents, a training minibatch
-
-
-@torch.no_grad()
-def _reset_and_forward(layers: list[NoisyLinear], inputs: list[torch.Tensor], forward: bool) -> None:
-    """One timed step: resample every layer, and run it on its input when `forward`."""
-    for layer, x in zip(layers, inputs):
-        layer.reset_noise()
-        if forward:
-            layer(x)
-
-
-def _seconds_per_call(fns: dict, repeats: int, target_s: float) -> dict:
-    """Min over `repeats` of the mean time of one call of each fn; one repeat runs about `target_s` seconds.
-
-    The functions take turns within every repeat, so a burst of load on a shared machine hits all of them.
-    """
-    timers = {key: timeit.Timer(fn) for key, fn in fns.items()}
-    numbers = {key: max(1, int(target_s / max(min(t.repeat(repeat=3, number=1)), 1e-9)))
-               for key, t in timers.items()}
-    best = {key: math.inf for key in fns}
-    for _ in range(repeats):
-        for key, timer in timers.items():
-            best[key] = min(best[key], timer.timeit(number=numbers[key]) / numbers[key])
-    return best
-
-
-def _time_layer_set(name: str, sizes, batches, repeats: int, target_s: float) -> list[dict]:
-    """The rows of time_noise() for one set of layers: reset_noise only, then reset + forward per batch."""
-    nets = {fact: [NoisyLinear(p, q, factorised=fact) for p, q in sizes] for fact in (True, False)}
-    rows = []
-    for batch in [None, *batches]:
-        inputs = [torch.randn(batch or 1, p) for p, _ in sizes]  # (batch, p) per layer
-        forward = batch is not None
-        steps = {fact: functools.partial(_reset_and_forward, layers, inputs, forward)
-                 for fact, layers in nets.items()}
-        seconds = _seconds_per_call(steps, repeats, target_s)
-        rows.append(dict(layers=name, batch=batch, factorised_s=seconds[True],
-                         independent_s=seconds[False], ratio=seconds[False] / seconds[True]))
-    return rows
-
-
-def time_noise(layer_sets: dict | None = None, batches=BENCH_BATCHES, repeats: int = 5,
-               target_s: float = 0.02, threads: int = 1, seed: int = 0) -> dict:
-    """Time reset_noise() alone and reset_noise() + forward, factorised vs independent noise.
-
-    layer_sets: name -> sequence of (in_features, out_features); every layer is reset and run on its own input
-    (batch, in_features), as the branches of the Q-network are. Timed in training mode under torch.no_grad(),
-    with torch.set_num_threads(threads) for the duration of the call (restored afterwards).
-    Returns {"threads", "repeats", "rows": [{"layers", "batch" (None: reset_noise only), "factorised_s",
-    "independent_s", "ratio" (independent / factorised)}]}.
-    """
-    if layer_sets is None:
-        layer_sets = {"Q-network (5 layers)": QNET_LAYERS, "512x512": WIDE_LAYERS}
-    for name, value in (("repeats", repeats), ("threads", threads)):
-        _check_size(name, value)
-    if not target_s > 0:
-        raise ValueError(f"target_s must be > 0 seconds, got {target_s!r}")
-    batches = [_check_size("batch", b) for b in batches]
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        with torch.random.fork_rng(devices=[]):  # seeds torch's global generator, restores it afterwards
-            torch.manual_seed(seed)
-            rows = [row for name, sizes in layer_sets.items()
-                    for row in _time_layer_set(name, sizes, batches, repeats, target_s)]
-    finally:
-        torch.set_num_threads(previous_threads)
-    return dict(threads=threads, repeats=repeats, rows=rows)
-
-
-def format_table(result: dict) -> str:
-    """The rows of time_noise() as an aligned text table, times in microseconds."""
-    header = ("layers", "batch", "timed", "factorised µs", "independent µs", "indep/fact")
-    lines = [(r["layers"], "-" if r["batch"] is None else str(r["batch"]),
-              "reset_noise" if r["batch"] is None else "reset+forward",
-              f"{r['factorised_s'] * 1e6:.1f}", f"{r['independent_s'] * 1e6:.1f}", f"{r['ratio']:.2f}")
-             for r in result["rows"]]
-    widths = [max(len(row[i]) for row in [header, *lines]) for i in range(len(header))]
-
-    def fmt(row):  # text columns left-aligned, numbers right-aligned
-        return "  ".join(c.ljust(w) if i < 3 else c.rjust(w) for i, (c, w) in enumerate(zip(row, widths)))
-
-    return "\n".join([fmt(header), "  ".join("-" * w for w in widths), *map(fmt, lines)])
+from platoon.scenes import DENSITIES
+from platoon.settings import PRESETS, merge
 
 
 def bench_noise(argv: list[str]) -> int:
@@ -153,45 +61,6 @@ def bench_noise(argv: list[str]) -> int:
 
 
 # ----- step 3: the environment's speed ----------------------------------------------------------------------
-def bench_steps(fast_observation: bool, density: str = "high", steps: int = 300, seed: int = 0) -> tuple[int, float]:
-    """(env steps, seconds) of ``steps`` steps with seeded random actions; a crash starts the next seeded episode."""
-    env = make_env(density, fast_observation=fast_observation)
-    rng = np.random.default_rng(seed)
-    actions = rng.integers(0, len(ACTIONS), size=(steps, env.config["controlled_vehicles"]))
-    episode, start = seed, time.perf_counter()
-    env.reset(seed=episode)
-    for a in actions:
-        _, _, terminated, truncated, _ = env.step(a)
-        if terminated or truncated:
-            episode += 1
-            env.reset(seed=episode)
-    return steps, time.perf_counter() - start
-
-
-def profile_step(density: str = "high", steps: int = 300, seed: int = 0) -> dict[str, float]:
-    """Share of a fast-observation step spent in each part (cProfile cumulative times)."""
-    profiler = cProfile.Profile()
-    profiler.enable()
-    bench_steps(True, density, steps, seed)
-    profiler.disable()
-    stats = pstats.Stats(profiler).stats  # {(file, line, name): (calls, prim. calls, own time, cum. time, callers)}
-
-    def cum(function) -> float:
-        code = function.__code__
-        return stats.get((code.co_filename, code.co_firstlineno, code.co_name), (0, 0, 0, 0.0))[3]
-
-    total = cum(PlatoonOvertakingEnv.step)
-    parts = {
-        "vehicle kinematics (Vehicle.step)": cum(Vehicle.step),
-        "driver models (Road.act: IDM/MOBIL, MDPVehicle)": cum(Road.act),
-        "collision checks (handle_collisions)": cum(RoadObject.handle_collisions),
-        "observation (FastKinematicObservation)": cum(FastKinematicObservation.observe),
-        "reward terms + info": cum(PlatoonOvertakingEnv._reward) + cum(PlatoonOvertakingEnv._info),
-    }
-    parts["the rest (step loop, action check, numpy glue)"] = total - sum(parts.values())
-    return {k: v / total for k, v in parts.items()}
-
-
 def bench_env(argv: list[str] | None = None) -> int:
     """``python -m platoon bench env``: steps/s with the numpy and with highway-env's observation, and the ratio."""
     parser = Parser(prog="python -m platoon bench env", description=bench_env.__doc__)
@@ -219,6 +88,44 @@ def bench_env(argv: list[str] | None = None) -> int:
 
 
 # ----- step 5: what training costs on top of the environment ------------------------------------------------
+class PartTimer(contextlib.ContextDecorator):
+    """Seconds spent inside some functions while the block runs, by wrapping them where they are looked up; only
+    the outermost timed call counts, so a part called inside another (the env steps of an evaluation) is that
+    one's time. `parts`: {name: (module or class, attribute)}."""
+
+    def __init__(self, parts: dict[str, tuple[object, str]]):
+        self.parts, self.seconds, self._inside = parts, dict.fromkeys(parts, 0.0), False
+
+    def _timed(self, name: str, fn):
+        def timed(*args, **kwargs):
+            if self._inside:
+                return fn(*args, **kwargs)
+            self._inside, start = True, time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds[name] += time.perf_counter() - start
+                self._inside = False
+        return timed
+
+    def __enter__(self):
+        self._saved = {name: getattr(owner, attr) for name, (owner, attr) in self.parts.items()}
+        for name, (owner, attr) in self.parts.items():
+            setattr(owner, attr, self._timed(name, self._saved[name]))
+        return self
+
+    def __exit__(self, *exc):
+        for name, (owner, attr) in self.parts.items():
+            setattr(owner, attr, self._saved[name])
+        return False
+
+
+# the parts of `madqn.train`, as it looks them up
+TRAIN_PARTS = {"demonstrations": (dqfd, "fill_demonstrations"), "pretrain": (dqfd, "pretrain"),
+               "act": (madqn, "act"), "env": (PlatoonOvertakingEnv, "step"), "learn": (madqn, "learn"),
+               "diagnostics": (madqn, "q_diagnostics"), "evaluate": (madqn, "evaluate")}
+
+
 def bench_train(argv: list[str] | None = None) -> int:
     """``python -m platoon bench train``: Alg. 1's loop vs the same env steps with random actions; the
     demonstrations and pre-training (DQfD, step 5b) and the periodic evaluations on lines of their own."""
@@ -231,20 +138,18 @@ def bench_train(argv: list[str] | None = None) -> int:
     config = TrainConfig.from_dict(merge(PRESETS[args.preset], {"algo": args.algo, "density": args.density,
                                                                 "episodes": args.episodes}))
     start = time.perf_counter()
-    result = train(config, out_dir=None, progress=False)
-    t_total = time.perf_counter() - start
-    sec = result["seconds"]
+    with PartTimer(TRAIN_PARTS) as timer:
+        result = train(config, out_dir=None, progress=False)
+    t_total, sec = time.perf_counter() - start, timer.seconds
     t_loop = t_total - sec["demonstrations"] - sec["pretrain"] - sec["evaluate"]  # Alg. 1's loop alone
     steps = sum(row["steps"] for row in result["episodes"])
     # the same env steps (the same episode seeds, cut where the training episodes ended), random actions
     env, rng = make_env(config.density, **config.env_config), np.random.default_rng(0)
+    random_actions = lambda env, obs: rng.integers(0, len(ACTIONS), len(obs))  # noqa: E731
     start = time.perf_counter()
     for seed, length in zip(training_seeds(config.seed, config.episodes), (r["steps"] for r in result["episodes"])):
-        env.reset(seed=seed)
-        for _ in range(length):
-            _, _, terminated, truncated, _ = env.step(rng.integers(0, len(ACTIONS), env.config["controlled_vehicles"]))
-            if terminated or truncated:
-                env.reset(seed=seed)
+        while length > 0:  # an episode the random platoon ends early starts again from the same seed
+            length -= sum(1 for _ in rollout(env, random_actions, seed, max_steps=length))
     t_env = time.perf_counter() - start
     print(f"{args.algo}, density {args.density}, preset {args.preset}, {args.episodes} episodes = {steps} env steps, "
           f"torch threads {config.torch_threads}")
@@ -256,10 +161,10 @@ def bench_train(argv: list[str] | None = None) -> int:
     print(f"  before the loop: {config.demo_episodes} demonstration episodes {sec['demonstrations']:.1f} s, "
           f"{config.demo_pretrain_steps if config.demo_episodes else 0} pre-training steps {sec['pretrain']:.1f} s; "
           f"periodic evaluations {sec['evaluate']:.1f} s")
-    rest = t_loop - sum(sec[k] for k in ("act", "env", "learn", "diagnostics"))
+    inside = ("act", "env", "learn", "diagnostics")
+    rest = t_loop - sum(sec[k] for k in inside)
     print("  inside the loop, per env step: " + ", ".join(
-        f"{k} {v / steps * 1e3:.2f} ms" for k, v in (*((k, sec[k]) for k in ("act", "env", "learn", "diagnostics")),
-                                                     ("the rest", rest))))
+        f"{k} {v / steps * 1e3:.2f} ms" for k, v in (*((k, sec[k]) for k in inside), ("the rest", rest))))
     return 0
 
 
@@ -279,17 +184,9 @@ def time_acting(repeats: int = 7, calls: int = 300, seed: int = 0) -> dict:
     repeats."""
     q_net, noise, config = QNetwork(), torch.Generator().manual_seed(seed), TrainConfig()
     obs = np.random.default_rng(seed).random((4, 5, 5)).astype(np.float32)  # (n_agents, V, 5)
-    variants = {"loop": lambda: act_agent_by_agent(q_net, obs, noise),
-                "batched": lambda: act(q_net, obs, config, 0, None, noise)}
-    best = dict.fromkeys(variants, math.inf)
     with torch.no_grad():
-        for _ in range(repeats):
-            for variant, fn in variants.items():
-                start = time.perf_counter()
-                for _ in range(calls):
-                    fn()
-                best[variant] = min(best[variant], (time.perf_counter() - start) / calls)
-    return best
+        return best_of({"loop": lambda: act_agent_by_agent(q_net, obs, noise),
+                        "batched": lambda: act(q_net, obs, config, 0, None, noise)}, repeats, calls)
 
 
 def bench_acting(argv: list[str] | None = None) -> int:
@@ -321,21 +218,12 @@ class IdentityNoisyLinear(NoisyLinear):
 
 
 def _min_ms(fn, calls: int, repeats: int) -> float:
-    for _ in range(10):
-        fn()
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        best = min(best, (time.perf_counter() - start) / calls)
-    return best * 1e3
+    """Milliseconds per call of `fn`, the min over `repeats` of `calls` calls (`best_of`)."""
+    return best_of({"fn": fn}, repeats, calls)["fn"] * 1e3
 
 
 def time_learn(calls: int = 200, repeats: int = 5, compile_: bool = True, seed: int = 0) -> dict:
     """Milliseconds per gradient step (batch 128, NoisyNet): the parts of `learn`, and variants of it."""
-    import platoon.madqn as madqn
-
     torch.manual_seed(seed)
     config = TrainConfig()
     b = config.batch_size

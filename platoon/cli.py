@@ -12,10 +12,11 @@ import json
 import sys
 from pathlib import Path
 
-from platoon.env import DENSITIES
 from platoon.evaluation import REFERENCE_POLICIES, evaluate, greedy_policy, reference_policy
 from platoon.madqn import ALGOS, TrainConfig, load_network, train, untrained_network
-from platoon.runs import PRESETS, CheckpointError, check_not_fewer, merge, writable_folder, write_stamp
+from platoon.runs import CheckpointError, check_not_fewer, writable_folder, write_stamp
+from platoon.scenes import DENSITIES
+from platoon.settings import PRESETS, merge
 
 MAX_SEEDS = 100_000  # env seeds one command evaluates at most
 
@@ -29,7 +30,7 @@ class Parser(argparse.ArgumentParser):
 
 def parse_seeds(text: str) -> list[int]:
     """"100-119" -> [100, ..., 119]; "1,5,9" -> [1, 5, 9]: at most MAX_SEEDS seeds, each in [0, 2^31)."""
-    from platoon.runs import MAX_SEED
+    from platoon.settings import MAX_SEED
 
     try:
         if "-" in text:
@@ -215,7 +216,7 @@ def main_diagnose(argv: list[str] | None = None) -> int:
 def sweep_parser(prog: str, description: str, seeds: str, out: str) -> Parser:
     """The options that `study`, `explore` and `compare` share: which seeds, how long, where, and on what. `seeds`:
     the default training seeds ("0-4"), or the words that say what they are where they depend on other options."""
-    from platoon.study import BACKENDS
+    from platoon.sweep import BACKENDS
 
     parser = Parser(prog=prog, description=description)
     parser.add_argument("--densities", default=None, help="comma-separated, of " + ", ".join(DENSITIES))
@@ -257,7 +258,7 @@ def check_sweep_args(parser: Parser, args, out: Path, *folders: Path) -> None:
             parser.error(str(err))
 
 
-def pick(parser: Parser, text: str | None, valid, what: str, default) -> list[str]:
+def parse_choices(parser: Parser, text: str | None, valid, what: str, default) -> list[str]:
     """"a,b" -> ["a", "b"], each checked against `valid`; None -> `default`."""
     if text is None:
         return list(default)
@@ -270,11 +271,11 @@ def pick(parser: Parser, text: str | None, valid, what: str, default) -> list[st
 
 def main_study(argv: list[str] | None = None) -> int:
     """``python -m platoon study [--densities low] [--algos noisynet] [--cells ...] [--seeds 0-2] [--out DIR]``"""
-    from platoon import study
+    from platoon import evaluation, learned, study, study_cells, sweep
 
     parser = sweep_parser("python -m platoon study", "Step 6: train every study cell for every seed (resumable: "
                           "run it again to go on), then summarise the held-out evaluations.", "0-2", "results/study")
-    parser.add_argument("--cells", default=None, help="comma-separated, of " + ", ".join(study.STUDY_CELLS))
+    parser.add_argument("--cells", default=None, help="comma-separated, of " + ", ".join(study_cells.STUDY_CELLS))
     parser.add_argument("--learner", choices=["platoon", "sb3-dqn"], default="platoon",
                         help="platoon: this repo's (NoisyNet-)MADQN; sb3-dqn: Stable-Baselines3's DQN on the same "
                              "scene (pip install -r requirements-sb3.txt), its runs in cells <density>-sb3-dqn-<cell>; "
@@ -284,7 +285,7 @@ def main_study(argv: list[str] | None = None) -> int:
     check_sweep_args(parser, args, out)
     sb3 = args.learner == "sb3-dqn"
     # the whole study of a learner: every cell for ours, the reference-learner cell for SB3's
-    names = pick(parser, args.cells, study.STUDY_CELLS, "cell(s)", ["reference-learner"] if sb3 else study.STUDY_CELLS)
+    names = parse_choices(parser, args.cells, study_cells.STUDY_CELLS, "cell(s)", ["reference-learner"] if sb3 else study_cells.STUDY_CELLS)
     if sb3 and args.algos is not None and args.algos != "madqn":
         parser.error("the sb3-dqn learner is ε-greedy DQN: give --algos madqn or leave it out")
     if sb3:
@@ -294,38 +295,38 @@ def main_study(argv: list[str] | None = None) -> int:
         except ImportError:
             parser.error("the sb3-dqn learner needs Stable-Baselines3 and SuperSuit: "
                          "pip install -r requirements-sb3.txt")
-    algos = pick(parser, args.algos, ALGOS, "algo", ["madqn"] if sb3 else ["noisynet"])
+    algos = parse_choices(parser, args.algos, ALGOS, "algo", ["madqn"] if sb3 else ["noisynet"])
     if args.densities is None and not sb3:  # low density, and every other density a cell has runs of
-        grid = study.whole_study({name: study.STUDY_CELLS[name] for name in names}, out, algos)
+        grid = study.whole_study({name: study_cells.STUDY_CELLS[name] for name in names}, out, algos)
     else:
-        grid = study.grid({name: study.STUDY_CELLS[name] for name in names},
-                          pick(parser, args.densities, DENSITIES, "density", ["low"]), algos)
+        grid = study.grid({name: study_cells.STUDY_CELLS[name] for name in names},
+                          parse_choices(parser, args.densities, DENSITIES, "density", ["low"]), algos)
     if sb3:  # SB3's DQN is ε-greedy: the madqn cells, named for their learner
         grid = {name.replace("-madqn-", "-sb3-dqn-", 1): v for name, v in grid.items() if v["algo"] == "madqn"}
     overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes is not None else {})
     try:
         if args.seeds is None:  # a sweep trains the default seeds; the report reads every seed on disk
             args.seeds = (args.report and study.seeds_on_disk(grid, out)) or args.default_seeds
-        runs = study.plan(grid, args.seeds, out, overrides, args.learner)
+        runs = sweep.plan(grid, args.seeds, out, overrides, args.learner)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
     whole = args.cells is None and args.densities is None and args.algos is None  # the whole study, no selection
     summary = out / ("summary.md" if not sb3 else "summary-sb3-dqn.md")
     stamp = summary.with_suffix(".runs.json")
     if args.report and whole:
-        check_not_fewer(stamp, [str(r.folder.relative_to(out)) for r in runs if study.is_done(r)], args.force)
+        check_not_fewer(stamp, [str(r.folder.relative_to(out)) for r in runs if sweep.is_done(r)], args.force)
     if not args.report:
-        study.sweep(runs, args.workers, args.backend, args.address)
-    study.complete(runs, args.workers)
-    refs = study.references({name: merge(values, overrides) for name, values in grid.items()}, out,
+        sweep.sweep(runs, args.workers, args.backend, args.address)
+    sweep.complete(runs, args.workers)
+    refs = learned.references({name: merge(values, overrides) for name, values in grid.items()}, out,
                             workers=args.workers)
-    learned = {cell: study.learned_row([r for r in runs if r.cell == cell and study.is_done(r)], refs[cell])
-               for cell in refs if any(r.cell == cell and study.is_done(r) for r in runs)}
+    tests = {cell: learned.learned_row([r for r in runs if r.cell == cell and sweep.is_done(r)], refs[cell])
+               for cell in refs if any(r.cell == cell and sweep.is_done(r) for r in runs)}
     text = study.format_summary(study.summarise(runs)) + "\n\nReference policies in the same scenes:\n\n" + \
         study.format_references(refs) + "\n\nHas each cell learned? Its held-out return against the best constant " \
         "platoon of its scene and against its start (the better of its own seeds' untrained and pre-trained " \
         "networks); means over seeds, Student-t 95% intervals of the per-seed paired differences (learned: both " \
-        "above 0):\n\n" + study.format_learned(learned) + \
+        "above 0):\n\n" + learned.format_learned(tests) + \
         "\n\nShorter budgets, from the periodic greedy evaluations (evals.csv, " \
         "eval_seeds; mean over the evaluations of the last 40 episodes before each budget; median over seeds):\n\n" \
         + study.format_budget(study.budget(runs)) + "\n\nThe learner target (study.LearnerTarget; " \
@@ -333,10 +334,10 @@ def main_study(argv: list[str] | None = None) -> int:
         study.format_target_check(study.frontier(runs, refs))
     print(text)
     if whole:
-        finished = [str(r.folder.relative_to(out)) for r in runs if study.is_done(r)]
+        finished = [str(r.folder.relative_to(out)) for r in runs if sweep.is_done(r)]
         check_not_fewer(stamp, finished, args.force)
-        summary.write_text(f"Held-out evaluation on env seeds {study.HELD_OUT_SEEDS[0]}-"
-                           f"{study.HELD_OUT_SEEDS[-1]}: median [95% bootstrap CI] over seeds (a screen's summary; "
+        summary.write_text(f"Held-out evaluation on env seeds {evaluation.HELD_OUT_SEEDS[0]}-"
+                           f"{evaluation.HELD_OUT_SEEDS[-1]}: median [95% bootstrap CI] over seeds (a screen's summary; "
                            f"the learned test below uses t intervals).\n\n{text}\n")
         write_stamp(stamp, finished)
     else:
@@ -347,7 +348,7 @@ def main_study(argv: list[str] | None = None) -> int:
 def main_compare(argv: list[str] | None = None) -> int:
     """``python -m platoon compare [--preset default|paper] [--seeds 0-4] [--scenes 200-219] [--report] [--out DIR]
     [--figures DIR]``"""
-    from platoon import compare, study
+    from platoon import compare, sweep
 
     parser = sweep_parser("python -m platoon compare", "Step 7: NoisyNet-MADQN vs MADQN at three densities "
                           "(resumable: run it again to go on), then the report: Table 2, Fig. 4, the held-out "
@@ -371,21 +372,21 @@ def main_compare(argv: list[str] | None = None) -> int:
     check_sweep_args(parser, args, out, figures)
     overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes is not None else {})
     try:
-        runs = compare.comparison(args.preset, pick(parser, args.densities, DENSITIES, "density", DENSITIES),
-                                  pick(parser, args.algos, ALGOS, "algo", ALGOS),
+        runs = compare.comparison(args.preset, parse_choices(parser, args.densities, DENSITIES, "density", DENSITIES),
+                                  parse_choices(parser, args.algos, ALGOS, "algo", ALGOS),
                                   args.seeds, out, overrides, args.scenes)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
     stamp = figures / "report.runs.json"
     if args.report:
-        check_not_fewer(stamp, [str(r.folder.relative_to(out)) for r in runs if study.is_done(r)], args.force)
+        check_not_fewer(stamp, [str(r.folder.relative_to(out)) for r in runs if sweep.is_done(r)], args.force)
     else:
-        study.sweep(runs, args.workers, args.backend, args.address)
-    finished = [str(r.folder.relative_to(out)) for r in runs if study.is_done(r)]
+        sweep.sweep(runs, args.workers, args.backend, args.address)
+    finished = [str(r.folder.relative_to(out)) for r in runs if sweep.is_done(r)]
     check_not_fewer(stamp, finished, args.force)
-    compare.report(runs, figures, gifs=not args.no_gif, workers=args.workers)
+    result = compare.report(runs, figures, gifs=not args.no_gif, workers=args.workers)
     write_stamp(stamp, finished)
-    print(compare.summary(figures))
+    print(compare.summary(result, figures))
     return 0
 
 
@@ -393,7 +394,7 @@ def main_explore(argv: list[str] | None = None) -> int:
     """``python -m platoon explore [--seeds 0-4] [--workers N] [--out DIR] [--figures DIR] [--report]``: the
     exploration screen, grown where a first choice falls on an edge; writes `<out>/summary.md` and
     `<figures>/exploration.png`."""
-    from platoon import study
+    from platoon import exploration, figures, sweep
 
     parser = sweep_parser("python -m platoon explore", "The exploration screen: sigma0 for NoisyNet-MADQN and the "
                           "epsilon schedule for MADQN, paper-literal and default setting, low and high density "
@@ -403,31 +404,31 @@ def main_explore(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     fixed = [f"--{k}" for k in ("densities", "algos", "episodes", "set") if getattr(args, k) not in (None, [])]
     if fixed:
-        parser.error(f"{', '.join(fixed)}: the screen's grid is fixed (study.EXPLORATION, SCREEN_DENSITIES, each "
+        parser.error(f"{', '.join(fixed)}: the screen's grid is fixed (exploration.EXPLORATION, SCREEN_DENSITIES, each "
                      "setting's preset); valid options here: --seeds, --workers, --backend, --address, --out, "
                      "--figures, --report")
     out = args.out or Path("results/exploration")
     check_sweep_args(parser, args, out, args.figures)
     seeds = args.default_seeds if args.seeds is None else args.seeds
     try:
-        runs = study.plan(study.exploration_cells(), seeds, out)
+        runs = sweep.plan(exploration.exploration_cells(), seeds, out)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
     if not args.report:
-        study.sweep(runs, args.workers, args.backend, args.address)
-    choice, diffs, grown = study.screen(out, seeds)
+        sweep.sweep(runs, args.workers, args.backend, args.address)
+    choice, diffs, grown = exploration.screen(out, seeds)
     if grown and not args.report:  # a first choice at an edge: both algorithms' grids of its setting, one step on
-        study.sweep(study.plan(grown, seeds, out), args.workers, args.backend, args.address)
-        choice, diffs, grown = study.screen(out, seeds)
+        sweep.sweep(sweep.plan(grown, seeds, out), args.workers, args.backend, args.address)
+        choice, diffs, grown = exploration.screen(out, seeds)
     finished = [f"{'/'.join(cell)}/seed{k}" for cell, per_seed in diffs.items() for k in per_seed]
     stamp = Path(out) / "summary.runs.json"
     check_not_fewer(stamp, finished, args.force)
     Path(out).mkdir(parents=True, exist_ok=True)
-    (Path(out) / "summary.md").write_text(study.format_screen(choice, diffs) + "\n")
+    (Path(out) / "summary.md").write_text(exploration.format_screen(choice, diffs) + "\n")
     args.figures.mkdir(parents=True, exist_ok=True)
-    study.plot_exploration(choice, diffs, args.figures / "exploration.png")
+    figures.plot_exploration(choice, diffs, args.figures / "exploration.png")
     write_stamp(stamp, finished)
-    print(study.format_exploration(choice))
+    print(exploration.format_exploration(choice))
     print(f"The screen's summary is in {Path(out) / 'summary.md'}, its figure in {args.figures / 'exploration.png'}")
     return 0
 

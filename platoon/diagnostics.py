@@ -11,7 +11,7 @@ is but not which action is better in it, or has not learned the values at all. T
     agreement()         how often the agents' greedy actions differ from each other, and from another network's
                         (the untrained one) on the same states, and which actions the greedy policy takes
 
-The action gap is max_a Q(s, a) minus the second-highest Q(s, a) of the mean network (`madqn.q_diagnostics`,
+The action gap is max_a Q(s, a) minus the second-highest Q(s, a) of the mean network (`evaluation.q_diagnostics`,
 which `train` also logs per episode, with the noise's spread on the Q-values). Q-values are in the learner's
 units: the env's reward times `reward_scale`.
 """
@@ -20,9 +20,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from platoon.env import ACTIONS, DEFAULT_ENV_CONFIG, hand_scene, make_env, scripted_actions
+from platoon.env import ACTIONS, make_env, rollout
 from platoon.evaluation import greedy_policy
 from platoon.madqn import QNetwork
+from platoon.scenes import DEFAULT_ENV_CONFIG
+from platoon.scripted import hand_scene, scripted_actions
 
 # name -> (AVs leader first, HDVs), each vehicle (x [m], lane, speed [m/s]), and the agent the scene is about.
 # Lane 1 is the platoon's start lane (the right one), lane 0 the other; AVs 45 m apart, HDVs not placed park 5 km
@@ -90,18 +92,9 @@ def q_along_episode(q_net: QNetwork, density: str, seed: int, env_config: dict |
     """One greedy episode -> {"q": (T, A, 5) Q(s_t, ·) of every agent, "actions": (T, A), "lanes": (T, A) each AV's
     lane after the step, "info": the last info}."""
     env = make_env(density, **(DEFAULT_ENV_CONFIG if env_config is None else env_config))
-    obs, info = env.reset(seed=int(seed))
-    qs, actions, lanes = [], [], []
-    while True:
-        q = q_values(q_net, obs)
-        action = q.argmax(axis=1)
-        obs, _, terminated, truncated, info = env.step(action)
-        qs.append(q)
-        actions.append(action)
-        lanes.append(info["lanes"])
-        if terminated or truncated:
-            break
-    return {"q": np.array(qs), "actions": np.array(actions), "lanes": np.array(lanes), "info": info}
+    episode = list(rollout(env, greedy_policy(q_net), seed))
+    return {"q": np.array([q_values(q_net, s.obs) for s in episode]), "actions": np.array([s.action for s in episode]),
+            "lanes": np.array([s.info["lanes"] for s in episode]), "info": episode[-1].info}
 
 
 def agreement(q_net: QNetwork, other: QNetwork, density: str, seeds, env_config: dict | None = None) -> dict:
@@ -114,18 +107,13 @@ def agreement(q_net: QNetwork, other: QNetwork, density: str, seeds, env_config:
     policy = greedy_policy(q_net)
     steps, differ, from_other, gaps, counts = 0, 0, 0, [], np.zeros(len(ACTIONS))
     for seed in seeds:
-        obs, _ = env.reset(seed=int(seed))
-        while True:
-            action = policy(env, obs)
-            theirs = q_values(other, obs).argmax(axis=1)
+        for s in rollout(env, policy, seed):
+            theirs = q_values(other, s.obs).argmax(axis=1)
             steps += 1
-            differ += int((action != action[0]).any())
-            from_other += int((action != theirs).sum())
-            gaps.extend(action_gap(q_values(q_net, obs)))
-            counts += np.bincount(action, minlength=len(ACTIONS))
-            obs, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                break
+            differ += int((s.action != s.action[0]).any())
+            from_other += int((s.action != theirs).sum())
+            gaps.extend(action_gap(q_values(q_net, s.obs)))
+            counts += np.bincount(s.action, minlength=len(ACTIONS))
     agent_steps = counts.sum()
     return {"steps": steps, "agents_differ": differ / steps, "differs_from": float(from_other / agent_steps),
             "action_share": {a: float(c / agent_steps) for a, c in zip(ACTIONS, counts)},

@@ -29,8 +29,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from platoon.env import ACTIONS, make_env, scripted_actions
+from platoon.env import ACTIONS, make_env, rollout
 from platoon.evaluation import demo_seeds
+from platoon.scripted import scripted_policy
 from platoon.replay import Batch, ReplayBuffer
 
 
@@ -47,14 +48,9 @@ def fill_demonstrations(demos: ReplayBuffer, config, env) -> ReplayBuffer:
     into `demos`. The actions stored are the ones the env executed (``info["action"]``)."""
     n_agents = env.config["controlled_vehicles"]
     for seed in demo_seeds(config.seed, config.demo_episodes):
-        obs, info = env.reset(seed=seed)
-        while True:
-            next_obs, reward, terminated, truncated, info = env.step(scripted_actions(env))
-            demos.push(obs, np.asarray(info["action"]), np.asarray(info["agents_rewards"], dtype=np.float32),
-                       next_obs, np.full(n_agents, terminated))
-            obs = next_obs
-            if terminated or truncated:
-                break
+        for s in rollout(env, scripted_policy, seed):
+            demos.push(s.obs, np.asarray(s.info["action"]), np.asarray(s.info["agents_rewards"], dtype=np.float32),
+                       s.next_obs, np.full(n_agents, s.terminated))
     if len(demos) < config.batch_size:
         raise ValueError(f"the {config.demo_episodes} demonstration episodes hold {len(demos)} transitions, fewer "
                          f"than batch_size {config.batch_size}; raise demo_episodes or lower batch_size")

@@ -5,13 +5,6 @@ LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER) start as a platoon in one lane; 1-4
 IDM longitudinal + MOBIL lane changes, randomised behaviour) drive ahead of and beside it. The agents must pass the
 HDVs without crashing and stay a platoon.
 
-Observation (§2.1.2): per agent a V x 5 matrix (presence, x, y, vx, vy) of the ego and its V-1 nearest vehicles
-within 150 m, ahead and behind, relative to the ego, normalised and clipped to [-1, 1] exactly as highway-env's
-``KinematicObservation`` does with ``see_behind=True`` and the ``features_range`` below. The ego row keeps
-highway-env's convention (absolute values, then normalised). All agents: an array of shape (4, V, 5).
-``fast_observation=True`` (default) computes it in numpy (``FastKinematicObservation``); ``False`` uses
-highway-env's own pandas-based class with the same settings. The tests use highway-env as the oracle.
-
 Reward (§3.1, Eq. 1, Eq. 9-13): the step-2 terms per agent with the paper's weights, then the local reward of
 Eq. 1: each AV averages its reward with the AVs among its immediate front and rear vehicles in its own lane and in
 the adjacent lane (HDVs carry no reward; [chen2021]). The scalar reward is the mean of the agents' local rewards.
@@ -36,214 +29,34 @@ Decisions and deviations (docs/deviations.md):
   An own-lane overtake (``own_lane_overtakes``) counts only the HDVs that started in the platoon's lane: passing
   one needs a lane change (the platoon's, or the HDV's own MOBIL change).
 
-Scenes: ``make_env``'s own defaults (``default_config``) are the paper's scene. Two named scenes go on top of them,
-the one source of truth for training (step 5's ``TrainConfig.env_config``, ``--preset``) and the PettingZoo
-wrapper: ``DEFAULT_ENV_CONFIG``, the project's default scene (docs/deviations.md, deviation 17: HDVs at 15-20 m/s,
-below the AVs' slowest speed; the AVs' gap keeping; [chen2021]'s penalty-only r_h), and ``PAPER_ENV_CONFIG``, the
-paper's scene spelled out so that it stays reproducible if make_env's defaults change. ``scene_config(preset, **keys)``
-gives one of them (by name, in ``SCENES``) with more keys on top.
+The observation is `platoon.observation`'s, the safety layers and the road `platoon.vehicles`', the named scenes and
+the checks of every key `platoon.scenes`'; the scripted platoon and hand-built scenes are `platoon.scripted`'s.
+`rollout` plays one episode of any policy, the loop every other step calls.
 """
 from __future__ import annotations
 
-import copy
 import os
+from typing import NamedTuple
 
-import numpy as np
 import gymnasium as gym
+import numpy as np
 from gymnasium import spaces
 from highway_env.envs.common.abstract import AbstractEnv
-from highway_env.envs.common.observation import ObservationType
 from highway_env.road.lane import AbstractLane
-from highway_env.road.road import Road, RoadNetwork
+from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from platoon.observation import FastKinematicObservation, HighwayKinematicObservation, observation_space
 from platoon.rewards import RewardConfig, agent_rewards, local_reward
+from platoon.scenes import DENSITIES, check_config
+from platoon.vehicles import GapKeepingMDPVehicle, PlatoonRoad, supervise
 
 ENV_ID = "platoon-overtaking-v0"
-DENSITIES = {"low": (1, 2), "middle": (2, 3), "high": (3, 4)}  # Table 1: HDV count range per density
 ACTIONS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")  # §2.1.1, highway-env's DiscreteMetaAction order
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 TERMS = ("r_c", "r_os", "r_h", "r_f")  # collision, overtake/speed, time headway, following (step 2)
-# The named scenes: keys on top of make_env's own defaults, which are the paper's (module docstring, "Scenes").
-# The project's scene and reward (step 6's study, docs/deviations.md, deviation 17): HDVs slower than the AVs' slowest
-# speed, AVs that keep a gap to the vehicle ahead, and [chen2021]'s penalty-only r_h; since step 6's first choice also
-# the AVs flagged in the observation and the lateral safety supervisor (deviations 27, 29). Training's default.
-DEFAULT_ENV_CONFIG = {"hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True, "reward": {"penalty_only": True},
-                      "av_flags": True, "safety_supervisor": True}
-# The paper-literal scene: its HDV speeds, no AV safety layer, the literal r_h (the preset "paper").
-PAPER_ENV_CONFIG = {"hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False, "reward": {"penalty_only": False}}
-SCENES = {"default": DEFAULT_ENV_CONFIG, "paper": PAPER_ENV_CONFIG}
-# What each key of this env accepts (`check_config`): (kind, low, high); ranges are [low, high], a pair is [lo, hi].
-INT, NUMBER, PAIR, BOOL = "a whole number", "a finite number", "a pair [low, high] of finite numbers", "true or false"
-CONFIG_RULES = {
-    "controlled_vehicles": (INT, 1, 8), "lanes_count": (INT, 2, 6), "duration": (INT, 1, 10_000),
-    "policy_frequency": (INT, 1, 100), "simulation_frequency": (INT, 1, 100), "platoon_lane": (INT, 0, 5),
-    "vehicles_count": (INT, 1, 64), "platoon_start_x": (NUMBER, 0.0, 1e4), "platoon_speed": (NUMBER, 0.0, 40.0),
-    "hdv_beside_share": (NUMBER, 0.0, 1.0), "hdv_min_gap": (NUMBER, 0.0, 1e3), "platoon_gap": (PAIR, 0.0, 1e3),
-    "hdv_speed": (PAIR, 0.0, 40.0), "hdv_target_speed": (PAIR, 0.0, 40.0), "hdv_ahead": (PAIR, -1e4, 1e4),
-    **dict.fromkeys(("fast_observation", "terminate_on_crash", "av_gap_keeping", "av_flags", "team_reward",
-                     "safety_supervisor"), (BOOL, None, None)),
-}
-
-
-def check_config(config: dict) -> None:
-    """ValueError, in one line naming the key and what it accepts, for a value of this env's own keys that is of
-    the wrong type or out of range (CONFIG_RULES; target_speeds: increasing speeds in [0, 40] m/s)."""
-    import math
-
-    number = lambda v: isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and math.isfinite(v)  # noqa
-    for key, (kind, low, high) in CONFIG_RULES.items():
-        v = config[key]
-        if kind == BOOL:
-            ok = isinstance(v, (bool, np.bool_))
-        elif kind == PAIR:
-            ok = isinstance(v, (list, tuple)) and len(v) == 2 and all(map(number, v)) and low <= v[0] <= v[1] <= high
-        else:
-            ok = number(v) and (kind != INT or v == int(v)) and low <= v <= high
-        if not ok:
-            where = "" if kind == BOOL else f" in [{low:g}, {high:g}]"
-            raise ValueError(f"env_config {key} must be {kind}{where}, got {v!r}")
-    speeds = config["target_speeds"]
-    if not (isinstance(speeds, (list, tuple)) and speeds and all(map(number, speeds))
-            and all(0 <= a < b <= 40 for a, b in zip(speeds, speeds[1:])) and 0 <= speeds[0] <= 40):
-        raise ValueError(f"env_config target_speeds must be increasing speeds in [0, 40] m/s, got {speeds!r}")
-    if config["platoon_lane"] >= config["lanes_count"]:
-        raise ValueError(f"env_config platoon_lane must be a lane of the road, 0-{config['lanes_count'] - 1}, got "
-                         f"{config['platoon_lane']}")
-
-
-class FastKinematicObservation(ObservationType):
-    """highway-env's ``KinematicObservation`` (sorted, see_behind, relative, normalised, clipped) in numpy.
-
-    For every agent at once: (n_agents, V, 5) float32. Same arithmetic in the same order as highway-env, so the
-    result is equal, not just close; the Gymnasium space is the one highway-env's ``MultiAgentObservation`` of
-    ``KinematicObservation`` would give, stacked.
-    """
-
-    def __init__(self, env: "PlatoonOvertakingEnv", vehicles_count: int, features_range: dict, perception: float,
-                 av_flags: bool = False):
-        super().__init__(env)
-        self.vehicles_count = vehicles_count
-        self.perception = perception
-        self.av_flags = av_flags  # presence -1 for an observed AV, 1 for an HDV (a deviation, 27)
-        # (4,) lows and spans of x, y, vx, vy, as utils.lmap(v, [lo, hi], [-1, 1]) uses them
-        self.lo = np.array([features_range[k][0] for k in ("x", "y", "vx", "vy")])
-        self.hi = np.array([features_range[k][1] for k in ("x", "y", "vx", "vy")])
-
-    def space(self) -> spaces.Space:
-        return observation_space(len(self.env.controlled_vehicles), self.vehicles_count)
-
-    def observe(self) -> np.ndarray:
-        vehicles = self.env.road.vehicles
-        agents = self.env.controlled_vehicles
-        state = np.array([[1.0, *v.position, *v.velocity] for v in vehicles])  # (n, 5): presence, x, y, vx, vy
-        index = np.array([vehicles.index(a) for a in agents])  # (A,) row of each agent in `state`
-        ego = state[index]  # (A, 5)
-        # relative (x, y, vx, vy) of every vehicle seen from every agent: (A, n, 4)
-        rel = state[None, :, 1:] - ego[:, None, 1:]
-        dist = np.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2)  # (A, n) Euclidean, as np.linalg.norm
-        visible = dist < self.perception
-        visible[np.arange(len(agents)), index] = False  # not the ego itself
-        obs = np.zeros((len(agents), self.vehicles_count, 5))
-        obs[:, 0] = ego  # the ego row is absolute
-        for a in range(len(agents)):
-            seen = np.flatnonzero(visible[a])
-            # nearest first by |longitudinal distance|, ties in road order (Python's sorted is stable)
-            seen = seen[np.argsort(np.abs(rel[a, seen, 0]), kind="stable")][: self.vehicles_count - 1]
-            is_av = np.isin(seen, index)  # (seen,) which observed vehicles are AVs
-            obs[a, 1 : 1 + len(seen), 0] = np.where(is_av, -1.0, 1.0) if self.av_flags else 1.0
-            obs[a, 1 : 1 + len(seen), 1:] = rel[a, seen]
-        present = obs[..., 0:1] != 0  # (A, V, 1): padding rows stay exactly zero, as in highway-env
-        # x -> -1 + (x - lo) * 2 / (hi - lo), clipped to [-1, 1] (utils.lmap, then np.clip)
-        scaled = np.clip(-1.0 + (obs[..., 1:] - self.lo) * 2.0 / (self.hi - self.lo), -1, 1)
-        obs[..., 1:] = np.where(present, scaled, 0.0)
-        return obs.astype(np.float32)
-
-
-class HighwayKinematicObservation(ObservationType):
-    """highway-env's own ``MultiAgentObservation`` of ``KinematicObservation``, stacked to (n_agents, V, 5)."""
-
-    def __init__(self, env: "PlatoonOvertakingEnv", kinematics_config: dict):
-        super().__init__(env)
-        from highway_env.envs.common.observation import MultiAgentObservation
-
-        self.inner = MultiAgentObservation(env, observation_config=kinematics_config)
-        self.vehicles_count = kinematics_config["vehicles_count"]
-
-    def space(self) -> spaces.Space:
-        return observation_space(len(self.env.controlled_vehicles), self.vehicles_count)
-
-    def observe(self) -> np.ndarray:
-        return np.stack(self.inner.observe()).astype(np.float32)
-
-
-class GapKeepingMDPVehicle(MDPVehicle):
-    """An AV whose speed controller brakes, as IDM's interaction term would, when the vehicle ahead is too close.
-
-    highway-env's ``MDPVehicle`` tracks its target speed with a proportional controller and nothing else: a follower
-    whose predecessor brakes crashes unless its agent reacts within the 1 s decision period. This AV takes
-        a = min(K_P (v* - v), a_max [1 - (s*(v, Δv) / d)²]),   s* = d_0 + v t_h + v Δv / (2 √(a_max b)),
-    for the vehicle ahead in its lane and, during a lane change, in its target lane (as ``IDMVehicle.act`` looks
-    at both), with IDM's a_max, b and d_0 (``IDMVehicle``) but the paper's time headway t_h = 1.2 s (``RewardConfig``)
-    instead of IDM's 1.5 s, and without IDM's free-road term: the cap brakes inside the desired gap s*, and farther
-    out it only limits hard acceleration (it is at most a_max = 3 m/s²), so a platoon at its 40-50 m spacing keeps
-    its speed. The result is clipped at IDM's hardest braking, -6 m/s² (``IDMVehicle.ACC_MAX``), and a standing AV
-    does not reverse. (Full IDM cannot hold any gap behind a leader at the
-    follower's own target speed: its free-road term vanishes there, and the follower drops back.) With no vehicle
-    ahead nothing changes. The meta-actions stay the agent's decisions: a longitudinal safety layer (named
-    deviation, config key ``av_gap_keeping``).
-    """
-
-    COMFORT_ACC_MAX, COMFORT_ACC_MIN = IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN
-    DISTANCE_WANTED, TIME_WANTED = IDMVehicle.DISTANCE_WANTED, RewardConfig.t_h
-    desired_gap = IDMVehicle.desired_gap  # s*, with the constants above
-
-    gap_kept = False  # whether the cap lowered the acceleration since the env last reset it (once per decision)
-
-    def speed_control(self, target_speed: float) -> float:
-        chosen = acceleration = super().speed_control(target_speed)
-        for lane_index in dict.fromkeys((self.lane_index, self.target_lane_index)):
-            front, _ = self.road.neighbour_vehicles(self, lane_index)
-            if front is not None:
-                d = max(self.lane_distance_to(front), 1e-3)
-                # a <= a_max [1 - (s* / d)²]   (IDM's interaction term)
-                acceleration = min(acceleration, self.COMFORT_ACC_MAX * (1 - (self.desired_gap(self, front) / d) ** 2))
-        self.gap_kept |= acceleration < chosen
-        # brake at most ACC_MAX = 6 m/s², as IDMVehicle does, and never into reverse
-        return max(acceleration, -IDMVehicle.ACC_MAX, 0.0 if self.speed <= 0 else -np.inf)
-
-
-class PlatoonRoad(Road):
-    """highway-env's ``Road`` with its all-pairs collision check narrowed to pairs that can touch.
-
-    ``Road.step`` calls ``handle_collisions`` for every pair of vehicles; for a pair farther apart than the
-    spherical pre-check of ``RoadObject._is_colliding`` (half diagonals plus the distance the first one covers in
-    dt) that call does nothing. One numpy distance matrix finds the pairs within that reach (plus a 1 cm margin
-    for rounding), and only those are handed to highway-env, in the same order, so the result is the same
-    (tested against ``Road.step``).
-    """
-
-    def step(self, dt: float) -> None:
-        vehicles = self.vehicles
-        for vehicle in vehicles:
-            vehicle.step(dt)
-        position = np.array([v.position for v in vehicles])  # (n, 2)
-        half_diagonal = np.array([v.diagonal / 2 for v in vehicles])  # (n,)
-        travel = np.array([abs(v.speed) * dt for v in vehicles])  # (n,) of the first vehicle of a pair
-        dist = np.sqrt(((position[:, None, :] - position[None, :, :]) ** 2).sum(-1))  # (n, n)
-        near = np.triu(dist <= half_diagonal[:, None] + half_diagonal[None, :] + travel[:, None] + 0.01, k=1)
-        for i, j in zip(*np.nonzero(near)):
-            vehicles[i].handle_collisions(vehicles[j], dt)
-        for vehicle in vehicles:
-            for other in self.objects:
-                vehicle.handle_collisions(other, dt)
-
-
-def observation_space(n_agents: int, vehicles_count: int) -> spaces.Box:
-    """(n_agents, V, 5) in [-1, 1]: presence, x, y, vx, vy after highway-env's normalisation and clipping."""
-    return spaces.Box(low=-1.0, high=1.0, shape=(n_agents, vehicles_count, 5), dtype=np.float32)
 
 
 class PlatoonOvertakingEnv(AbstractEnv):
@@ -405,7 +218,7 @@ class PlatoonOvertakingEnv(AbstractEnv):
     def step(self, action):
         action = check_action(action, self.config["controlled_vehicles"])
         if self.config["safety_supervisor"]:
-            executed = self.supervise(action)  # info["action"] is what was executed
+            executed = supervise(self, action)  # info["action"] is what was executed
             self._stats["vetoes"] += int((executed != action).sum())
             action = executed
         for av in self.controlled_vehicles:
@@ -413,38 +226,6 @@ class PlatoonOvertakingEnv(AbstractEnv):
         self._decisions += 1
         obs, reward, terminated, truncated, info = super().step(tuple(int(a) for a in action))
         return obs, reward, terminated, truncated, info
-
-    SUPERVISOR_HORIZON = 1.0  # [s] how far ahead `supervise` predicts
-    SUPERVISOR_GAP = 2 * Vehicle.LENGTH  # [m] the closest centre-to-centre distance it allows in the target lane
-
-    def supervise(self, action: np.ndarray) -> np.ndarray:
-        """The lateral part of [chen2021]'s priority-based safety supervisor: AV by AV in platoon order, a lane
-        change that would bring the AV closer than SUPERVISOR_GAP to a vehicle in (or moving into) the target lane
-        within SUPERVISOR_HORIZON, all at constant speed, is replaced by IDLE, the safest action here (keeping
-        the lane). An allowed change claims its target lane for the AVs after it. (n_agents,) -> (n_agents,)"""
-        if not np.isin(action, (LANE_LEFT, LANE_RIGHT)).any():
-            return action  # most steps: nothing to check
-        vehicles = self.road.vehicles
-        x = np.array([v.position[0] for v in vehicles])
-        speed = np.array([v.speed for v in vehicles])
-        lane = np.array([v.lane_index[2] for v in vehicles])
-        target = np.array([getattr(v, "target_lane_index", v.lane_index)[2] for v in vehicles])
-        executed = action.copy()
-        for k, av in enumerate(self.controlled_vehicles):
-            i = vehicles.index(av)
-            to = lane[i] + {LANE_LEFT: -1, LANE_RIGHT: 1}.get(int(action[k]), 0)
-            if to == lane[i] or not 0 <= to < self.config["lanes_count"]:
-                continue  # not a lane change (highway-env keeps the lane at the road's edge)
-            others = np.flatnonzero(((lane == to) | (target == to)) & (np.arange(len(x)) != i))
-            # Δx(t) = Δx0 + Δv t is linear: its smallest |Δx| over [0, T] is 0 if it changes sign, else at an end
-            dx0 = x[others] - x[i]
-            dx1 = dx0 + (speed[others] - speed[i]) * self.SUPERVISOR_HORIZON
-            closest = np.where(np.sign(dx0) != np.sign(dx1), 0.0, np.minimum(np.abs(dx0), np.abs(dx1)))
-            if (closest < self.SUPERVISOR_GAP).any():
-                executed[k] = IDLE
-            else:
-                target[i] = to
-        return executed
 
     def _snapshot(self) -> dict:
         """Positions, speeds and lanes of the AVs and HDVs as arrays (the reward and metrics read these)."""
@@ -501,9 +282,6 @@ class PlatoonOvertakingEnv(AbstractEnv):
         self._state = self._snapshot()  # read once per step; _info reuses it
         self._last = self._agent_terms(self._state)
         return float(np.mean(self._last["local"]))
-
-    def _rewards(self, action) -> dict:
-        return {k: self._last[k] for k in TERMS}
 
     def _is_terminated(self) -> bool:
         return bool(self.config["terminate_on_crash"] and any(v.crashed for v in self.controlled_vehicles))
@@ -587,120 +365,6 @@ def check_action(action, n_agents: int) -> np.ndarray:
     return arr.astype(np.int64)
 
 
-def scripted_actions(env: PlatoonOvertakingEnv) -> np.ndarray:
-    """A hand-written platoon (the feasibility proof and a reference row of the comparison): 4 actions.
-
-    The leader changes lane when a slower vehicle is close ahead and the other lane is free; each follower takes
-    its predecessor's lane when that is free; speed follows the gap ahead (a follower also matches its
-    predecessor's set speed, keeping the gap inside the 36-60 m safety distance). ``env`` is the unwrapped env.
-    """
-    avs = env.controlled_vehicles
-    x = np.array([v.position[0] for v in env.road.vehicles])
-    lane = np.array([v.lane_index[2] for v in env.road.vehicles])
-    target_lane = np.array([getattr(v, "target_lane_index", v.lane_index)[2] for v in env.road.vehicles])
-    speed = np.array([v.speed for v in env.road.vehicles])
-    top = env.config["target_speeds"][-1]
-
-    def ahead(i: int, in_lane: int) -> tuple[float, float]:
-        """Gap [m] and speed of the nearest vehicle ahead of vehicle i in a lane (inf, inf if none)."""
-        dx = np.where(((lane == in_lane) | (target_lane == in_lane)) & (x > x[i]), x - x[i], np.inf)
-        j = int(np.argmin(dx))
-        return (float(dx[j]), float(speed[j])) if np.isfinite(dx[j]) else (np.inf, np.inf)
-
-    def free(i: int, in_lane: int) -> bool:
-        """No vehicle in the lane within 15 m ahead and 10 m behind, widened by the closing speed over 3 s."""
-        others = np.flatnonzero(((lane == in_lane) | (target_lane == in_lane)) & (np.arange(len(x)) != i))
-        dx, dv = x[others] - x[i], speed[others] - speed[i]
-        front, rear = (dx >= 0), (dx < 0)
-        return not ((front & (dx < 15 + 3 * np.maximum(-dv, 0))).any()
-                    or (rear & (-dx < 10 + 3 * np.maximum(dv, 0))).any())
-
-    actions = []
-    for k, av in enumerate(avs):
-        i = env.road.vehicles.index(av)
-        own, other = lane[i], 1 - lane[i]
-        gap, v_front = ahead(i, own)
-        change = None
-        if lane[i] == target_lane[i]:  # not already changing lane
-            if k == 0 and gap < 80 and v_front < top - 1 and free(i, other):
-                change = other
-            elif k > 0 and target_lane[env.road.vehicles.index(avs[k - 1])] != own and free(i, other):
-                change = other
-        if change is not None:
-            actions.append(LANE_LEFT if change < own else LANE_RIGHT)
-            continue
-        safe = env.config["reward"].t_h * speed[i] + 12.0  # [m] keep at least 1.2 s + a margin to the vehicle ahead
-        if gap < safe:
-            actions.append(SLOWER)
-        elif k == 0:
-            actions.append(FASTER if gap > safe + 20 or v_front >= speed[i] else IDLE)
-        else:
-            pred = avs[k - 1]
-            d_pred = pred.position[0] - av.position[0]
-            if d_pred > 55 and gap > safe + 10:
-                actions.append(FASTER)
-            elif d_pred < 40 or av.target_speed > pred.target_speed:
-                actions.append(SLOWER if av.target_speed >= pred.target_speed else IDLE)
-            elif av.target_speed < pred.target_speed:
-                actions.append(FASTER)
-            else:
-                actions.append(IDLE)
-    return np.array(actions, dtype=np.int64)
-
-
-# ----- hand-built scenes (tests, step 6's diagnostics) -----------------------------------------------------------
-def place(env: PlatoonOvertakingEnv, vehicle: Vehicle, x: float, lane: int, speed: float, heading: float = 0.0) -> None:
-    """Put a vehicle on lane `lane` at longitudinal x, driving straight at `speed` (kept as its target); an HDV
-    placed this way no longer changes lane."""
-    index = ("0", "1", lane)
-    vehicle.lane_index = vehicle.target_lane_index = index
-    vehicle.lane = env.road.network.get_lane(index)
-    vehicle.position = vehicle.lane.position(x, 0.0)
-    vehicle.heading, vehicle.speed, vehicle.target_speed = heading, speed, speed
-    if isinstance(vehicle, IDMVehicle):
-        vehicle.enable_lane_change = False
-
-
-def arrange(env: PlatoonOvertakingEnv, avs, hdvs) -> PlatoonOvertakingEnv:
-    """Place the AVs (leader first) and HDVs of an env that has been reset, each at (x, lane, speed); HDVs left over
-    park 5 km ahead in lane 0, and missing ones are added. The pass counts still count from the reset: call
-    ``env.mark_start()`` to count from here."""
-    for av, spec in zip(env.controlled_vehicles, avs, strict=True):
-        place(env, av, *spec)
-    while len(env.hdvs) < len(hdvs):
-        extra = IDMVehicle(env.road, [0.0, 0.0], speed=20.0)
-        env.hdvs.append(extra)
-        env.road.vehicles.append(extra)
-    for k, h in enumerate(env.hdvs):
-        place(env, h, *(hdvs[k] if k < len(hdvs) else (5000.0 + 100 * k, 0, 20.0)))
-    return env
-
-
-def hand_scene(env: PlatoonOvertakingEnv, avs, hdvs, seed: int = 0) -> PlatoonOvertakingEnv:
-    """Reset with `seed`, then `arrange` the vehicles."""
-    env.reset(seed=seed)
-    return arrange(env, avs, hdvs)
-
-
-def scene_config(preset: str | None = "default", **config) -> dict:
-    """The env keys of the named scene ``preset`` ("default" or "paper", see ``SCENES``; None: none, make_env's own
-    defaults) with ``config`` on top; a "reward" dict merges field by field into the scene's. A fresh dict."""
-    if preset is None:
-        base = {}
-    elif isinstance(preset, str) and preset in SCENES:
-        base = SCENES[preset]
-    else:
-        raise ValueError(f"unknown preset {preset!r}; valid presets: {', '.join(map(repr, SCENES))}, "
-                         "or None for make_env's own defaults (the paper's scene)")
-    scene = copy.deepcopy(base)
-    for key, value in config.items():
-        if key == "reward" and isinstance(value, dict) and isinstance(scene.get("reward"), dict):
-            scene["reward"] = {**scene["reward"], **value}
-        else:
-            scene[key] = value
-    return scene
-
-
 def make_env(density: str = "low", render_mode: str | None = None, **config) -> PlatoonOvertakingEnv:
     """The short way: ``make_env("middle", fast_observation=False)``; keys are those of ``default_config``.
     With render_mode "rgb_array" pygame draws offscreen; SDL's offscreen video driver (unless one is set) keeps it from
@@ -719,19 +383,49 @@ def register() -> None:
 register()
 
 
-def record_frames(env: PlatoonOvertakingEnv, policy=scripted_actions, steps: int = 100, every: int = 10,
+class Step(NamedTuple):
+    """One decision of an episode: what the platoon saw, did and got (`env.step`'s values)."""
+
+    obs: np.ndarray        # (n_agents, V, 5) before the step
+    action: np.ndarray     # (n_agents,) the policy's actions
+    reward: float
+    next_obs: np.ndarray   # (n_agents, V, 5) after it
+    terminated: bool
+    truncated: bool
+    info: dict
+
+
+def rollout(env: PlatoonOvertakingEnv, policy, seed: int | None, max_steps: int | None = None):
+    """One episode of ``policy(env, obs) -> actions`` from ``env.reset(seed=seed)``, step by step: yields a `Step`
+    per decision until the episode ends (a crash or the time limit) or after `max_steps` steps."""
+    obs, _ = env.reset(seed=None if seed is None else int(seed))
+    steps = 0
+    while True:
+        action = policy(env, obs)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        steps += 1
+        yield Step(obs, action, reward, next_obs, terminated, truncated, info)
+        if terminated or truncated or steps == max_steps:
+            return
+        obs = next_obs
+
+
+def record_frames(env: PlatoonOvertakingEnv, policy, steps: int = 100, every: int = 10,
                   seed: int | None = None) -> list[np.ndarray]:
-    """Drive one episode with ``policy(env) -> actions`` and keep every ``every``-th rendered frame (H, W, 3)."""
+    """Drive one episode of at most `steps` decisions with ``policy(env, obs) -> actions`` and keep the frame
+    (H, W, 3) at the reset, after every ``every``-th decision and at the episode's end."""
     if env.render_mode != "rgb_array":
         raise ValueError(f"record_frames needs an env made with render_mode='rgb_array', got {env.render_mode!r}")
-    env.reset(seed=seed)
-    frames = [env.render()]
-    for t in range(1, steps + 1):
-        _, _, terminated, truncated, _ = env.step(policy(env))
-        if t % every == 0 or terminated or truncated:
+    frames = []
+
+    def watched(env, obs):
+        if not frames:
+            frames.append(env.render())  # the scene at the reset, before the first decision
+        return policy(env, obs)
+
+    for t, step in enumerate(rollout(env, watched, seed, max_steps=steps), 1):
+        if t % every == 0 or step.terminated or step.truncated:
             frames.append(env.render())
-        if terminated or truncated:
-            break
     return frames
 
 

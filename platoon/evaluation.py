@@ -1,24 +1,28 @@
 """Step 5, its yardstick: greedy evaluation, the reference platoons, and which env seeds are which (paper §4).
 
 A policy is any ``policy(env, obs) -> actions`` with obs (n_agents, V, 5) and actions (n_agents,) int. `play`
-drives it greedily, one episode per env seed, and records each episode's metrics; `evaluate` averages them.
+drives it greedily, one episode per env seed (`env.rollout`), and records each episode's metrics; `evaluate`
+averages them.
 A learner is read against trivial platoons of its own scene: every constant platoon (every AV one meta-action,
-every step), uniform random actions, the scripted platoon (`platoon.env.scripted_actions`) and an open-loop
+every step), uniform random actions, the scripted platoon (`platoon.scripted.scripted_actions`) and an open-loop
 two-phase plan. The paper reports only training rewards; these references are ours.
 
 Env seeds, one definition for every step:
     10^6 + 10^4 s + e          training episode e of training seed s (`training_seeds`)
     10^6 + 10^4 s + 5000 + k   demonstration episode k of seed s (DQfD, step 5b; `demo_seeds`)
     100-104                    the periodic evaluation during training (Fig. 4; `PERIODIC_EVAL_SEEDS`)
-    200-219                    held-out scenes: the final evaluation of every run (`HELD_OUT_SEEDS`)
-Training never sees an evaluation seed; the held-out scenes are seen by no choice made during training.
+    200-219                    held-out scenes of the screens and the records (`HELD_OUT_SEEDS`, a sweep's default)
+    300-349                    held-out scenes of the confirmations (`compare.CONFIRMATION_SCENES`), seen by no choice
+Training never sees an evaluation seed; a run is evaluated once trained on its own held-out scenes (`sweep.Run`).
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from platoon.env import ACTIONS, DEFAULT_ENV_CONFIG, make_env, scripted_actions
+from platoon.env import ACTIONS, make_env, rollout
+from platoon.scenes import DEFAULT_ENV_CONFIG
+from platoon.scripted import scripted_policy
 
 TRAIN_SEED_BASE = 1_000_000
 DEMO_SEED_OFFSET = 5_000
@@ -55,10 +59,6 @@ def greedy_policy(q_net: torch.nn.Module):
 def random_policy(seed: int = 0):
     rng = np.random.default_rng(seed)
     return lambda env, obs: rng.integers(0, len(ACTIONS), len(obs))
-
-
-def scripted_policy(env, obs):
-    return scripted_actions(env)
 
 
 def constant_policy(action: int | str):
@@ -99,13 +99,8 @@ def play(policy, density: str, seeds, env_config: dict | None = None) -> list[di
     env = make_env(density, **(DEFAULT_ENV_CONFIG if env_config is None else env_config))
     rows = []
     for seed in seeds:
-        obs, info = env.reset(seed=int(seed))
-        ret, steps = 0.0, 0
-        while True:
-            obs, reward, terminated, truncated, info = env.step(policy(env, obs))
-            ret, steps = ret + reward, steps + 1
-            if terminated or truncated:
-                break
+        episode = list(rollout(env, policy, seed))
+        ret, steps, info, obs = sum(s.reward for s in episode), len(episode), episode[-1].info, episode[-1].next_obs
         rows.append({"seed": int(seed), "return": ret, "crashed": info["crashed"], "steps": steps,
                      "hdvs_to_pass": info["hdvs_to_pass"], "overtakes": info["overtakes"],
                      "own_lane_to_pass": info["own_lane_to_pass"], "own_lane_overtakes": info["own_lane_overtakes"],
@@ -116,6 +111,9 @@ def play(policy, density: str, seeds, env_config: dict | None = None) -> list[di
     return rows
 
 
+# The table headings of the pass counts, named for what they count (`summarise_episodes`)
+LABELS = {"overtake_rate": "passed-all rate (any lane)", "mean_overtakes": "HDVs passed (any lane)",
+          "own_lane_overtake_rate": "own-lane overtake rate", "mean_own_lane_overtakes": "own-lane overtakes"}
 EVAL_METRICS = ("mean_return", "collision_rate", "overtake_rate", "mean_overtakes", "own_lane_overtake_rate",
                 "mean_own_lane_overtakes", "cohesion", "mean_speed", "headway_violations", "mean_vetoes",
                 "mean_gap_keeping")  # the means `evaluate` reports

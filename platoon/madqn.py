@@ -23,20 +23,22 @@ import copy
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields as dataclass_fields
+from dataclasses import asdict, dataclass, field
+from dataclasses import fields as dataclass_fields
 
 import numpy as np
 import torch
-from tqdm import tqdm
 import torch.nn.functional as F
 from torch import nn
+from tqdm import tqdm
 
-from platoon import dqfd, runs
-from platoon.env import ACTIONS, DEFAULT_ENV_CONFIG, make_env
+from platoon import dqfd, runs, settings
+from platoon.env import ACTIONS, make_env
 from platoon.evaluation import (PERIODIC_EVAL_SEEDS, TRAIN_SEED_BASE, evaluate, greedy_policy, q_diagnostics,
                                 training_seeds)
 from platoon.noisy import NoisyLinear, mean_abs_sigma, reset_noise
 from platoon.replay import ReplayBuffer
+from platoon.scenes import DEFAULT_ENV_CONFIG
 
 ALGOS = ("noisynet", "madqn")
 @dataclass
@@ -96,7 +98,7 @@ class TrainConfig:
     choice; DQfD: prioritised replay with a bonus for demonstrations]."""
 
     def __post_init__(self):
-        runs.check_config(self, ALGOS)  # every field's type, finiteness and range; ValueError in one line
+        settings.check_config(self, ALGOS)  # every field's type, finiteness and range; ValueError in one line
 
     @classmethod
     def from_dict(cls, values: dict) -> "TrainConfig":
@@ -110,7 +112,7 @@ class TrainConfig:
     @classmethod
     def from_saved(cls, values: dict) -> "TrainConfig":
         """The config of a config.json or checkpoint, also one written by older code (`platoon.runs`)."""
-        return cls.from_dict(runs.with_defaults(values, asdict(cls())))
+        return cls.from_dict(settings.with_defaults(values, asdict(cls())))
 
 
 # ----- the Q-network of Fig. 3 --------------------------------------------------------------------------------
@@ -224,12 +226,25 @@ def learn(q_net: QNetwork, target_net: QNetwork, optimizer: torch.optim.Optimize
     return loss.detach().item()
 
 
+def episode_row(q_net, config: TrainConfig, episode: int, seen: np.ndarray, probe: torch.Generator, ret: float,
+                local: np.ndarray, info: dict, losses: list[float]) -> dict:
+    """A training episode's row of episodes.csv (without its steps and wall time): its return, each AV's mean local
+    reward `local` (n_agents,), the last info's metrics, the mean loss, the exploration (NoisyNet: mean |σ|; MADQN:
+    ε), and the Q-values of the states it saw, `seen` (steps * n_agents, V, 5), read once at its end by the network
+    it ended with (`q_diagnostics`)."""
+    gaps, spreads = q_diagnostics(q_net, seen, probe)  # (steps * n_agents,) each
+    return {"episode": episode, "return": ret, **{f"r_av{i}": float(r) for i, r in enumerate(local)},
+            "crashed": int(info["crashed"]), "overtakes": info["overtakes"], "mean_speed": info["mean_speed"],
+            "cohesion": info["cohesion"], "mean_loss": float(np.mean(losses)) if losses else np.nan,
+            "exploration": mean_abs_sigma(q_net) if q_net.noisy else epsilon(config, episode - 1),
+            "action_gap": float(np.median(gaps)), "q_noise": float(np.mean(spreads))}
+
+
 # ----- the training loop (Alg. 1) ----------------------------------------------------------------------------
 def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None = None, progress: bool = True) -> dict:
     """Run Alg. 1 for ``config.episodes`` episodes, resuming from ``out_dir/checkpoint.pt`` if there is one (with
     ``out_dir`` None nothing is written; else one process at a time writes it, `runs.RunLock`) -> {"config",
-    "episodes" (rows), "evals" (rows), "q_net", "out_dir", "seconds" (this call's wall time per part:
-    demonstrations, pretrain, act, env, learn, diagnostics, evaluate)}."""
+    "episodes" (rows), "evals" (rows), "q_net", "out_dir"}."""
     config = config or TrainConfig()
     torch.set_num_threads(config.torch_threads)
     out = runs.writable_folder(out_dir) if out_dir is not None else None
@@ -245,8 +260,6 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
     probe = torch.Generator().manual_seed(TRAIN_SEED_BASE + config.seed)  # q_diagnostics' samples: ξ stays as it was
     demos = dqfd.empty_buffer(config, env) if config.demo_episodes else None  # D_E, filled below or by the resume
     counters, episodes_log, evals_log = {"episode": 0, "step": 0, "gradient_steps": 0}, [], []
-    seconds = dict.fromkeys(("demonstrations", "pretrain", "act", "env", "learn", "diagnostics", "evaluate"), 0.0)
-    clock = time.perf_counter
     ckpt, fields = out / "checkpoint.pt" if out else None, runs.episode_fields(n_agents)
     parts = lambda: {"q_net": q_net, "target_net": target_net, "optimizer": optimizer, "replay": replay,  # noqa: E731
                      "rng": rng, "noise": noise, "probe": probe, "demos": demos}  # what a checkpoint restores
@@ -254,18 +267,15 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
         if ckpt and ckpt.exists():  # resume; a checkpoint of other settings is refused before anything is written
             counters, episodes_log, evals_log = runs.resume(ckpt, config, parts(), TrainConfig.from_saved)
         elif demos is not None:  # DQfD (step 5b): the demonstrations, then pre-training on them alone
-            t0 = clock()
             dqfd.fill_demonstrations(demos, config, make_env(config.density, **config.env_config))  # an env of its own
-            seconds["demonstrations"] = clock() - t0
             step = lambda batch, is_demo: learn(q_net, target_net, optimizer, batch, config, noise, is_demo)  # noqa: E731
             dqfd.pretrain(demos, config, step, lambda: update_target(q_net, target_net), progress)
-            seconds["pretrain"] = clock() - t0 - seconds["demonstrations"]
             if out:  # the network imitation alone gives, before any RL
                 runs.write_atomically(out / "pretrained.pt", {"config": asdict(config), "q_net": q_net.state_dict()})
         if out:
             runs.start_logs(out, asdict(config), fields, episodes_log, evals_log)
         seeds = training_seeds(config.seed, config.episodes)
-        wall0 = clock() - (episodes_log[-1]["wall_s"] if episodes_log else 0.0)
+        wall0 = time.perf_counter() - (episodes_log[-1]["wall_s"] if episodes_log else 0.0)
         bar = tqdm(total=config.episodes, initial=counters["episode"], disable=not progress, desc=config.algo,
                    unit="ep", file=sys.stderr)
         while counters["episode"] < config.episodes:  # line 2: for each episode
@@ -273,12 +283,8 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
             ret, local, losses, steps, seen = 0.0, np.zeros(n_agents), [], 0, []
             while True:  # line 4: for each step
                 seen.append(obs)
-                t0 = clock()
                 action = act(q_net, obs, config, counters["episode"], rng, noise)  # lines 6-7
-                t1 = clock()
                 next_obs, reward, terminated, truncated, info = env.step(action)  # line 8
-                t2 = clock()
-                seconds["act"], seconds["env"] = seconds["act"] + t1 - t0, seconds["env"] + t2 - t1
                 # line 9: the n agents' transitions (the actions the env executed); a crash ends the episode for all,
                 # truncation is not terminal
                 replay.push(obs, np.asarray(info["action"]), np.asarray(info["agents_rewards"], dtype=np.float32),
@@ -286,36 +292,22 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
                 obs, ret, local = next_obs, ret + reward, local + info["agents_rewards"]
                 counters["step"], steps = counters["step"] + 1, steps + 1
                 if counters["step"] > config.warmup_steps and len(replay) >= config.batch_size:  # lines 10-20
-                    if demos is None:
-                        batch, is_demo = replay.sample(config.batch_size).as_tensors(), None
-                    else:
-                        batch, is_demo = dqfd.mixed_batch(replay, demos, config)
+                    batch, is_demo = ((replay.sample(config.batch_size).as_tensors(), None) if demos is None
+                                      else dqfd.mixed_batch(replay, demos, config))
                     losses.append(learn(q_net, target_net, optimizer, batch, config, noise, is_demo))
                     counters["gradient_steps"] += 1
-                    seconds["learn"] += clock() - t2
                 if counters["step"] % config.target_period == 0:  # lines 21-23: ζ⁻ <- ζ every N⁻ steps
                     update_target(q_net, target_net)
                 if terminated or truncated:
                     break
             counters["episode"] += 1
-            t0 = clock()  # the episode's Q-values, read once at its end by the network it ended with
-            gaps, spreads = q_diagnostics(q_net, np.concatenate(seen), probe)  # (steps * n_agents,) each
-            seconds["diagnostics"] += clock() - t0
-            row = {"episode": counters["episode"], "return": ret,
-                   **{f"r_av{i}": local[i] / steps for i in range(n_agents)},
-                   "crashed": int(info["crashed"]), "overtakes": info["overtakes"], "mean_speed": info["mean_speed"],
-                   "cohesion": info["cohesion"], "steps": steps,
-                   "mean_loss": float(np.mean(losses)) if losses else np.nan,
-                   "exploration": mean_abs_sigma(q_net) if q_net.noisy else epsilon(config, counters["episode"] - 1),
-                   "action_gap": float(np.median(gaps)), "q_noise": float(np.mean(spreads)),
-                   "wall_s": round(clock() - wall0, 3)}
+            row = episode_row(q_net, config, counters["episode"], np.concatenate(seen), probe, ret, local / steps, info,
+                              losses) | {"steps": steps, "wall_s": round(time.perf_counter() - wall0, 3)}
             episodes_log.append(row)
             if out:
                 runs.append_row(out / "episodes.csv", fields, row)
             if config.eval_every and counters["episode"] % config.eval_every == 0:
-                t0 = clock()
                 metrics = evaluate(greedy_policy(q_net), config.density, config.eval_seeds, config.env_config)
-                seconds["evaluate"] += clock() - t0
                 eval_row = {"episode": counters["episode"], "step": counters["step"],
                             **{k: metrics[k] for k in runs.EVAL_FIELDS[2:]}}
                 evals_log.append(eval_row)
@@ -326,5 +318,4 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
             bar.update(1)
             bar.set_postfix(ret=f"{ret:.0f}", crashes=sum(r["crashed"] for r in episodes_log))
         bar.close()
-        return {"config": config, "episodes": episodes_log, "evals": evals_log, "q_net": q_net, "out_dir": out,
-                "seconds": seconds}
+        return {"config": config, "episodes": episodes_log, "evals": evals_log, "q_net": q_net, "out_dir": out}

@@ -19,7 +19,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from platoon.env import ACTIONS, PlatoonOvertakingEnv, make_env, scene_config
+from platoon.env import ACTIONS, PlatoonOvertakingEnv, make_env
+from platoon.scenes import scene_config
 
 
 class PlatoonParallelEnv(ParallelEnv):

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_madqn import one_line_error as one_line  # exit 2, one line on stderr, no traceback
 
 from platoon.__main__ import main
 from platoon.madqn import TrainConfig, train
-from platoon.runs import merge
-from test_madqn import one_line_error as one_line  # exit 2, one line on stderr, no traceback
+from platoon.settings import merge
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(demo_episodes=0, episodes=2, warmup_steps=5, batch_size=8, eval_every=0, checkpoint_every=1,
@@ -160,11 +160,11 @@ def test_a_damaged_checkpoint_is_refused_in_one_line_before_anything_is_written(
 def study_copy(finished_run: Path, tmp_path: Path) -> tuple[Path, list[str]]:
     """A study folder whose cell `c` holds one finished tiny run (a config.json a plan accepts), and the report's
     command line for it."""
-    from platoon import study
+    from platoon import sweep
 
     out = tmp_path / "study"
-    (run,) = study.plan({"low-noisynet-c": {"density": "low", "algo": "noisynet"}}, [0], out, TINY)
-    study.sweep([run], workers=1, progress=False)
+    (run,) = sweep.plan({"low-noisynet-c": {"density": "low", "algo": "noisynet"}}, [0], out, TINY)
+    sweep.sweep([run], workers=1, progress=False)
     return run.folder, ["study", "--report", "--cells", "c", "--seeds", "0", "--out", str(out), "--episodes",
                         str(TINY["episodes"]), "--set", *TINY_SET]
 
@@ -173,10 +173,10 @@ def test_crafted_run_files_read_by_a_report_are_one_line_naming_the_file(finishe
                                                                          monkeypatch):
     """config.json that is not JSON, final_eval.json without a finite mean return or with a damaged per-episode
     list, references.json of the wrong shape, a network.pt that asks for code: one line naming the file."""
-    from platoon import study
+    from platoon import study_cells
 
     monkeypatch.chdir(tmp_path)  # where the planted command would touch its file
-    monkeypatch.setitem(study.STUDY_CELLS, "c", {})  # the report's cell, a tiny run of the defaults
+    monkeypatch.setitem(study_cells.STUDY_CELLS, "c", {})  # the report's cell, a tiny run of the defaults
     folder, report = study_copy(finished_run, tmp_path)
     pristine = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
     cases = [("config.json", b"{not json", "cannot be read as JSON"),
@@ -204,13 +204,13 @@ class Payload:
 
 
 def test_a_crafted_references_file_is_one_line(tmp_path, capsys):
-    from platoon import study
+    from platoon import learned, runs
 
     (tmp_path / "references.json").write_text(json.dumps({"low": {"scene": [], "policies": {"scripted": 3}}}))
-    with pytest.raises(study.RunFileError, match="references.json"):
-        study.read_references(tmp_path)
-    with pytest.raises(study.RunFileError, match="references.json"):
-        study.references({"low": {"density": "low", "env_config": {"duration": 3}}}, tmp_path, seeds=(200,),
+    with pytest.raises(runs.RunFileError, match="references.json"):
+        learned.read_references(tmp_path)
+    with pytest.raises(runs.RunFileError, match="references.json"):
+        learned.references({"low": {"density": "low", "env_config": {"duration": 3}}}, tmp_path, seeds=(200,),
                          workers=1, progress=False)
 
 
@@ -394,10 +394,10 @@ def test_a_report_with_fewer_runs_than_the_one_there_writes_nothing_unless_force
 
 
 def test_a_study_with_retired_cells_trains_the_others_and_names_the_retired_in_one_line(tmp_path, capsys):
-    from platoon import study
+    from platoon import settings, study_cells
 
     retired = "default+double"
-    assert study.removed_variants(study.STUDY_CELLS[retired])
+    assert settings.removed_variants(study_cells.STUDY_CELLS[retired])
     code = main(["study", "--cells", f"{retired},today", "--seeds", "0", "--episodes", "1", "--workers", "1",
                  "--out", str(tmp_path), "--set", *TINY_SET])
     out = capsys.readouterr().out

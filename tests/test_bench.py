@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from platoon import bench, madqn
-from platoon.bench import IdentityNoisyLinear, bench_noise, format_table, time_acting, time_noise
+from platoon.bench import IdentityNoisyLinear, bench_noise, time_acting
+from platoon.bench_noise import format_table, time_noise
 from platoon.noisy import NoisyLinear, reset_noise
 
 ROOT = Path(__file__).resolve().parents[1]

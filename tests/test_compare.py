@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from platoon import compare, study
-from platoon.env import DEFAULT_ENV_CONFIG
-from platoon.runs import PRESETS
+from platoon import compare, evaluation, figures, learned, stats, study, sweep, tables
+from platoon.scenes import DEFAULT_ENV_CONFIG
+from platoon.settings import PRESETS
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(demo_episodes=20, demo_pretrain_steps=2,
@@ -78,10 +78,10 @@ def test_comparison_rejects_bad_input_and_writes_nothing(tmp_path, kwargs, match
 
 
 def test_interval_edges_are_the_papers_40_episode_intervals():
-    assert compare.interval_edges(200) == [(1, 40), (41, 80), (81, 120), (121, 160), (161, 200)]
-    assert compare.interval_edges(10) == [(1, 2), (3, 4), (5, 6), (7, 8), (9, 10)]
+    assert tables.interval_edges(200) == [(1, 40), (41, 80), (81, 120), (121, 160), (161, 200)]
+    assert tables.interval_edges(10) == [(1, 2), (3, 4), (5, 6), (7, 8), (9, 10)]
     with pytest.raises(ValueError, match="equal intervals"):
-        compare.interval_edges(12)
+        tables.interval_edges(12)
 
 
 def test_interval_returns_by_hand(tmp_path):
@@ -97,19 +97,19 @@ def test_interval_returns_by_hand(tmp_path):
         w = csv.DictWriter(f, ["episode", "mean_return"])
         w.writeheader()
         w.writerows({"episode": e, "mean_return": 5.0 * e} for e in range(2, 11, 2))
-    assert compare.interval_returns(run).tolist() == [1.5, 3.5, 5.5, 7.5, 9.5]
-    assert compare.interval_returns(run, "eval").tolist() == [10.0, 20.0, 30.0, 40.0, 50.0]
+    assert tables.interval_returns(run).tolist() == [1.5, 3.5, 5.5, 7.5, 9.5]
+    assert tables.interval_returns(run, "eval").tolist() == [10.0, 20.0, 30.0, 40.0, 50.0]
 
 
 def test_statistics_by_hand():
-    d, lo, hi = compare.welch_interval([1.0, 2.0, 3.0], [0.0, 0.0, 6.0])
+    d, lo, hi = stats.welch_interval([1.0, 2.0, 3.0], [0.0, 0.0, 6.0])
     assert d == pytest.approx(0.0) and lo < 0 < hi
     # Welch by hand: variances of the means 1/3 each, se √(2/3), (2/3)² / (2 (1/3)² / 2) = 4 degrees of freedom,
     # t(0.975, 4) = 2.7764
-    d, lo, hi = compare.welch_interval([10.0, 11.0, 12.0], [0.0, 1.0, 2.0])
+    d, lo, hi = stats.welch_interval([10.0, 11.0, 12.0], [0.0, 1.0, 2.0])
     half = 2.7764 * (2 / 3) ** 0.5
     assert (d, lo, hi) == pytest.approx((10.0, 10.0 - half, 10.0 + half), abs=1e-3)
-    s = compare.rliable_scores([1.0, 2.0, 3.0, 10.0], [0.0, 0.0, 5.0, 5.0], reps=200)
+    s = tables.rliable_scores([1.0, 2.0, 3.0, 10.0], [0.0, 0.0, 5.0, 5.0], reps=200)
     assert s["iqm_x"] == pytest.approx(2.5)  # the middle half of 1, 2, 3, 10
     assert s["iqm_y"] == pytest.approx(2.5)  # the middle half of 0, 0, 5, 5
     # P(X > Y) + P(X = Y) / 2 over the 16 pairs: 1 beats 2 of y, 2 and 3 beat 2 each, 10 beats all 4 -> 10/16
@@ -119,7 +119,7 @@ def test_statistics_by_hand():
     np.random.seed(1)
     np.random.random(7)
     before = np.random.get_state()[1].copy()
-    again = compare.rliable_scores([1.0, 2.0, 3.0, 10.0], [0.0, 0.0, 5.0, 5.0], reps=200)
+    again = tables.rliable_scores([1.0, 2.0, 3.0, 10.0], [0.0, 0.0, 5.0, 5.0], reps=200)
     assert again == s and (np.random.get_state()[1] == before).all()
 
 
@@ -130,16 +130,16 @@ def test_best_run_prefers_own_lane_overtakes_then_full_passes_then_no_collisions
         run.folder.mkdir(parents=True)
         (run.folder / "final_eval.json").write_text(json.dumps({"mean_own_lane_overtakes": own, "overtake_rate": ovt,
                                                                 "collision_rate": coll, "mean_return": ret}))
-    assert compare.best_run(runs) == runs[3]
+    assert figures.best_run(runs) == runs[3]
     (runs[4].folder / "final_eval.json").write_text(json.dumps({"mean_own_lane_overtakes": 0.2, "overtake_rate": 0.0,
                                                                 "collision_rate": 0.5, "mean_return": 0.0}))
-    assert compare.best_run(runs) == runs[4]
+    assert figures.best_run(runs) == runs[4]
 
 
 def test_verdict_table_formats_each_row():
     row = {"density": "low", "score": "s", "seeds": (5, 5), "noisynet": 10.0, "madqn": 5.0, "iqm_x": 10.0,
            "iqm_x_ci": (9.0, 11.0), "iqm_y": 5.0, "iqm_y_ci": (4.0, 6.0), "poi": 0.9, "poi_ci": (0.7, 1.0)}
-    lines = compare.format_verdicts([row | {"diff": 5.0, "diff_ci": (1.0, 9.0), "verdict": "v", "compares": "c"},
+    lines = tables.format_verdicts([row | {"diff": 5.0, "diff_ci": (1.0, 9.0), "verdict": "v", "compares": "c"},
                                      row | {"diff": 5.0, "diff_ci": (1.0, 9.0), "verdict": "v"}]).splitlines()[2:]
     assert "+5 [+1, +9]" in lines[0] and "0.90 [0.70, 1.00]" in lines[0] and lines[0].endswith("| v | c |")
     assert lines[1].endswith("| v | untested |")
@@ -164,16 +164,16 @@ def test_verdict_names_the_winner_only_when_the_ci_of_the_difference_excludes_ze
                                   {"episodes": 5})
         write(runs[:3], noisynet)
         write(runs[3:], [0.0, 1.0, 2.0])
-        rows = compare.verdicts(runs, reps=200)
+        rows = tables.verdicts(runs, reps=200)
         assert [r["score"] for r in rows] == ["last-interval training return", "held-out evaluation return"]
         assert {r["verdict"] for r in rows} == {verdict}, name
         assert rows[1]["diff"] == pytest.approx(np.mean(noisynet) - 1.0)
     one = compare.comparison("default", ("low",), ("noisynet", "madqn"), [0], tmp_path / "d", {"episodes": 5})
     write(one[:1], [10.0])
     write(one[1:], [0.0])
-    rows = compare.verdicts(one, reps=200)  # one seed each: no interval, so no verdict however large the gap
+    rows = tables.verdicts(one, reps=200)  # one seed each: no interval, so no verdict however large the gap
     assert {r["verdict"] for r in rows} == {"undecided (1 seed)"}
-    assert "+10 [1 seed: no interval]" in compare.format_verdicts(rows)
+    assert "+10 [1 seed: no interval]" in tables.format_verdicts(rows)
 
 
 def test_metrics_table_shows_the_mean_alone_for_one_seed_and_the_t_interval_for_two(tmp_path):
@@ -182,10 +182,10 @@ def test_metrics_table_shows_the_mean_alone_for_one_seed_and_the_t_interval_for_
     for run, value in zip(runs, (10.0, 14.0)):
         run.folder.mkdir(parents=True)
         for name in ("final_eval.json", "untrained_eval.json"):
-            (run.folder / name).write_text(json.dumps({k: value for k in compare.METRICS}))
-    one = compare.format_metrics(runs[:1], {}).splitlines()[2]
+            (run.folder / name).write_text(json.dumps({k: value for k in evaluation.EVAL_METRICS}))
+    one = tables.format_metrics(runs[:1], {}).splitlines()[2]
     assert one.startswith("| low | NoisyNet-MADQN | 1 | 10 | 10.00 |") and "nan" not in one
-    two = compare.format_metrics(runs, {}).splitlines()[2]
+    two = tables.format_metrics(runs, {}).splitlines()[2]
     assert two.startswith("| low | NoisyNet-MADQN | 2 | 12 [-13, 37] | 12.00 [-13.41, 37.41] |"), two
 
 
@@ -194,8 +194,8 @@ def tiny(tmp_path_factory):
     """A real tiny comparison: low density, both algorithms, 2 seeds, 5 episodes of 4 decisions."""
     out = tmp_path_factory.mktemp("compare")
     runs = compare.comparison("default", ("low",), ("noisynet", "madqn"), [0, 1], out / "results", TINY,
-                              scenes=study.HELD_OUT_SEEDS)
-    study.sweep(runs, workers=2, progress=False)
+                              scenes=evaluation.HELD_OUT_SEEDS)
+    sweep.sweep(runs, workers=2, progress=False)
     return runs, out
 
 
@@ -218,8 +218,8 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
             with open(run.folder / "episodes.csv", newline="") as f:
                 first.append(float(next(csv.DictReader(f))["return"]))  # interval 1 = episode 1
         mean = np.mean(first)
-        row = next(line for line in text.splitlines() if line.startswith(f"| low | {compare.ALGO_NAMES[algo]} | 2 | "))
-        assert row.startswith(f"| low | {compare.ALGO_NAMES[algo]} | 2 | {mean:.0f} [")
+        row = next(line for line in text.splitlines() if line.startswith(f"| low | {tables.ALGO_NAMES[algo]} | 2 | "))
+        assert row.startswith(f"| low | {tables.ALGO_NAMES[algo]} | 2 | {mean:.0f} [")
         assert row.endswith({"noisynet": "| 52.51 |", "madqn": "| 33.48 |"}[algo])  # the paper's last interval
     last = {}
     for algo in ("noisynet", "madqn"):
@@ -242,7 +242,7 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
                                                                           for e in evals]))
         row = next(line for line in metrics.splitlines()[metrics.splitlines().index(
             next(x for x in metrics.splitlines() if x.startswith("| density | policy | seeds | return |"))):]
-            if line.startswith(f"| low | {compare.ALGO_NAMES[algo]} | 2 |"))
+            if line.startswith(f"| low | {tables.ALGO_NAMES[algo]} | 2 |"))
         assert row.split(" | ")[4] == f"{on:.2f}" and row.split(" | ")[7] == f"{off:.0f}", row
     assert "low/unshielded" in json.loads((out / "results" / "references.json").read_text())
     # the learned test per algorithm, against the runs' own untrained networks (untrained_eval.json, by hand)
@@ -251,7 +251,7 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
     for algo in ("noisynet", "madqn"):
         group = [r for r in runs if r.config.algo == algo]
         untrained = np.mean([json.loads((r.folder / "untrained_eval.json").read_text())["mean_return"] for r in group])
-        assert f"| low / {compare.ALGO_NAMES[algo]} | 2 | " in verdict
+        assert f"| low / {tables.ALGO_NAMES[algo]} | 2 | " in verdict
         assert f"| {best} ({refs[best]['mean_return']:.1f}) | {untrained:.1f} |" in verdict
     assert verdict.count("two non-learners") + verdict.count("two learners") + verdict.count("and a non-learner") == 2
     # Table 2's reference row: the best constant platoon on the runs' training env seeds (references_training.json)
@@ -268,13 +268,13 @@ def test_the_metrics_figure_marks_each_learners_untrained_and_pre_trained_networ
     runs, _ = tiny
     drawn = []
     monkeypatch.setattr(plt, "close", drawn.append)  # keep the figure to read its points
-    compare.plot_metrics(runs, {}, tmp_path / "metrics.png")
-    ax = drawn[0].axes[compare.METRICS.index("mean_return")]
+    figures.plot_metrics(runs, {}, tmp_path / "metrics.png")
+    ax = drawn[0].axes[evaluation.EVAL_METRICS.index("mean_return")]
     points = {c.get_label(): c.get_offsets()[0] for c in ax.collections if not c.get_label().startswith("_")}
     for algo in ("noisynet", "madqn"):
         group = [r for r in runs if r.config.algo == algo]
-        for label, name in ((f"untrained {compare.ALGO_NAMES[algo]} (mean)", "untrained_eval.json"),
-                            (f"{compare.ALGO_NAMES[algo]} after pre-training (mean)", "pretrained_eval.json")):
+        for label, name in ((f"untrained {tables.ALGO_NAMES[algo]} (mean)", "untrained_eval.json"),
+                            (f"{tables.ALGO_NAMES[algo]} after pre-training (mean)", "pretrained_eval.json")):
             expected = np.mean([json.loads((r.folder / name).read_text())["mean_return"] for r in group])
             assert points[label][1] == pytest.approx(expected), label
 
@@ -329,7 +329,7 @@ def test_compare_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_resul
     for seed in (0, 1):
         a, b = (json.loads((tmp_path / w / "results" / "low" / "madqn" / f"seed{seed}" / "final_eval.json").read_text())
                 for w in ("whole", "cut"))
-        assert json.dumps({k: a[k] for k in compare.METRICS}) == json.dumps({k: b[k] for k in compare.METRICS})
+        assert json.dumps({k: a[k] for k in evaluation.EVAL_METRICS}) == json.dumps({k: b[k] for k in evaluation.EVAL_METRICS})
     assert (tmp_path / "whole" / "figures" / "table2.md").read_text() == \
         (tmp_path / "cut" / "figures" / "table2.md").read_text()
 
@@ -357,10 +357,10 @@ def test_target_table_has_one_row_per_density_and_algorithm_with_its_own_referen
         (run.folder / "final_eval.json").write_text(json.dumps({
             "mean_return": ret, "collision_rate": 0.0, "own_lane_overtake_rate": 0.6, "cohesion": 0.6,
             "train_wall_s": 100.0 + run.seed}))
-    refs = {d: {p: {"mean_return": 0.0} for p in study.REFERENCE_POLICIES} for d in ("low", "high")}
+    refs = {d: {p: {"mean_return": 0.0} for p in evaluation.REFERENCE_POLICIES} for d in ("low", "high")}
     for d, scripted in (("low", 200.0), ("high", 120.0)):
         refs[d]["constant:IDLE"]["mean_return"], refs[d]["scripted"]["mean_return"] = 150.0, scripted
-    lines = compare.format_target(runs, refs).splitlines()[2:]
+    lines = tables.format_target(runs, refs).splitlines()[2:]
     assert lines == ["| low / NoisyNet-MADQN | 3 | +40.0 yes | 0.00 yes | 0.60 yes | 0.60 yes | 0.95 yes | +190.0 yes "
                      "| 102 yes | 7 of 7 |",
                      "| high / NoisyNet-MADQN | 3 | -40.0 no | 0.00 yes | 0.60 yes | 0.60 yes | 0.92 yes | +110.0 yes "
@@ -372,9 +372,9 @@ def test_training_reference_returns_are_the_constant_platoon_on_the_training_see
     from platoon.evaluation import play, reference_policy, training_seeds
 
     runs, out = tiny
-    refs = study.references({"low": {"density": "low", "env_config": runs[0].config.env_config}}, out / "results",
+    refs = learned.references({"low": {"density": "low", "env_config": runs[0].config.env_config}}, out / "results",
                             workers=1, progress=False)
-    training = compare.training_references(runs, refs, out / "results", workers=1, progress=False)["low"]
+    training = tables.training_references(runs, refs, out / "results", workers=1, progress=False)["low"]
     for run in runs[:2]:
         rows = play(reference_policy(training["policy"]), "low", training_seeds(run.config.seed, run.config.episodes),
                     run.config.env_config)
@@ -385,10 +385,10 @@ def test_training_references_are_saved_as_they_finish(tiny, monkeypatch):
     """A crash after the first job (the periodic evaluation's seeds) keeps it on disk; the next call plays only the
     training seeds and comes out as one uninterrupted call does."""
     runs, out = tiny
-    refs = study.references({"low": {"density": "low", "env_config": runs[0].config.env_config}}, out / "results",
+    refs = learned.references({"low": {"density": "low", "env_config": runs[0].config.env_config}}, out / "results",
                             workers=1, progress=False)
-    whole = compare.training_references(runs, refs, out / "whole", workers=1, progress=False)
-    played, real = [], study._play
+    whole = tables.training_references(runs, refs, out / "whole", workers=1, progress=False)
+    played, real = [], sweep._play
 
     def crash_after_one(job):
         if played:
@@ -397,22 +397,22 @@ def test_training_references_are_saved_as_they_finish(tiny, monkeypatch):
         return real(job)
     monkeypatch.setattr(study, "_play", crash_after_one)
     with pytest.raises(RuntimeError, match="crash"):
-        compare.training_references(runs, refs, out / "crash", workers=1, progress=False)
+        tables.training_references(runs, refs, out / "crash", workers=1, progress=False)
     saved = json.loads((out / "crash" / "references_training.json").read_text())["low"]
     assert saved["eval"] == whole["low"]["eval"] and saved["returns"] == {}
     monkeypatch.setattr(study, "_play", lambda job: played.append(job) or real(job))
-    assert compare.training_references(runs, refs, out / "crash", workers=1, progress=False) == whole
-    assert len(played) == 1 + len(compare.finished(runs)[("low", runs[0].config.algo)])
+    assert tables.training_references(runs, refs, out / "crash", workers=1, progress=False) == whole
+    assert len(played) == 1 + len(tables.finished(runs)[("low", runs[0].config.algo)])
 
 
 def test_compares_says_whether_the_verdict_compares_learners():
     tests = {("low", "noisynet"): {"learned": True}, ("low", "madqn"): {"learned": False},
              ("high", "noisynet"): {"learned": False}, ("high", "madqn"): {"learned": False},
              ("middle", "noisynet"): {"learned": True}, ("middle", "madqn"): {"learned": True}}
-    assert compare.compares(tests, "low") == "a learner (NoisyNet-MADQN) and a non-learner"
-    assert compare.compares(tests, "high") == "two non-learners"
-    assert compare.compares(tests, "middle") == "two learners"
-    assert compare.compares({}, "low") == "untested"
+    assert tables.what_is_compared(tests, "low") == "a learner (NoisyNet-MADQN) and a non-learner"
+    assert tables.what_is_compared(tests, "high") == "two non-learners"
+    assert tables.what_is_compared(tests, "middle") == "two learners"
+    assert tables.what_is_compared({}, "low") == "untested"
 
 
 def test_table2_reference_row_by_hand(tmp_path):
@@ -429,14 +429,14 @@ def test_table2_reference_row_by_hand(tmp_path):
         (run.folder / "evals.csv").write_text("episode,mean_return\n10,0.0\n")
     ref = {"low": {"policy": "constant:IDLE", "returns": {"0": [float(e) for e in range(1, 11)],
                                                           "1": [2.0 * e for e in range(1, 11)]}, "eval": 7.0}}
-    lines = compare.format_table2(runs, "training", ref).splitlines()
+    lines = tables.format_table2(runs, "training", ref).splitlines()
     assert lines[3].startswith("| low | constant:IDLE, the same env seeds | 2 | 2 [") and "| 14 [" in lines[3]
-    assert compare.format_table2(runs, "eval", ref).splitlines()[3] == \
+    assert tables.format_table2(runs, "eval", ref).splitlines()[3] == \
         "| low | constant:IDLE, the same eval seeds | | 7 | 7 | 7 | 7 | 7 | |"
     # mid-sweep: a density whose reference row is cached but with no finished run yet gets neither row
     ref["high"] = {"policy": "constant:IDLE", "returns": {"5": [1.0] * 10}, "eval": 3.0}
     for source in ("training", "eval"):
-        table = compare.format_table2(runs, source, ref)
+        table = tables.format_table2(runs, source, ref)
         assert "| low | constant:IDLE" in table and "| high |" not in table
 
 

@@ -68,7 +68,7 @@ def test_q_along_episode_follows_the_greedy_policy():
 def test_diagnose_command_prints_both_networks_and_refuses_a_bad_checkpoint(tmp_path, capsys):
     """A tiny trained run: the scenes table has a row for the trained and the untrained network in each scene."""
     from platoon.__main__ import main
-    from platoon.madqn import train, TrainConfig
+    from platoon.madqn import TrainConfig, train
 
     train(TrainConfig(episodes=1, warmup_steps=5, batch_size=8, eval_every=0, env_config={"duration": 4}),
           tmp_path / "run", progress=False)

@@ -8,8 +8,11 @@ from highway_env.road.road import Road
 
 import platoon  # noqa: F401  (registers platoon-overtaking-v0)
 from platoon import env as penv
-from platoon.env import DENSITIES, FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER, make_env, scripted_actions
+from platoon import observation, scenes, scripted, vehicles
+from platoon.env import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER, make_env
 from platoon.rewards import RewardConfig, following_reward, headway_reward, speed_reward
+from platoon.scenes import DENSITIES
+from platoon.scripted import scripted_actions
 
 
 def trajectory(env, seed, actions):
@@ -63,7 +66,7 @@ def test_observation_range_is_150_m():
     env.controlled_vehicles = [ego]
     hdv_in.position = ego.position + np.array([149.0, 0.0])
     hdv_out.position = ego.position + np.array([-151.0, 0.0])
-    obs = penv.FastKinematicObservation(env, 5, env.kinematics_config()["features_range"], 150.0).observe()
+    obs = observation.FastKinematicObservation(env, 5, env.kinematics_config()["features_range"], 150.0).observe()
     assert obs.shape == (1, 5, 5)
     np.testing.assert_array_equal(obs[0, :, 0], [1, 1, 0, 0, 0])  # ego + the vehicle at 149 m only
     assert obs[0, 1, 1] == pytest.approx(149.0 / 150.0, abs=1e-6)  # x normalised by the 150 m range
@@ -154,7 +157,7 @@ def test_same_seed_same_trajectory():
 def test_narrowed_collision_check_equals_highway_env_road_step(monkeypatch):
     actions = np.random.default_rng(2).integers(0, 5, (60, 4))
     ours = trajectory(make_env("high", terminate_on_crash=False), 11, actions)
-    monkeypatch.setattr(penv.PlatoonRoad, "step", Road.step)
+    monkeypatch.setattr(vehicles.PlatoonRoad, "step", Road.step)
     theirs = trajectory(make_env("high", terminate_on_crash=False), 11, actions)
     crashes = 0
     for (_, _, s1), (_, _, s2) in zip(ours, theirs, strict=True):
@@ -309,7 +312,7 @@ def test_fig2_cases_occur():
 
 def test_rgb_render_is_not_blank(tmp_path):
     env = make_env("low", render_mode="rgb_array")
-    frames = penv.record_frames(env, steps=6, every=3, seed=0)
+    frames = penv.record_frames(env, scripted.scripted_policy, steps=6, every=3, seed=0)
     assert len(frames) == 3 and frames[0].ndim == 3 and frames[0].shape[2] == 3
     img = penv.save_frame_strip(frames, tmp_path / "strip.png")
     import matplotlib.image as mpimg
@@ -319,7 +322,7 @@ def test_rgb_render_is_not_blank(tmp_path):
     colours = {tuple(c) for c in frames[0].reshape(-1, 3)[::7]}
     assert frames[0].std() > 10 and len(colours) >= 4  # road, lane marks, AVs, HDVs
     with pytest.raises(ValueError, match="rgb_array"):
-        penv.record_frames(make_env("low"), steps=1)
+        penv.record_frames(make_env("low"), scripted.scripted_policy, steps=1)
 
 
 def test_reward_config_from_dict_changes_the_headway_term():
@@ -334,7 +337,7 @@ def test_reward_config_from_dict_changes_the_headway_term():
 
 # ---- hand-built scenes: the oracle is hand computation (Eq. 1, Eq. 9-13) or highway-env itself ----
 
-place, scene, arrange = penv.place, penv.hand_scene, penv.arrange  # step 3's hand-built scenes
+place, scene, arrange = scripted.place, scripted.hand_scene, scripted.arrange  # step 3's hand-built scenes
 
 
 def hand_total(v, d, dx, same_lane, crashed=False):
@@ -411,8 +414,8 @@ def test_one_decision_per_second_simulated_at_5_hz(monkeypatch):
     """Hand computation: 5 road steps of 0.2 s per env step; 25 m/s for 1 s moves an AV 25 m."""
     env = scene(make_env("low"), [(400.0, 1, 25.0), (350.0, 1, 25.0), (300.0, 1, 25.0), (250.0, 1, 25.0)], [])
     dts = []
-    road_step = penv.PlatoonRoad.step
-    monkeypatch.setattr(penv.PlatoonRoad, "step", lambda road, dt: (dts.append(dt), road_step(road, dt)))
+    road_step = vehicles.PlatoonRoad.step
+    monkeypatch.setattr(vehicles.PlatoonRoad, "step", lambda road, dt: (dts.append(dt), road_step(road, dt)))
     env.step([IDLE] * 4)
     assert dts == pytest.approx([0.2] * 5)
     np.testing.assert_allclose([v.position[0] for v in env.controlled_vehicles], [425.0, 375.0, 325.0, 275.0])
@@ -477,8 +480,8 @@ def test_swept_near_miss_is_still_checked_like_road_step():
     from highway_env.vehicle.kinematics import Vehicle
 
     impacts = []
-    for step in (penv.PlatoonRoad.step, Road.step):
-        road = penv.PlatoonRoad(network=penv.RoadNetwork.straight_road_network(2))
+    for step in (vehicles.PlatoonRoad.step, Road.step):
+        road = vehicles.PlatoonRoad(network=penv.RoadNetwork.straight_road_network(2))
         rear = Vehicle(road, [0.0, 0.0], speed=30.0)
         front = Vehicle(road, [16.0, 0.0], speed=0.0)
         road.vehicles = [rear, front]
@@ -542,15 +545,15 @@ def test_pettingzoo_parallel_env_defaults_to_trains_scene_and_the_paper_preset_t
     """One source of truth: the scenes are defined in platoon.env, and train (TrainConfig's default, PRESETS) and
     parallel_env read the same dicts. By hand: the default scene has HDVs at 15-20 m/s, gap keeping and the
     penalty-only r_h; the paper's has HDVs at 20-25 m/s, neither, and is make_env's own."""
-    from platoon import madqn, runs
+    from platoon import madqn, scenes, settings
     from platoon.pettingzoo_env import parallel_env
 
-    assert penv.DEFAULT_ENV_CONFIG is penv.DEFAULT_ENV_CONFIG and penv.SCENES["default"] is penv.DEFAULT_ENV_CONFIG
-    assert runs.PRESETS["paper"]["env_config"] is penv.PAPER_ENV_CONFIG is penv.SCENES["paper"]
-    assert penv.PAPER_ENV_CONFIG == {"hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False,
+    assert scenes.DEFAULT_ENV_CONFIG is scenes.DEFAULT_ENV_CONFIG and scenes.SCENES["default"] is scenes.DEFAULT_ENV_CONFIG
+    assert settings.PRESETS["paper"]["env_config"] is scenes.PAPER_ENV_CONFIG is scenes.SCENES["paper"]
+    assert scenes.PAPER_ENV_CONFIG == {"hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False,
                                      "reward": {"penalty_only": False}}
     train_default = make_env("low", **madqn.TrainConfig().env_config)
-    train_paper = make_env("low", **madqn.TrainConfig(**runs.merge(runs.PRESETS["paper"], {})).env_config)
+    train_paper = make_env("low", **madqn.TrainConfig(**settings.merge(settings.PRESETS["paper"], {})).env_config)
     assert scene_of(parallel_env().env) == scene_of(train_default) == {
         "density": "low", "hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True,
         "reward": RewardConfig(penalty_only=True)}
@@ -576,10 +579,10 @@ def test_pettingzoo_keys_go_on_top_of_the_preset_and_an_unknown_preset_is_one_li
     assert config["density"] == "high" and config["duration"] == 7 and config["av_gap_keeping"] is True
     assert config["reward"] == RewardConfig(penalty_only=True, k1=0.5)  # the reward merges field by field
     assert PlatoonParallelEnv().env.config["hdv_target_speed"] == [15.0, 20.0]  # the class has the same default
-    assert penv.scene_config("paper", av_gap_keeping=True, reward=RewardConfig(k2=0.1)) == {
+    assert scenes.scene_config("paper", av_gap_keeping=True, reward=RewardConfig(k2=0.1)) == {
         "hdv_target_speed": [20.0, 25.0], "av_gap_keeping": True, "reward": RewardConfig(k2=0.1)}
-    assert penv.scene_config(None, duration=3) == {"duration": 3}
-    assert penv.DEFAULT_ENV_CONFIG == {"hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True,
+    assert scenes.scene_config(None, duration=3) == {"duration": 3}
+    assert scenes.DEFAULT_ENV_CONFIG == {"hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True,
                                        "reward": {"penalty_only": True}, "av_flags": True,
                                        "safety_supervisor": True}  # left as it was
     for bad in ("Paper", "fast", 3):
@@ -593,7 +596,7 @@ def test_pettingzoo_scene_of_the_sb3_learner_is_the_runs_own(monkeypatch):
     """SB3's vector env plays the scene `evaluate` plays for the same run: make_env's defaults plus env_config."""
     pytest.importorskip("stable_baselines3", reason="optional: pip install -r requirements-sb3.txt")
     pytest.importorskip("supersuit", reason="optional: pip install -r requirements-sb3.txt")
-    from platoon import madqn, pettingzoo_env, sb3_learner
+    from platoon import madqn, pettingzoo_env, sb3_learner, scenes
 
     made = []
 
@@ -603,7 +606,7 @@ def test_pettingzoo_scene_of_the_sb3_learner_is_the_runs_own(monkeypatch):
         return env
 
     monkeypatch.setattr(sb3_learner, "parallel_env", spy)
-    for env_config in ({"hdv_target_speed": [15.0, 20.0]}, penv.DEFAULT_ENV_CONFIG, penv.PAPER_ENV_CONFIG):
+    for env_config in ({"hdv_target_speed": [15.0, 20.0]}, scenes.DEFAULT_ENV_CONFIG, scenes.PAPER_ENV_CONFIG):
         sb3_learner.build(madqn.TrainConfig(algo="madqn", density="middle", env_config=dict(env_config)))
         assert {k: made[-1][k] for k in SCENE_KEYS} == scene_of(make_env("middle", **env_config))
 
@@ -652,8 +655,8 @@ def test_gap_keeping_av_brakes_as_idms_interaction_term_toward_the_vehicle_ahead
     env = make_env("low", av_gap_keeping=True)
     env.reset(seed=0)
     av, hdv = env.controlled_vehicles[0], env.hdvs[0]
-    assert isinstance(av, penv.GapKeepingMDPVehicle) and not isinstance(make_env("low").controlled_vehicles[0],
-                                                                        penv.GapKeepingMDPVehicle)
+    assert isinstance(av, vehicles.GapKeepingMDPVehicle) and not isinstance(make_env("low").controlled_vehicles[0],
+                                                                        vehicles.GapKeepingMDPVehicle)
     env.road.vehicles = [av, hdv]
     hdv.lane_index, hdv.lane, hdv.heading = av.lane_index, av.lane, 0.0
     av.speed, av.heading, av.target_speed = 27.0, 0.0, 30.0  # speed_control is called with av.target_speed

@@ -193,7 +193,8 @@ def test_02_best_gap_for_a_follower(penalty_only):
 def test_02_av3_in_lane_1_against_the_environment():
     """Oracle: the env of step 3 on the same placed scene computes the neighbours, d_headway, r_f, totals and local
     rewards itself (its reward, as after a step, on the vehicles where they are)."""
-    from platoon.env import hand_scene, make_env
+    from platoon.env import make_env
+    from platoon.scripted import hand_scene
 
     neighbours, r_f3, totals, local = step02.av3_in_lane_1()
     avs = [(x, lane, v) for x, lane, v in zip(step02.AV_X, (1, 1, 0, 1), step02.AV_SPEED)]
@@ -213,14 +214,14 @@ def test_02_av3_in_lane_1_against_the_environment():
 # ----- step 3: the environment ----------------------------------------------------------------------------------------
 def test_03_pettingzoo_presets_and_api_test():
     """Oracle: PettingZoo's parallel_api_test (run by the solution) and the scenes train itself builds."""
-    from platoon import madqn, runs
+    from platoon import madqn, settings
     from platoon.env import make_env
     from platoon.pettingzoo_env import parallel_env
 
     differences = step03.pettingzoo_preset_differences()
     default, paper = parallel_env().env.config, parallel_env(preset="paper").env.config
     train_default = make_env("low", **madqn.TrainConfig().env_config).config
-    train_paper = make_env("low", **runs.merge(runs.PRESETS["paper"], {})["env_config"]).config
+    train_paper = make_env("low", **settings.merge(settings.PRESETS["paper"], {})["env_config"]).config
     actual = {}
     fields = [f.name for f in dataclasses.fields(default["reward"])]
     for key in [k for k in default if k != "reward"] + fields:  # every key, the reward field by field
@@ -235,7 +236,8 @@ def test_03_pettingzoo_presets_and_api_test():
 def test_03_placed_scene_rewards_against_the_stepped_env(penalty_only):
     """Oracle: the env's info after one IDLE step of the placed scene, the paper's scene (make_env's defaults),
     with the reward changed through the env config."""
-    from platoon.env import IDLE, hand_scene, make_env
+    from platoon.env import IDLE, make_env
+    from platoon.scripted import hand_scene
 
     for weights in ((200.0, 1.0, 4.0, 5.0), (200.0, 1.0, 8.0, 5.0)):
         env = hand_scene(make_env("low", reward={"weights": weights, "penalty_only": penalty_only}),
@@ -253,7 +255,8 @@ def test_03_placed_scene_rewards_against_the_stepped_env(penalty_only):
 @pytest.mark.parametrize("vehicles_count", [5, 3])
 def test_03_placed_scene_observation_against_highway_env(fast, vehicles_count):
     """Oracle: highway-env's own KinematicObservation (fast_observation=False), and the numpy one."""
-    from platoon.env import hand_scene, make_env
+    from platoon.env import make_env
+    from platoon.scripted import hand_scene
 
     env = hand_scene(make_env("low", fast_observation=fast, vehicles_count=vehicles_count), step03.AVS, step03.HDVS)
     obs = env.observation_type.observe()
@@ -263,7 +266,8 @@ def test_03_placed_scene_observation_against_highway_env(fast, vehicles_count):
 
 def test_03_two_decisions_per_second_against_the_stepped_env():
     """Oracle: step the env with policy_frequency=2; count the physics frames and measure the distance driven."""
-    from platoon.env import IDLE, hand_scene, make_env
+    from platoon.env import IDLE, make_env
+    from platoon.scripted import hand_scene
 
     answer = step03.decision_timing(2, 5, 100, 25.0)
     env = hand_scene(make_env("low", policy_frequency=2), [(100.0, 1, 25.0), (55.0, 1, 25.0), (10.0, 1, 25.0),
@@ -332,27 +336,27 @@ WINNER = "low-noisynet-default+dqfd+av-flags+supervisor"  # the one cell of the 
 
 def committed_screen():
     """The committed second screen (cells `default+...`, without the finalist's cells after the choice):
-    {cell: (finished runs, study.learned_row)}."""
-    from platoon import study
+    {cell: (finished runs, learned.learned_row)}."""
+    from platoon import learned, study, study_cells, sweep
 
-    cells = {name: values for name, values in study.grid(study.STUDY_CELLS).items()
-             if "-default+" in name and f"-{study.FINALIST}+" not in name}  # the screen, not what came after it
-    runs = study.plan(cells, [0, 1, 2], STUDY)
-    refs = study.read_references(STUDY)
+    cells = {name: values for name, values in study.grid(study_cells.STUDY_CELLS).items()
+             if "-default+" in name and f"-{study_cells.FINALIST}+" not in name}  # the screen, not what came after it
+    runs = sweep.plan(cells, [0, 1, 2], STUDY)
+    refs = learned.read_references(STUDY)
     screen = {}
     for cell in cells:
-        group = [r for r in runs if r.cell == cell and study.is_done(r)]
+        group = [r for r in runs if r.cell == cell and sweep.is_done(r)]
         if group and cell in refs:
-            screen[cell] = (group, study.learned_row(group, refs[cell]))
+            screen[cell] = (group, learned.learned_row(group, refs[cell]))
     return screen
 
 
 def test_06_exact_bootstrap_ci_against_scipys_bootstrap():
     """Oracle: scipy's percentile bootstrap (9,999 resamples): equal for 3 seeds, where both are [min, max]; within
-    3% of the range for 4-6 seeds; narrower than study.t_interval at 5 seeds; the committed default cell's d_k."""
+    3% of the range for 4-6 seeds; narrower than stats.t_interval at 5 seeds; the committed default cell's d_k."""
     from scipy.stats import bootstrap
 
-    from platoon import study
+    from platoon import stats, sweep
 
     rng = np.random.default_rng(6)
     for n in (3, 4, 5, 6):
@@ -366,10 +370,10 @@ def test_06_exact_bootstrap_ci_against_scipys_bootstrap():
                 np.testing.assert_allclose([low, high], [d.min(), d.max()], rtol=1e-12)
             if n == 5:
                 assert d.min() < low and high < d.max()
-                t_low, t_high = study.t_interval(d)[1:]
+                t_low, t_high = stats.t_interval(d)[1:]
                 assert t_low < low and high < t_high
     group, test = committed_screen()[WINNER]
-    d = np.array([study.final_eval(r)["mean_return"] for r in group]) - test["constant"]
+    d = np.array([sweep.final_eval(r)["mean_return"] for r in group]) - test["constant"]
     np.testing.assert_allclose(step06.exact_bootstrap_ci(d), (d.mean(), d.min(), d.max()), rtol=1e-12)
 
 
@@ -377,7 +381,7 @@ def test_06_sign_flip_p_value_against_scipys_permutation_test():
     """Oracle: scipy.stats.permutation_test, one sample (sign flips), exact (n_resamples=inf), one-sided."""
     from scipy.stats import permutation_test
 
-    from platoon import study
+    from platoon import sweep
 
     rng = np.random.default_rng(7)
     for n in (2, 3, 4, 5, 7):
@@ -389,15 +393,15 @@ def test_06_sign_flip_p_value_against_scipys_permutation_test():
     assert step06.sign_flip_p_value([1.0, 2.0, 3.0]) == 0.125
     assert step06.sign_flip_p_value([1.0, 2.0, 3.0, 4.0, 5.0]) == 1 / 32
     group, test = committed_screen()[WINNER]
-    d = np.array([study.final_eval(r)["mean_return"] for r in group]) - test["constant"]
+    d = np.array([sweep.final_eval(r)["mean_return"] for r in group]) - test["constant"]
     assert step06.sign_flip_p_value(d) == 0.125
 
 
 def test_06_finalist_by_the_rule():
     """Oracle: hand-made rows for each branch of the rule, and the committed screen: read with the exact bootstrap
     the choice was made with, exactly one cell passes and it is the finalist (results/study/summary.md, docs/
-    results.md); read with study.learned_row's t intervals, no 3-seed cell passes."""
-    from platoon import study
+    results.md); read with learned.learned_row's t intervals, no 3-seed cell passes."""
+    from platoon import study, sweep
 
     row = lambda cell, low, learned, episodes=200, deviations=3: {  # noqa: E731
         "cell": cell, "vs_constant": (low + 5, low, low + 10), "learned": learned, "episodes": episodes,
@@ -411,8 +415,8 @@ def test_06_finalist_by_the_rule():
     rows = {r["cell"]: r for r in study.summarise([run for group, _ in screen.values() for run in group])}
     boot = []
     for cell, (group, t) in screen.items():
-        R = np.array([study.final_eval(r)["mean_return"] for r in group])
-        R0 = np.array([study.untrained_eval(r)["mean_return"] for r in group])
+        R = np.array([sweep.final_eval(r)["mean_return"] for r in group])
+        R0 = np.array([sweep.untrained_eval(r)["mean_return"] for r in group])
         vs_constant = step06.exact_bootstrap_ci(R - t["constant"])
         boot.append({"cell": cell, "vs_constant": vs_constant, "episodes": rows[cell]["episodes"],
                      "deviations": rows[cell]["deviations"],
@@ -430,13 +434,13 @@ def same_check(mine: dict, theirs: dict) -> bool:
 def test_06_target_by_hand_against_study_target_check():
     """Oracle: study.target_check on every committed cell of the default scene (the screen and the cells after
     the choice), and hand-made runs where each clause sits just past its bound."""
-    from platoon import study
+    from platoon import evaluation, learned, study, study_cells, sweep
 
-    cells = {name: values for name, values in study.grid(study.STUDY_CELLS).items() if "-default+" in name}
-    runs, refs = study.plan(cells, [0, 1, 2], STUDY), study.read_references(STUDY)
+    cells = {name: values for name, values in study.grid(study_cells.STUDY_CELLS).items() if "-default+" in name}
+    runs, refs = sweep.plan(cells, [0, 1, 2], STUDY), learned.read_references(STUDY)
     checked = 0
     for cell in cells:
-        evals = [study.final_eval(r) for r in runs if r.cell == cell and study.is_done(r)]
+        evals = [sweep.final_eval(r) for r in runs if r.cell == cell and sweep.is_done(r)]
         if len(evals) == 3 and "two-phase" in refs.get(cell, {}):
             assert same_check(step06.target_by_hand(evals, refs[cell], "low"),
                               study.target_check(evals, refs[cell], "low")), cell
@@ -445,7 +449,7 @@ def test_06_target_by_hand_against_study_target_check():
     keys = ("mean_return", "collision_rate", "own_lane_overtake_rate", "cohesion", "train_wall_s")
     evals = [dict(zip(keys, v)) for v in ((181.0, 0.06, 0.29, 0.49, 901), (182.0, 0.0, 0.5, 0.6, 1),
                                           (183.0, 0.1, 0.2, 0.3, 1))]
-    refs = {p: {"mean_return": 0.0} for p in study.REFERENCE_POLICIES}
+    refs = {p: {"mean_return": 0.0} for p in evaluation.REFERENCE_POLICIES}
     refs["constant:IDLE"]["mean_return"], refs["scripted"]["mean_return"], refs["two-phase"]["mean_return"] = \
         152.1, 214.2, 182.0
     for density in ("low", "middle", "high"):
@@ -461,23 +465,23 @@ def test_06_target_by_hand_against_study_target_check():
 
 
 def test_06_exploration_score_against_study_choose_exploration(monkeypatch):
-    """Oracle: study.choose_exploration's scores on the committed screen (every value with all its seeds), and the
+    """Oracle: exploration.choose_exploration's scores on the committed screen (every value with all its seeds), and the
     median instead of the mean on hand-picked numbers."""
-    from platoon import study
+    from platoon import exploration
 
     monkeypatch.chdir(ROOT)  # the screen's folders are named from the repo's root
-    choice = study.choose_exploration()
+    choice = exploration.choose_exploration()
     known = 0
     for (setting, algo), c in choice.items():
         for value, score in c["scores"].items():
-            mine = step06.exploration_score(ROOT, study.SCREEN_SETTINGS[setting][1], "results/exploration", setting,
-                                            algo, value, study.CURRENT[algo])
+            mine = step06.exploration_score(ROOT, exploration.SCREEN_SETTINGS[setting][1], "results/exploration", setting,
+                                            algo, value, exploration.CURRENT[algo])
             assert (mine is None) == (score is None), (setting, algo, value)
             if score is not None:
                 assert mine == pytest.approx(score, rel=1e-12)
                 known += 1
     assert known >= 4  # at least the four current values (the comparisons' runs)
-    low = step06.exploration_score(ROOT, study.SCREEN_SETTINGS["paper"][1], "results/exploration", "paper", "noisynet",
+    low = step06.exploration_score(ROOT, exploration.SCREEN_SETTINGS["paper"][1], "results/exploration", "paper", "noisynet",
                                    "sigma0-0.5", "sigma0-0.5", statistic=np.median)
     assert low > choice["paper", "noisynet"]["scores"]["sigma0-0.5"]  # two crashed seeds pull the mean, not the median
 
@@ -487,11 +491,11 @@ COMPARE_PAPER = ROOT / "results" / "compare-paper-before-screen"
 
 
 def test_07_iqm_against_rliable_and_scipy():
-    """Oracle: rliable's aggregate_iqm, scipy's trim_mean and compare.rliable_scores' point estimate."""
+    """Oracle: rliable's aggregate_iqm, scipy's trim_mean and tables.rliable_scores' point estimate."""
     from rliable import metrics
     from scipy.stats import trim_mean
 
-    from platoon import compare
+    from platoon import tables
 
     rng = np.random.default_rng(8)
     for n in range(1, 13):
@@ -500,23 +504,23 @@ def test_07_iqm_against_rliable_and_scipy():
         assert step07.iqm(x) == pytest.approx(metrics.aggregate_iqm(x[:, None]), rel=1e-12)
     x = np.array([5.0, 1.0, 4.0, 100.0, 2.0])
     assert step07.iqm(x) == pytest.approx(11 / 3)
-    assert step07.iqm(x) == pytest.approx(compare.rliable_scores(x, x[::-1], reps=50)["iqm_x"])
+    assert step07.iqm(x) == pytest.approx(tables.rliable_scores(x, x[::-1], reps=50)["iqm_x"])
 
 
 def test_07_exact_iqm_ci_against_rliable_and_scipy():
-    """Oracle: compare.rliable_scores (rliable's stratified bootstrap, 2,000 resamples) and scipy's percentile
+    """Oracle: tables.rliable_scores (rliable's stratified bootstrap, 2,000 resamples) and scipy's percentile
     bootstrap of trim_mean, within 3% of the seeds' range; for 5 seeds the ends lie between the two lowest and
     between the two highest seeds; and the committed paper-literal runs at low density."""
     from scipy.stats import bootstrap, trim_mean
 
-    from platoon import compare, study
+    from platoon import compare, sweep, tables
 
     rng = np.random.default_rng(9)
     for n in (4, 5, 6):
         for _ in range(3):
             x, y = rng.normal(100, 30, n), rng.normal(90, 30, n)
             low, high = step07.exact_iqm_ci(x)
-            rliable_ci = compare.rliable_scores(x, y, reps=2000)["iqm_x_ci"]
+            rliable_ci = tables.rliable_scores(x, y, reps=2000)["iqm_x_ci"]
             ci = bootstrap((x,), lambda a, axis=-1: trim_mean(a, 0.25, axis=axis), method="percentile",
                            random_state=0).confidence_interval
             np.testing.assert_allclose([low, high], rliable_ci, atol=0.03 * np.ptp(x))
@@ -524,9 +528,9 @@ def test_07_exact_iqm_ci_against_rliable_and_scipy():
             if n == 5:
                 s = np.sort(x)
                 assert s[0] <= low <= s[1] and s[3] <= high <= s[4]
-    groups = compare.finished(compare.comparison("paper-before-screen", out=COMPARE_PAPER))
-    scores = [[study.final_eval(r)["mean_return"] for r in groups[("low", a)]] for a in ("noisynet", "madqn")]
-    row = compare.rliable_scores(*scores, reps=2000)
+    groups = tables.finished(compare.comparison("paper-before-screen", out=COMPARE_PAPER))
+    scores = [[sweep.final_eval(r)["mean_return"] for r in groups[("low", a)]] for a in ("noisynet", "madqn")]
+    row = tables.rliable_scores(*scores, reps=2000)
     np.testing.assert_allclose(step07.exact_iqm_ci(scores[0]), row["iqm_x_ci"], atol=0.03 * np.ptp(scores[0]))
     for n in (3, 4, 5):  # exactly: the C(2n-1, n) multisets with their multinomial weights, the inverse CDF
         x = rng.normal(100, 30, n)
@@ -542,11 +546,11 @@ def test_07_exact_iqm_ci_against_rliable_and_scipy():
 
 
 def test_07_probability_of_improvement_against_rliable_and_mann_whitney():
-    """Oracle: rliable's probability_of_improvement, scipy's Mann-Whitney U / (n m), compare.rliable_scores."""
+    """Oracle: rliable's probability_of_improvement, scipy's Mann-Whitney U / (n m), tables.rliable_scores."""
     from rliable import metrics
     from scipy.stats import mannwhitneyu
 
-    from platoon import compare
+    from platoon import tables
 
     rng = np.random.default_rng(10)
     for n, m in ((5, 5), (3, 4), (6, 2)):
@@ -556,17 +560,17 @@ def test_07_probability_of_improvement_against_rliable_and_mann_whitney():
             assert got == pytest.approx(mannwhitneyu(x, y).statistic / (n * m), abs=1e-12)
             if not np.array_equal(x, y):
                 assert got == pytest.approx(metrics.probability_of_improvement(x[:, None], y[:, None]), abs=1e-12)
-            assert got == pytest.approx(compare.rliable_scores(x, y, reps=50)["poi"], abs=1e-12)
+            assert got == pytest.approx(tables.rliable_scores(x, y, reps=50)["poi"], abs=1e-12)
     assert step07.probability_of_improvement([2.0, 3.0], [1.0, 3.0]) == 0.625
 
 
 @pytest.mark.parametrize("density", ["low", "middle", "high"])
 def test_07_last_interval_ratio_against_interval_returns(density):
-    """Oracle: compare.interval_returns on the committed paper-literal runs (results/compare-paper-before-screen)."""
-    from platoon import compare
+    """Oracle: tables.interval_returns on the committed paper-literal runs (results/compare-paper-before-screen)."""
+    from platoon import compare, tables
 
-    groups = compare.finished(compare.comparison("paper-before-screen", out=COMPARE_PAPER))
-    means = [np.mean([compare.interval_returns(r)[-1] for r in groups[(density, a)]]) for a in ("noisynet", "madqn")]
+    groups = tables.finished(compare.comparison("paper-before-screen", out=COMPARE_PAPER))
+    means = [np.mean([tables.interval_returns(r)[-1] for r in groups[(density, a)]]) for a in ("noisynet", "madqn")]
     got = step07.last_interval_ratio(COMPARE_PAPER, density)
     np.testing.assert_allclose(got, [*means, means[0] / means[1]], rtol=1e-12)
     if density == "low":
@@ -582,7 +586,7 @@ def stand_in(q_values):
 def test_05_td_target_by_hand_against_td_target():
     """Oracle: madqn.td_target on a stand-in target network with the exercise's Q-values (and random ones), the
     reward scaled as learn scales it; and learn itself, whose loss on a zero online network is y²."""
-    from platoon.madqn import learn, QNetwork, td_target, TrainConfig
+    from platoon.madqn import QNetwork, TrainConfig, learn, td_target
     from platoon.replay import Batch
 
     rng = np.random.default_rng(0)
@@ -647,7 +651,7 @@ def test_05_demo_counts_against_the_buffers_and_a_run(monkeypatch):
     real train run samples from the demonstration buffer (pre-training, then the mixed minibatches), counted by
     wrapping the sample method of the buffer dqfd.empty_buffer makes for it."""
     from platoon import dqfd, madqn
-    from platoon.env import DEFAULT_ENV_CONFIG
+    from platoon.scenes import DEFAULT_ENV_CONFIG
 
     cfg = madqn.TrainConfig(episodes=2, warmup_steps=10, batch_size=16, eval_every=0, checkpoint_every=2,
                             demo_episodes=2, demo_pretrain_steps=7,

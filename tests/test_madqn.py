@@ -9,12 +9,11 @@ import pytest
 import torch
 from torch import nn
 
-from platoon import dqfd, evaluation, madqn, runs
-from platoon import env as penv
-from platoon.runs import CheckpointError
-from platoon.madqn import epsilon, QNetwork, td_target, train, TrainConfig
+from platoon import dqfd, evaluation, madqn, runs, scenes, scripted, settings
+from platoon.madqn import QNetwork, TrainConfig, epsilon, td_target, train
 from platoon.noisy import NoisyLinear, reset_noise
 from platoon.replay import Batch
+from platoon.runs import CheckpointError
 
 TINY = dict(demo_episodes=20, demo_pretrain_steps=2,
             episodes=4, warmup_steps=20, batch_size=16, buffer_capacity=1_000, target_period=7, eval_every=2,
@@ -400,16 +399,16 @@ def test_evaluate_reference_policies_take_an_env_config(capsys):
     assert main(["evaluate", "--policy", "scripted", "--density", "high", "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 3}']) == 0
     got = json.loads(capsys.readouterr().out)
-    assert same(got, evaluation.evaluate(evaluation.scripted_policy, "high", [100],
-                                         {**penv.DEFAULT_ENV_CONFIG, "duration": 3}))
-    assert not same(got, evaluation.evaluate(evaluation.scripted_policy, "high", [100], {"duration": 3}))
+    assert same(got, evaluation.evaluate(scripted.scripted_policy, "high", [100],
+                                         {**scenes.DEFAULT_ENV_CONFIG, "duration": 3}))
+    assert not same(got, evaluation.evaluate(scripted.scripted_policy, "high", [100], {"duration": 3}))
     # make_env's own scene: the paper's
-    assert not same(got, evaluation.evaluate(evaluation.scripted_policy, "high", [100], {}))
+    assert not same(got, evaluation.evaluate(scripted.scripted_policy, "high", [100], {}))
     # no env_config: the default scene
-    assert same(evaluation.evaluate(evaluation.scripted_policy, "high", [100]),
-                evaluation.evaluate(evaluation.scripted_policy, "high", [100], penv.DEFAULT_ENV_CONFIG))
-    assert not same(evaluation.evaluate(evaluation.scripted_policy, "high", [100]),
-                    evaluation.evaluate(evaluation.scripted_policy, "high", [100], {}))
+    assert same(evaluation.evaluate(scripted.scripted_policy, "high", [100]),
+                evaluation.evaluate(scripted.scripted_policy, "high", [100], scenes.DEFAULT_ENV_CONFIG))
+    assert not same(evaluation.evaluate(scripted.scripted_policy, "high", [100]),
+                    evaluation.evaluate(scripted.scripted_policy, "high", [100], {}))
 
 
 def test_episode_log_has_one_reward_column_per_agent(tmp_path):
@@ -455,10 +454,10 @@ def test_cli_train_then_evaluate(tmp_path, capsys):
 
 
 def test_evaluate_random_policy_crashes_more_than_scripted():
-    rand = evaluation.evaluate(evaluation.random_policy(0), "low", range(100, 104), penv.PAPER_ENV_CONFIG)
-    scripted = evaluation.evaluate(evaluation.scripted_policy, "low", range(100, 104), penv.PAPER_ENV_CONFIG)
-    assert rand["collision_rate"] > scripted["collision_rate"]
-    assert rand["mean_return"] < scripted["mean_return"]
+    rand = evaluation.evaluate(evaluation.random_policy(0), "low", range(100, 104), scenes.PAPER_ENV_CONFIG)
+    by_hand = evaluation.evaluate(scripted.scripted_policy, "low", range(100, 104), scenes.PAPER_ENV_CONFIG)
+    assert rand["collision_rate"] > by_hand["collision_rate"]
+    assert rand["mean_return"] < by_hand["mean_return"]
 
 
 def test_cli_set_parses_values_and_rejects_bad_items(tmp_path, capsys):
@@ -480,7 +479,7 @@ def test_paper_preset_spells_out_the_paper_literal_setting(tmp_path, capsys):
     options and --set go on top, an env_config merging into the preset's."""
     from platoon.__main__ import main
 
-    assert runs.PRESETS["paper"] == {"episodes": 200, "demo_episodes": 0, "env_config": {
+    assert settings.PRESETS["paper"] == {"episodes": 200, "demo_episodes": 0, "env_config": {
         "hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False, "reward": {"penalty_only": False}},
         "sigma0": 0.05, "eps_end": 0.1, "eps_decay_episodes": 100}  # the exploration its screen chose
     out = tmp_path / "run"
@@ -493,7 +492,7 @@ def test_paper_preset_spells_out_the_paper_literal_setting(tmp_path, capsys):
     assert main(["evaluate", "--policy", "scripted", "--preset", "paper", "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 3}']) == 0
     assert same(json.loads(capsys.readouterr().out), evaluation.evaluate(
-        evaluation.scripted_policy, "low", [100], {**runs.PRESETS["paper"]["env_config"], "duration": 3}))
+        scripted.scripted_policy, "low", [100], {**settings.PRESETS["paper"]["env_config"], "duration": 3}))
     assert "--preset is for --policy" in one_line_error(capsys, ["evaluate", "--checkpoint",
                                                                  str(out / "checkpoint.pt"), "--preset", "paper"])
 
@@ -509,12 +508,12 @@ def test_evaluate_headway_violations_is_the_share_of_av_steps_below_t_h():
         obs, info = env.reset(seed=seed)
         below = steps = 0
         while True:
-            obs, _, terminated, truncated, info = env.step(evaluation.scripted_policy(env, obs))
+            obs, _, terminated, truncated, info = env.step(scripted.scripted_policy(env, obs))
             below, steps = below + int((info["d_headway"] < 1.2 * info["speeds"]).sum()), steps + 1
             if terminated or truncated:
                 break
         shares.append(below / (steps * 4))
-    got = evaluation.evaluate(evaluation.scripted_policy, "high", [100, 101], env_config)["headway_violations"]
+    got = evaluation.evaluate(scripted.scripted_policy, "high", [100, 101], env_config)["headway_violations"]
     assert got == pytest.approx(np.mean(shares)) and 0 < got < 1
 
 
@@ -621,7 +620,7 @@ def test_evaluate_constant_and_untrained_policies_from_the_command_line(capsys):
     assert main(["evaluate", "--policy", "constant:FASTER", "--seeds", "100", "--json", "--set",
                  'env_config={"duration": 3}']) == 0
     got = json.loads(capsys.readouterr().out)
-    scene = {**penv.DEFAULT_ENV_CONFIG, "duration": 3}
+    scene = {**scenes.DEFAULT_ENV_CONFIG, "duration": 3}
     assert same(got, evaluation.evaluate(evaluation.constant_policy("FASTER"), "low", [100], scene))
     assert not same(got, evaluation.evaluate(evaluation.constant_policy("SLOWER"), "low", [100], scene))
     assert main(["evaluate", "--policy", "untrained", "--seed", "2", "--algo", "madqn", "--seeds", "100", "--json",
@@ -703,17 +702,17 @@ def test_learn_returns_eq_8s_squared_td_error_by_hand():
 
 
 def test_configs_of_removed_variants_read_as_today_or_are_retired(tmp_path, capsys):
-    """A saved config that sets a removed field (runs.REMOVED) to today's behaviour reads as today's config; one
+    """A saved config that sets a removed field (settings.REMOVED) to today's behaviour reads as today's config; one
     with another value is a retired variant: planned for reading, left out of training in one line, its network
     refused in one line; and the field is an unknown key for a new run."""
-    from platoon import study
+    from platoon import sweep
 
     today = asdict(TrainConfig(**TINY))
     assert TrainConfig.from_saved({**today, "dueling": False, "optimizer": "adam"}) == TrainConfig(**TINY)
-    (cell,) = study.plan({"a": {"dueling": True, **TINY}}, [0], tmp_path)
+    (cell,) = sweep.plan({"a": {"dueling": True, **TINY}}, [0], tmp_path)
     assert cell.retired == (("dueling", True),) and cell.config == TrainConfig(**{**TINY, "seed": 0})
     capsys.readouterr()
-    assert study.sweep([cell], workers=1, progress=False) == []  # left out, in one line, not trained
+    assert sweep.sweep([cell], workers=1, progress=False) == []  # left out, in one line, not trained
     assert "leaving out 1 cell(s) of variants the code no longer has" in capsys.readouterr().out
     assert not (tmp_path / "a").exists()
     with pytest.raises(KeyError, match="unknown TrainConfig key"):
@@ -800,7 +799,7 @@ def test_demonstrations_are_the_scripted_platoon_on_seeds_of_their_own():
     actions, observations = [], []
     for _ in range(10):
         observations.append(obs)
-        actions.append(penv.scripted_actions(env))
+        actions.append(scripted.scripted_actions(env))
         obs, *_ = env.step(actions[-1])
     np.testing.assert_array_equal(demos.action[:40], np.concatenate(actions))
     np.testing.assert_array_equal(demos.obs[:40], np.concatenate(observations))
@@ -831,7 +830,7 @@ def test_pretraining_on_demonstrations_makes_the_network_act_like_the_scripted_p
     """After 300 pre-training steps (no env step: warm-up never ends), the greedy network picks the scripted
     platoon's action on its demonstration states far more often than the untrained network it started from."""
     cfg = TrainConfig(**{**TINY, "episodes": 1, "warmup_steps": 10_000, "eval_every": 0, "demo_episodes": 3,
-                         "demo_pretrain_steps": 300, "algo": "madqn", "env_config": {**penv.DEFAULT_ENV_CONFIG,
+                         "demo_pretrain_steps": 300, "algo": "madqn", "env_config": {**scenes.DEFAULT_ENV_CONFIG,
                                                                                      "duration": 30}})
     demos = dqfd.demonstrations(cfg)
     obs, expert = torch.as_tensor(demos.obs[: len(demos)]), demos.action[: len(demos)]
@@ -845,7 +844,7 @@ def test_the_replay_stores_the_actions_the_env_executed(tmp_path):
     actions on the same seed reproduces every stored next observation, and each stored action passes the
     supervisor unchanged (a vetoed LANE_LEFT stored as chosen would come back as IDLE)."""
     cfg = TrainConfig(**{**TINY, "episodes": 1, "algo": "madqn", "warmup_steps": 10_000, "eval_every": 0,
-                         "env_config": {**penv.DEFAULT_ENV_CONFIG, "duration": 40, "safety_supervisor": True}})
+                         "env_config": {**scenes.DEFAULT_ENV_CONFIG, "duration": 40, "safety_supervisor": True}})
     train(cfg, tmp_path, progress=False)
     replay = runs.load_checkpoint(tmp_path / "checkpoint.pt")["replay"]
     env = madqn.make_env("low", **cfg.env_config)

@@ -12,18 +12,27 @@ ROOT = Path(__file__).resolve().parents[1]
 # step module -> modules it must not load (later steps, and highway-env for the steps before the env)
 LATER = {
     "platoon.noisy": ["highway_env", "platoon.rewards", "platoon.env", "platoon.replay", "platoon.madqn"],
+    "platoon.bench_noise": ["highway_env", "platoon.rewards", "platoon.env", "platoon.madqn", "platoon.cli"],
     "platoon.rewards": ["torch", "highway_env", "platoon.env", "platoon.replay", "platoon.madqn"],
-    "platoon.env": ["torch", "platoon.replay", "platoon.madqn"],
+    "platoon.env": ["torch", "platoon.scripted", "platoon.replay", "platoon.madqn"],
+    "platoon.scripted": ["torch", "platoon.replay", "platoon.madqn"],
     "platoon.replay": ["highway_env", "platoon.env", "platoon.madqn"],
     "platoon.evaluation": ["platoon.replay", "platoon.dqfd", "platoon.runs", "platoon.madqn"],
-    "platoon.dqfd": ["platoon.runs", "platoon.madqn", "platoon.study"],
+    "platoon.dqfd": ["platoon.runs", "platoon.madqn", "platoon.sweep"],
     "platoon.runs": ["platoon.replay", "platoon.dqfd", "platoon.madqn"],
-    "platoon.madqn": ["platoon.study", "platoon.compare", "platoon.bench", "platoon.cli"],
+    "platoon.madqn": ["platoon.sweep", "platoon.study", "platoon.compare", "platoon.bench", "platoon.cli"],
+    "platoon.stats": ["torch", "highway_env", "platoon.env", "platoon.madqn"],
+    "platoon.sweep": ["platoon.learned", "platoon.study", "platoon.compare", "platoon.figures"],
+    "platoon.learned": ["platoon.study", "platoon.tables", "platoon.compare", "platoon.figures"],
+    "platoon.study": ["platoon.exploration", "platoon.tables", "platoon.compare", "platoon.figures"],
+    "platoon.tables": ["platoon.figures", "platoon.compare"],
 }
 # Every module of the package in import order: a module may import (at the top or inside a function) only the
-# ones before it, so no two modules import each other. DQfD (step 5b) uses steps 1-4 only; the loop calls it.
-ORDER = ["noisy", "rewards", "env", "pettingzoo_env", "replay", "evaluation", "dqfd", "runs", "madqn", "diagnostics",
-         "sb3_learner", "study", "compare", "cli", "bench", "__main__"]
+# ones before it, so no two modules import each other. Steps 1-7 in order; a step's benchmark right after it.
+ORDER = ["noisy", "bench_noise", "rewards", "observation", "vehicles", "scenes", "env", "scripted", "bench_env",
+         "pettingzoo_env", "replay", "evaluation", "dqfd", "settings", "runs", "madqn", "diagnostics", "sb3_learner",
+         "stats", "sweep", "learned", "study_cells", "study", "exploration", "tables", "figures", "compare", "cli",
+         "bench", "__main__"]
 
 
 def platoon_imports(path: Path) -> set[str]:
@@ -57,7 +66,10 @@ def test_importing_a_step_loads_no_later_step(module):
     assert not loaded, f"import {module} also imported {loaded}"
 
 
-@pytest.mark.parametrize("name", ["noisy", "rewards", "env", "replay", "evaluation", "dqfd", "runs", "madqn"])
+CONCEPTS = [m for m in ORDER if not m.startswith("bench") and m not in ("cli", "__main__")]
+
+
+@pytest.mark.parametrize("name", CONCEPTS)
 def test_concept_modules_hold_no_benchmark_code(name):
     tree = ast.parse((ROOT / "platoon" / f"{name}.py").read_text())
     names = {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.ClassDef))}

@@ -7,16 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from platoon.rewards import (
-    RewardConfig,
-    agent_rewards,
-    collision_reward,
-    following_reward,
-    headway_reward,
-    local_reward,
-    speed_reward,
-    total_reward,
-)
+from platoon.rewards import (RewardConfig, agent_rewards, collision_reward, following_reward, headway_reward,
+                             local_reward, speed_reward, total_reward)
 
 INF = np.inf
 # r_h range for v in [v_min, v_max] = [20, 30]: [log(0.1 / (1.2 * 30)), log(150 / (1.2 * 20))]

@@ -11,11 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from platoon import compare, study
-from platoon.env import DEFAULT_ENV_CONFIG
+from platoon import (compare, evaluation, exploration, figures, learned, madqn, settings, stats, study, study_cells,
+                     sweep)
 from platoon.evaluation import evaluate, greedy_policy
-from platoon.runs import PRESETS
 from platoon.madqn import TrainConfig, load_network
+from platoon.scenes import DEFAULT_ENV_CONFIG
+from platoon.settings import PRESETS
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(demo_episodes=20, demo_pretrain_steps=2,
@@ -40,27 +41,27 @@ def files(folder: Path) -> dict:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-def test_cells_grid_and_env_config_merge():
+def test_cells_algo_gridand_env_config_merge():
     cells = study.grid({"a": {"env_config": {"duration": 4}}}, densities=("low", "high"), algos=("madqn",))
     assert cells == {"low-madqn-a": {"env_config": {"duration": 4}, "density": "low", "algo": "madqn"},
                      "high-madqn-a": {"env_config": {"duration": 4}, "density": "high", "algo": "madqn"}}
     # a cell that names its algorithm is gridded with that one only
     assert list(study.grid({"b": {"algo": "madqn"}}, algos=("noisynet", "madqn"))) == ["low-madqn-b"]
-    merged = study.merge({"env_config": {"duration": 4, "density": "low"}}, {"env_config": {"duration": 9}, "lr": 1})
+    merged = settings.merge({"env_config": {"duration": 4, "density": "low"}}, {"env_config": {"duration": 9}, "lr": 1})
     assert merged == {"env_config": {"duration": 9, "density": "low"}, "lr": 1}
     # no env_config in the base: the override goes on top of the default scene; nested dicts merge key by key
-    assert study.merge({}, {"env_config": {"duration": 9}}) == {"env_config": {**DEFAULT_ENV_CONFIG, "duration": 9}}
-    assert study.merge({"env_config": {"reward": {"penalty_only": True}}},
+    assert settings.merge({}, {"env_config": {"duration": 9}}) == {"env_config": {**DEFAULT_ENV_CONFIG, "duration": 9}}
+    assert settings.merge({"env_config": {"reward": {"penalty_only": True}}},
                        {"env_config": {"reward": {"k1": 0.5}}}) == {"env_config": {"reward": {"penalty_only": True,
                                                                                              "k1": 0.5}}}
-    assert study.merge({"lr": 1}, {"seed": 2}) == {"lr": 1, "seed": 2}  # no env_config given: none added
+    assert settings.merge({"lr": 1}, {"seed": 2}) == {"lr": 1, "seed": 2}  # no env_config given: none added
 
 
 def test_study_cells_are_explicit_deviations_from_the_paper_scene():
     """Every screening cell names its whole env_config (so a change of the defaults cannot change a cell); the
     paper-literal cell is make_env's own scene."""
-    assert all("env_config" in values for values in study.STUDY_CELLS.values())
-    assert study.STUDY_CELLS["today"]["env_config"] == {}
+    assert all("env_config" in values for values in study_cells.STUDY_CELLS.values())
+    assert study_cells.STUDY_CELLS["today"]["env_config"] == {}
 
 
 @pytest.mark.parametrize("cells, seeds, overrides, match", [
@@ -73,27 +74,27 @@ def test_study_cells_are_explicit_deviations_from_the_paper_scene():
 ])
 def test_plan_rejects_bad_input_and_writes_nothing(tmp_path, cells, seeds, overrides, match):
     with pytest.raises((KeyError, ValueError), match=match):
-        study.plan(cells, seeds, tmp_path / "out", overrides)
+        sweep.plan(cells, seeds, tmp_path / "out", overrides)
     assert not (tmp_path / "out").exists()
 
 
 def test_sweep_writes_small_files_skips_finished_runs_and_refuses_other_settings(tmp_path):
     """Oracle for final_eval.json: evaluate() on the held-out seeds with the network read back from network.pt."""
-    runs = study.plan({"a": {}}, [0, 1], tmp_path, TINY)
-    finals = study.sweep(runs, workers=2, progress=False)
+    runs = sweep.plan({"a": {}}, [0, 1], tmp_path, TINY)
+    finals = sweep.sweep(runs, workers=2, progress=False)
     for run, final in zip(runs, finals):
-        assert sorted(files(run.folder)) == sorted(study.RUN_FILES)  # checkpoint.pt deleted once finished
-        q_net, config = study.load_network(run.folder / "network.pt")
-        again = evaluate(greedy_policy(q_net), config.density, study.HELD_OUT_SEEDS, config.env_config)
+        assert sorted(files(run.folder)) == sorted(sweep.RUN_FILES)  # checkpoint.pt deleted once finished
+        q_net, config = madqn.load_network(run.folder / "network.pt")
+        again = evaluate(greedy_policy(q_net), config.density, evaluation.HELD_OUT_SEEDS, config.env_config)
         assert same({k: final[k] for k in again}, again) and final["eval_seeds"] == list(range(200, 220))
-        start = evaluate(greedy_policy(study.untrained_network(config)), config.density, study.HELD_OUT_SEEDS,
+        start = evaluate(greedy_policy(madqn.untrained_network(config)), config.density, evaluation.HELD_OUT_SEEDS,
                          config.env_config)
-        assert same({k: study.untrained_eval(run)[k] for k in start}, start)
+        assert same({k: sweep.untrained_eval(run)[k] for k in start}, start)
     before = files(tmp_path)
-    assert study.sweep(study.plan({"a": {}}, [0, 1], tmp_path, TINY), progress=False) == finals
+    assert sweep.sweep(sweep.plan({"a": {}}, [0, 1], tmp_path, TINY), progress=False) == finals
     assert files(tmp_path) == before  # nothing retrained, nothing rewritten
     with pytest.raises(ValueError, match="other settings"):
-        study.plan({"a": {}}, [0], tmp_path, {**TINY, "lr": 0.1})
+        sweep.plan({"a": {}}, [0], tmp_path, {**TINY, "lr": 0.1})
     assert files(tmp_path) == before
 
 
@@ -108,33 +109,33 @@ def test_a_run_without_demonstrations_is_the_same_run_whatever_its_dqfd_fields(t
         return folder
     saved({"name": "none", "demo_episodes": 0})
     saved({"name": "some", "demo_episodes": 20})
-    assert len(study.plan({"none": {"demo_episodes": 0}}, [0], tmp_path)) == 1
+    assert len(sweep.plan({"none": {"demo_episodes": 0}}, [0], tmp_path)) == 1
     with pytest.raises(ValueError, match="other settings"):
-        study.plan({"some": {"demo_episodes": 20}}, [0], tmp_path)
+        sweep.plan({"some": {"demo_episodes": 20}}, [0], tmp_path)
     with pytest.raises(ValueError, match="other settings"):  # demonstrations on: another run
-        study.plan({"none": {"demo_episodes": 5}}, [0], tmp_path)
+        sweep.plan({"none": {"demo_episodes": 5}}, [0], tmp_path)
 
 
 def test_the_default_setting_is_the_second_choice_and_every_committed_run_keeps_its_settings():
     """Step 6's second choice: TrainConfig's defaults, with the exploration before the exploration screen (preset
-    default-before-screen), are the cell `study.CHOSEN` (100 demonstration episodes, half of each minibatch), so its
+    default-before-screen), are the cell `study_cells.CHOSEN` (100 demonstration episodes, half of each minibatch), so its
     study runs and the record's are the same runs; the previous default is the preset dqfd-20. Every committed study
     cell and comparison plans against its saved config.json unchanged."""
-    chosen = TrainConfig.from_dict(study.merge(study.STUDY_CELLS[study.CHOSEN], {}))
-    before_screen = TrainConfig.from_dict(study.merge(PRESETS["default-before-screen"], {}))
-    assert study._comparable(asdict(chosen)) == study._comparable(asdict(before_screen))
+    chosen = TrainConfig.from_dict(settings.merge(study_cells.STUDY_CELLS[study_cells.CHOSEN], {}))
+    before_screen = TrainConfig.from_dict(settings.merge(PRESETS["default-before-screen"], {}))
+    assert sweep._comparable(asdict(chosen)) == sweep._comparable(asdict(before_screen))
     assert (TrainConfig().demo_episodes, TrainConfig().demo_fraction) == (100, 0.5)
     assert PRESETS["dqfd-20"] == {"demo_episodes": 20, "demo_fraction": 0.25, "sigma0": 0.5, "eps_end": 0.05,
                                   "eps_decay_episodes": 100}  # as trained, before the exploration screen
     assert PRESETS["default-before-screen"] == {"sigma0": 0.5, "eps_end": 0.05, "eps_decay_episodes": 100}
-    assert all(study.STUDY_CELLS[c]["sigma0"] == 0.5 for c in study.STUDY_CELLS if "sigma0-" not in c)
-    assert study.STUDY_CELLS[study.FINALIST]["demo_fraction"] == 0.25  # frozen at the value it was trained with
+    assert all(study_cells.STUDY_CELLS[c]["sigma0"] == 0.5 for c in study_cells.STUDY_CELLS if "sigma0-" not in c)
+    assert study_cells.STUDY_CELLS[study_cells.FINALIST]["demo_fraction"] == 0.25  # frozen at the value it was trained with
     results = ROOT / "results"
-    cells = {name: values for name, values in study.grid(study.STUDY_CELLS, ("low", "middle", "high"),
+    cells = {name: values for name, values in study.grid(study_cells.STUDY_CELLS, ("low", "middle", "high"),
                                                           ("noisynet", "madqn")).items()
              if (results / "study" / name).is_dir()}
     assert len(cells) > 50
-    study.plan(cells, range(5), results / "study")  # raises "other settings" on a mismatch
+    sweep.plan(cells, range(5), results / "study")  # raises "other settings" on a mismatch
     for preset in PRESETS:  # 3 densities x 2 algos x the preset's seeds (a confirmation's not all trained yet)
         seeds = compare.PLANS[preset][0]
         assert len(compare.comparison(preset, out=ROOT / compare.default_out(preset))) == 6 * len(seeds)
@@ -175,7 +176,7 @@ def test_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_pa
         strip = lambda p: [line.rsplit(",", 1)[0] for line in p.read_text().splitlines()]  # noqa: E731 (wall_s)
         assert strip(a / "episodes.csv") == strip(b / "episodes.csv")
         ours, theirs = json.loads((a / "final_eval.json").read_text()), json.loads((b / "final_eval.json").read_text())
-        assert same({k: ours[k] for k in study.METRICS}, {k: theirs[k] for k in study.METRICS})
+        assert same({k: ours[k] for k in study.SUMMARY_METRICS}, {k: theirs[k] for k in study.SUMMARY_METRICS})
 
 
 def test_study_cli_errors_are_one_line_before_any_work(tmp_path):
@@ -193,11 +194,11 @@ def test_study_cli_errors_are_one_line_before_any_work(tmp_path):
 
 def test_summary_medians_and_bootstrap_intervals_by_hand(tmp_path):
     """Hand-made final_eval.json files: the median over seeds, and a CI that contains it."""
-    runs = study.plan({"a": {}}, [0, 1, 2], tmp_path, TINY)
+    runs = sweep.plan({"a": {}}, [0, 1, 2], tmp_path, TINY)
     rates = [0.1, 0.5, 0.2]
     for run, rate in zip(runs, rates):
         run.folder.mkdir(parents=True)
-        values = {m: rate for m in study.METRICS} | {"train_wall_s": 10.0 * (1 + rates.index(rate))}
+        values = {m: rate for m in study.SUMMARY_METRICS} | {"train_wall_s": 10.0 * (1 + rates.index(rate))}
         (run.folder / "final_eval.json").write_text(json.dumps(values))
     (row,) = study.summarise(runs)
     assert row["seeds"] == 3 and row["collision_rate"] == pytest.approx(0.2) and row["wall_s"] == 20.0
@@ -209,14 +210,14 @@ def test_summary_medians_and_bootstrap_intervals_by_hand(tmp_path):
 def test_ray_backend_gives_the_process_backends_results(tmp_path):
     """A real local Ray cluster; oracle: the same sweep on the process backend (runs are deterministic)."""
     ray = pytest.importorskip("ray", reason="Ray is optional: pip install -r requirements-ray.txt")
-    runs = {b: study.plan({"a": {}}, [0], tmp_path / b, TINY) for b in ("process", "ray")}
+    runs = {b: sweep.plan({"a": {}}, [0], tmp_path / b, TINY) for b in ("process", "ray")}
     try:
-        finals = {b: study.sweep(r, workers=1, backend=b, progress=False) for b, r in runs.items()}
+        finals = {b: sweep.sweep(r, workers=1, backend=b, progress=False) for b, r in runs.items()}
     finally:
         ray.shutdown()
-    keys = study.METRICS + ("training_crashes",)
+    keys = study.SUMMARY_METRICS + ("training_crashes",)
     assert same([{k: f[k] for k in keys} for f in finals["ray"]], [{k: f[k] for k in keys} for f in finals["process"]])
-    assert sorted(files(runs["ray"][0].folder)) == sorted(study.RUN_FILES)
+    assert sorted(files(runs["ray"][0].folder)) == sorted(sweep.RUN_FILES)
     assert np.isfinite(finals["ray"][0]["mean_return"])
 
 
@@ -242,7 +243,7 @@ def test_choice_rule_picks_the_cheapest_cell_meeting_the_target_else_the_nearest
 
 def target_refs(best=150.0, scripted=200.0, two_phase=185.0):
     """A scene's reference platoons by hand: the best constant is FASTER at `best`."""
-    refs = {p: {"mean_return": 0.0} for p in study.REFERENCE_POLICIES}
+    refs = {p: {"mean_return": 0.0} for p in evaluation.REFERENCE_POLICIES}
     refs["constant:FASTER"]["mean_return"], refs["scripted"]["mean_return"] = best, scripted
     refs["two-phase"]["mean_return"] = two_phase
     return refs
@@ -279,7 +280,7 @@ def test_learner_target_clauses_by_hand():
 
 
 def test_frontier_ranks_by_clauses_met_then_return_and_formats_each_clause(tmp_path):
-    runs = study.plan({"a": {}, "b": {}, "c": {}}, [0], tmp_path, TINY)
+    runs = sweep.plan({"a": {}, "b": {}, "c": {}}, [0], tmp_path, TINY)
     values = {"a": (160, 0.0, 0.6, 0.6, 10), "b": (250, 0.5, 0.0, 0.0, 10), "c": (170, 0.0, 0.6, 0.6, 10)}
     for run in runs:
         run.folder.mkdir(parents=True)
@@ -306,7 +307,7 @@ def test_pareto_front_by_hand_and_the_frontier_figure_is_drawn(tmp_path):
     refs = target_refs() | {"scripted": {"mean_return": 200.0, "cohesion": 0.75},
                             "two-phase": {"mean_return": 185.0, "cohesion": 0.8}}
     full = {c: (n, {k: check.get(k, (0.0, False)) for k in study.CLAUSES}) for c, (n, check) in checks.items()}
-    study.plot_frontier(full, tmp_path / "f.png", "t", refs)
+    figures.plot_frontier(full, tmp_path / "f.png", "t", refs)
     pixels = np.asarray(Image.open(tmp_path / "f.png").convert("L"))
     assert pixels.std() > 10  # not blank
 
@@ -316,14 +317,14 @@ def test_budget_reads_the_periodic_evaluations_before_each_budget(tmp_path):
     window (0, 40] holds episodes 20 and 40 -> 0.03; a budget beyond the run is skipped; the median over seeds."""
     import csv
 
-    runs = study.plan({"a": {"episodes": 80}}, [0, 1, 2], tmp_path, TINY | {"episodes": 80})
+    runs = sweep.plan({"a": {"episodes": 80}}, [0, 1, 2], tmp_path, TINY | {"episodes": 80})
     for k, run in enumerate(runs):
         run.folder.mkdir(parents=True)
         (run.folder / "final_eval.json").write_text("{}")
         with open(run.folder / "evals.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, ["episode", *study.METRICS])
+            w = csv.DictWriter(f, ["episode", *study.SUMMARY_METRICS])
             w.writeheader()
-            w.writerows({"episode": e, **{m: e / 1000 + [0, 1, 5][k] for m in study.METRICS}}
+            w.writerows({"episode": e, **{m: e / 1000 + [0, 1, 5][k] for m in study.SUMMARY_METRICS}}
                         for e in range(20, 81, 20))
     rows = study.budget(runs, budgets=(40, 80, 100, 120))  # 100: beyond the 80-episode runs, though 80 is in its window
     assert [(r["budget"], r["seeds"]) for r in rows] == [(40, 3), (80, 3)]
@@ -345,11 +346,11 @@ def test_t_interval_and_welch_match_scipys_t_tests():
 
     d = [3.0, -1.0, 4.0, 1.0, 5.0]
     ci = stats.ttest_1samp(d, 0.0).confidence_interval(0.95)
-    assert study.t_interval(d) == pytest.approx((2.4, ci.low, ci.high))
+    assert stats.t_interval(d) == pytest.approx((2.4, ci.low, ci.high))
     x, y = [10.0, 12.0, 9.0, 15.0, 11.0], [8.0, 8.5, 9.0, 7.5, 12.0, 6.0]
     ci = stats.ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
-    assert study.welch_interval(x, y) == pytest.approx((np.mean(x) - np.mean(y), ci.low, ci.high))
-    assert np.isnan(study.t_interval([1.0])[1]) and np.isnan(study.welch_interval([1.0], [2.0, 3.0])[2])
+    assert stats.welch_interval(x, y) == pytest.approx((np.mean(x) - np.mean(y), ci.low, ci.high))
+    assert np.isnan(stats.t_interval([1.0])[1]) and np.isnan(stats.welch_interval([1.0], [2.0, 3.0])[2])
 
 
 def coverage(interval, n: int = 5, reps: int = 4000, seed: int = 0) -> float:
@@ -371,7 +372,7 @@ def percentile_bootstrap(sample, resamples: int = 2000, seed: int = 0):
 def test_t_interval_covers_95_percent_at_5_seeds_where_the_percentile_bootstrap_does_not():
     """Simulated normal data, n = 5 (the comparison's seeds), 4,000 samples: the Student-t interval holds the true
     mean 0.93-0.97 of the time; the percentile bootstrap (planted in its place) covers about 0.85 and fails."""
-    assert 0.93 <= coverage(study.t_interval) <= 0.97
+    assert 0.93 <= coverage(stats.t_interval) <= 0.97
     assert not 0.93 <= coverage(percentile_bootstrap, reps=1000) <= 0.97
 
 
@@ -383,28 +384,28 @@ def test_learned_test_pairs_scenes_and_each_seed_with_its_own_start():
     the episodes of the per-scene differences; evaluations on other scenes are refused."""
     learner = [ev(9.0, 11.0), ev(10.0, 12.0), ev(11.0, 13.0)]
     constant = ev(4.0, 6.0)
-    test = study.learned_test(learner, constant, [ev(8.0, 10.0), ev(9.0, 11.0), ev(10.0, 12.0)])
+    test = learned.learned_test(learner, constant, [ev(8.0, 10.0), ev(9.0, 11.0), ev(10.0, 12.0)])
     assert test["vs_untrained"] == (1.0, 1.0, 1.0) and test["learned"]
     # 5, 6, 7: 6 ± t(0.975, 2) x 1 / √3 = 6 ± 2.48
     assert test["vs_constant"] == pytest.approx((6.0, 6.0 - 2.4841, 6.0 + 2.4841), abs=1e-4)
     assert test["untrained"] == 10.0 and test["constant"] == 5.0
     assert test["start"] == "untrained" and test["pretrained"] is None and test["vs_pretrained"] is None
-    shuffled = study.learned_test(learner, constant, [ev(10.0, 12.0), ev(8.0, 10.0), ev(9.0, 11.0)])
+    shuffled = learned.learned_test(learner, constant, [ev(10.0, 12.0), ev(8.0, 10.0), ev(9.0, 11.0)])
     assert shuffled["vs_untrained"][0] == pytest.approx(1.0) and shuffled["vs_untrained"][1] < 0
     assert not shuffled["learned"]
-    assert not study.learned_test(learner, ev(11.0, 11.0), [ev(0.0, 0.0)] * 3)["learned"]
-    single = study.learned_test([ev(10.0)], ev(0.0), [ev(0.0)])
+    assert not learned.learned_test(learner, ev(11.0, 11.0), [ev(0.0, 0.0)] * 3)["learned"]
+    single = learned.learned_test([ev(10.0)], ev(0.0), [ev(0.0)])
     assert np.isnan(single["vs_constant"][1]) and not single["learned"]
     with pytest.raises(ValueError, match="one untrained evaluation per learner seed"):
-        study.learned_test(learner[:2], constant, [ev(1.0, 1.0)])
+        learned.learned_test(learner[:2], constant, [ev(1.0, 1.0)])
     with pytest.raises(ValueError, match="different scenes"):
-        study.learned_test(learner, ev(4.0, 6.0, seeds=[300, 301]), [ev(0.0, 0.0)] * 3)
+        learned.learned_test(learner, ev(4.0, 6.0, seeds=[300, 301]), [ev(0.0, 0.0)] * 3)
     # scene pairing: +3 on scene 200 and -1 on scene 201 is +1; files without per-episode returns pair by means
-    assert study.scene_paired(ev(10.0, 2.0), ev(7.0, 3.0)) == 1.0
-    assert study.scene_paired({"mean_return": 5.0}, {"mean_return": 2.0}) == 3.0
-    assert study.best_constant({"scripted": {"mean_return": 9.0}, "constant:IDLE": {"mean_return": 3.0},
+    assert stats.scene_paired(ev(10.0, 2.0), ev(7.0, 3.0)) == 1.0
+    assert stats.scene_paired({"mean_return": 5.0}, {"mean_return": 2.0}) == 3.0
+    assert learned.best_constant({"scripted": {"mean_return": 9.0}, "constant:IDLE": {"mean_return": 3.0},
                                 "constant:FASTER": {"mean_return": 4.0}}) == "constant:FASTER"
-    line = study.format_learned({"a": test | {"best_constant": "constant:IDLE", "did": "learned"}}).splitlines()[2]
+    line = learned.format_learned({"a": test | {"best_constant": "constant:IDLE", "did": "learned"}}).splitlines()[2]
     assert line == "| a | 3 | 11.0 | constant:IDLE (5.0) | 10.0 | n/a | +6.0 [" + \
         line.split("[", 1)[1].split("]")[0] + "] | +1.0 [+1.0, +1.0] (untrained) | yes | learned |"
 
@@ -416,60 +417,60 @@ def test_learned_test_starts_from_the_better_of_untrained_and_pre_trained_and_na
     pre-trained network has learned; one far below them, above the teacher, has neither learned nor imitated."""
     learner = [ev(19.0), ev(20.0), ev(22.0)]
     untrained, pretrained = [ev(0.0)] * 3, [ev(19.0), ev(20.0), ev(21.0)]
-    test = study.learned_test(learner, ev(-5.0), untrained, pretrained)
+    test = learned.learned_test(learner, ev(-5.0), untrained, pretrained)
     assert test["start"] == "pre-trained" and test["vs_start"] == test["vs_pretrained"]
     assert test["vs_untrained"][1] > 0 and test["vs_pretrained"][0] == pytest.approx(1 / 3) and not test["learned"]
-    assert study.what_it_did(test, teacher=25.0) == "imitated"
-    assert study.what_it_did(test, teacher=15.0) == "not learned"  # above its teacher: not imitation
-    better = study.learned_test([ev(24.0), ev(25.0), ev(26.0)], ev(-5.0), untrained, pretrained)
+    assert learned.learned_or_imitated(test, teacher=25.0) == "imitated"
+    assert learned.learned_or_imitated(test, teacher=15.0) == "not learned"  # above its teacher: not imitation
+    better = learned.learned_test([ev(24.0), ev(25.0), ev(26.0)], ev(-5.0), untrained, pretrained)
     assert better["learned"] and better["vs_start"] == pytest.approx((5.0, 5.0, 5.0))
-    assert study.what_it_did(better, teacher=30.0) == "learned"
-    none = study.learned_test(learner, ev(-5.0), untrained)
-    assert none["start"] == "untrained" and study.what_it_did(none | {"learned": False}, 25.0) == "not learned"
+    assert learned.learned_or_imitated(better, teacher=30.0) == "learned"
+    none = learned.learned_test(learner, ev(-5.0), untrained)
+    assert none["start"] == "untrained" and learned.learned_or_imitated(none | {"learned": False}, 25.0) == "not learned"
 
 
 def test_one_seed_is_undecided_and_prints_no_interval():
     """With one training seed there is no t interval: the row says so and decides nothing, however large the
     difference (by hand: 20 - (-5) = +25.0)."""
-    test = study.learned_test([ev(20.0)], ev(-5.0), [ev(0.0)], [ev(19.0)])
+    test = learned.learned_test([ev(20.0)], ev(-5.0), [ev(0.0)], [ev(19.0)])
     assert test["seeds"] == 1 and not test["learned"]
-    assert study.what_it_did(test, teacher=25.0) == "undecided (1 seed)"
-    line = study.format_learned({"a": test | {"best_constant": "constant:IDLE", "did": "x"}}).splitlines()[2]
+    assert learned.learned_or_imitated(test, teacher=25.0) == "undecided (1 seed)"
+    line = learned.format_learned({"a": test | {"best_constant": "constant:IDLE", "did": "x"}}).splitlines()[2]
     assert "+25.0 [1 seed: no interval]" in line and "nan" not in line
-    assert study.format_interval((6.0, 1.0, 11.04)) == "+6.0 [+1.0, +11.0]"
+    assert stats.format_interval((6.0, 1.0, 11.04)) == "+6.0 [+1.0, +11.0]"
 
 
 def test_references_are_every_reference_platoon_cached_per_scene(tmp_path):
     """Oracle: evaluate() of each reference policy in the cell's scene. A second call reads the cache (the file is
     not rewritten); a changed scene, or a cache without the scene (the old format), is evaluated again."""
     cells = {"a": {"density": "high", "env_config": {"duration": 3}}}
-    refs = study.references(cells, tmp_path, seeds=(200, 201), workers=1, progress=False)
-    assert list(refs["a"]) == list(study.REFERENCE_POLICIES)
+    refs = learned.references(cells, tmp_path, seeds=(200, 201), workers=1, progress=False)
+    assert list(refs["a"]) == list(evaluation.REFERENCE_POLICIES)
     for name in ("constant:LANE_LEFT", "scripted"):
-        assert same(refs["a"][name], evaluate(study.reference_policy(name), "high", (200, 201), {"duration": 3}))
+        assert same(refs["a"][name], evaluate(evaluation.reference_policy(name), "high", (200, 201), {"duration": 3}))
     path = tmp_path / "references.json"
     stamp = path.stat().st_mtime_ns
-    assert same(study.references(cells, tmp_path, seeds=(200, 201), workers=1, progress=False), refs)
+    assert same(learned.references(cells, tmp_path, seeds=(200, 201), workers=1, progress=False), refs)
     assert path.stat().st_mtime_ns == stamp
-    other = study.references({"a": {"density": "high", "env_config": {"duration": 2}}}, tmp_path, seeds=(200, 201),
+    other = learned.references({"a": {"density": "high", "env_config": {"duration": 2}}}, tmp_path, seeds=(200, 201),
                              workers=1, progress=False)
     assert not same(other, refs)
-    assert same(other["a"]["constant:IDLE"], evaluate(study.reference_policy("constant:IDLE"), "high", (200, 201),
+    assert same(other["a"]["constant:IDLE"], evaluate(evaluation.reference_policy("constant:IDLE"), "high", (200, 201),
                                                       {"duration": 2}))
     path.write_text(json.dumps({"a": {"scripted": {"mean_return": 0.0}}}))  # the cache before the learned test
-    assert same(study.references(cells, tmp_path, seeds=(200, 201), workers=2, progress=False), refs)
+    assert same(learned.references(cells, tmp_path, seeds=(200, 201), workers=2, progress=False), refs)
 
 
 def test_references_evaluate_each_scene_once(tmp_path, monkeypatch):
     """Two cells of one scene, and a third cell of it added later: every policy is played once per scene."""
     played = []
-    real = study.play_all
+    real = sweep.play_all
     monkeypatch.setattr(study, "play_all", lambda jobs, *a, **k: played.extend(jobs) or real(jobs, *a, **k))
     scene = {"density": "low", "env_config": {"duration": 2}}
-    refs = study.references({"a": scene, "b": {**scene, "lr": 1.0}}, tmp_path, seeds=(200,), workers=1, progress=False)
-    assert len(played) == len(study.REFERENCE_POLICIES) and same(refs["a"], refs["b"])
-    again = study.references({"c": scene}, tmp_path, seeds=(200,), workers=1, progress=False)
-    assert len(played) == len(study.REFERENCE_POLICIES) and same(again["c"], refs["a"])
+    refs = learned.references({"a": scene, "b": {**scene, "lr": 1.0}}, tmp_path, seeds=(200,), workers=1, progress=False)
+    assert len(played) == len(evaluation.REFERENCE_POLICIES) and same(refs["a"], refs["b"])
+    again = learned.references({"c": scene}, tmp_path, seeds=(200,), workers=1, progress=False)
+    assert len(played) == len(evaluation.REFERENCE_POLICIES) and same(again["c"], refs["a"])
     assert set(json.loads((tmp_path / "references.json").read_text())) == {"a", "b", "c"}
 
 
@@ -477,8 +478,8 @@ def test_complete_adds_the_untrained_evaluation_and_refreshes_old_final_evals(tm
     """A finished run as older sweeps left it (no untrained_eval.json, no own-lane metrics, no per-episode records,
     no pre-trained evaluation) is brought to what a sweep writes now; one whose network no longer gives its
     final_eval.json is refused."""
-    runs = study.plan({"a": {}}, [0], tmp_path, TINY)
-    study.sweep(runs, workers=1, progress=False)
+    runs = sweep.plan({"a": {}}, [0], tmp_path, TINY)
+    sweep.sweep(runs, workers=1, progress=False)
     folder = runs[0].folder
     names = ("final_eval.json", "untrained_eval.json", "pretrained_eval.json")
     now = {name: json.loads((folder / name).read_text()) for name in names}
@@ -489,13 +490,13 @@ def test_complete_adds_the_untrained_evaluation_and_refreshes_old_final_evals(tm
     (folder / "untrained_eval.json").unlink()
     (folder / "pretrained_eval.json").write_text(json.dumps({k: now["pretrained_eval.json"][k]
                                                              for k in ("mean_return", "eval_seeds")}))
-    assert study.complete(runs, workers=1, progress=False) == 1
+    assert sweep.complete(runs, workers=1, progress=False) == 1
     for name in names:
         assert same(json.loads((folder / name).read_text()), now[name]), name
-    assert study.complete(runs, workers=1, progress=False) == 0  # nothing left to do
+    assert sweep.complete(runs, workers=1, progress=False) == 0  # nothing left to do
     (folder / "final_eval.json").write_text(json.dumps(old | {"mean_return": old["mean_return"] + 1}))
     with pytest.raises(RuntimeError, match="no longer gives its final_eval.json .*mean_return"):
-        study.complete(runs, workers=1, progress=False)
+        sweep.complete(runs, workers=1, progress=False)
 
 
 class Crash(Exception):
@@ -503,9 +504,9 @@ class Crash(Exception):
 
 
 def _crash_after(monkeypatch, n: int) -> list:
-    """study._play that plays `n` jobs and then raises, as a crash or Ctrl-C would stop it -> the jobs played."""
+    """sweep._play that plays `n` jobs and then raises, as a crash or Ctrl-C would stop it -> the jobs played."""
     monkeypatch.undo()  # the real _play, not an earlier stand-in
-    played, real = [], study._play
+    played, real = [], sweep._play
 
     def play(job):
         if len(played) == n:
@@ -522,44 +523,44 @@ def test_evaluations_are_saved_as_they_finish_and_a_crash_loses_none_of_them(tmp
     scene = {"density": "low", "env_config": {"duration": 2}}
     played = _crash_after(monkeypatch, 2)
     with pytest.raises(Crash):
-        study.references({"a": scene}, tmp_path, seeds=(200,), workers=1, progress=False)
+        learned.references({"a": scene}, tmp_path, seeds=(200,), workers=1, progress=False)
     cached = json.loads((tmp_path / "references.json").read_text())["a"]["policies"]
     assert sorted(cached) == sorted(job.policy for job in played) and len(cached) == 2
     played = _crash_after(monkeypatch, 99)
-    refs = study.references({"a": scene}, tmp_path, seeds=(200,), workers=1, progress=False)
-    assert len(played) == len(study.REFERENCE_POLICIES) - 2 and set(refs["a"]) == set(study.REFERENCE_POLICIES)
+    refs = learned.references({"a": scene}, tmp_path, seeds=(200,), workers=1, progress=False)
+    assert len(played) == len(evaluation.REFERENCE_POLICIES) - 2 and set(refs["a"]) == set(evaluation.REFERENCE_POLICIES)
 
     monkeypatch.undo()  # the sweep trains for real
-    runs = study.plan({"b": {}}, [0], tmp_path / "runs", TINY)
-    study.sweep(runs, workers=1, progress=False)
+    runs = sweep.plan({"b": {}}, [0], tmp_path / "runs", TINY)
+    sweep.sweep(runs, workers=1, progress=False)
     for name in ("final_eval.json", "untrained_eval.json", "pretrained_eval.json"):
         assert "unshielded" not in json.loads((runs[0].folder / name).read_text())
     played = _crash_after(monkeypatch, 2)  # three jobs: the unshielded twin of each file
     with pytest.raises(Crash):
-        study.complete(runs, workers=1, progress=False, shields=True)
+        sweep.complete(runs, workers=1, progress=False, shields=True)
     twins = [name for name in ("final_eval.json", "untrained_eval.json", "pretrained_eval.json")
              if "unshielded" in json.loads((runs[0].folder / name).read_text())]
     assert len(twins) == 2
     played = _crash_after(monkeypatch, 99)
-    assert study.complete(runs, workers=1, progress=False, shields=True) == 1 and len(played) == 1
+    assert sweep.complete(runs, workers=1, progress=False, shields=True) == 1 and len(played) == 1
 
 
 def test_complete_with_shields_adds_the_unshielded_twin_of_every_evaluation(tmp_path):
     """The default scene has both safety layers on: `shields` adds, to each evaluation file, the same networks on
     the same env seeds with both off; oracle: `evaluate` in the scene with safety_supervisor and av_gap_keeping
     False. A scene with neither layer (the paper's) gets none."""
-    runs = study.plan({"a": {}, "paper": {"env_config": {}}}, [0], tmp_path, TINY)  # each + duration 4
+    runs = sweep.plan({"a": {}, "paper": {"env_config": {}}}, [0], tmp_path, TINY)  # each + duration 4
     assert runs[0].config.env_config["safety_supervisor"] and runs[1].config.env_config == {"duration": 4}
-    study.sweep(runs, workers=1, progress=False)
-    assert study.complete(runs, workers=1, progress=False, shields=True) == 1
-    final = study.final_eval(runs[0])
+    sweep.sweep(runs, workers=1, progress=False)
+    assert sweep.complete(runs, workers=1, progress=False, shields=True) == 1
+    final = sweep.final_eval(runs[0])
     off = {**runs[0].config.env_config, "safety_supervisor": False, "av_gap_keeping": False}
     expect = evaluate(greedy_policy(load_network(runs[0].folder / "network.pt")[0]), "low", final["eval_seeds"], off)
     assert same(final["unshielded"], expect) and final["unshielded"]["mean_gap_keeping"] == 0
-    assert final["unshielded"]["mean_vetoes"] == 0 and "unshielded" in study.untrained_eval(runs[0])
-    assert "unshielded" in study.pretrained_eval(runs[0]) and "unshielded" not in study.final_eval(runs[1])
-    assert study.complete(runs, workers=1, progress=False, shields=True) == 0
-    assert study.unshielded({"duration": 4}) is None and study.unshielded({"av_gap_keeping": True}) == \
+    assert final["unshielded"]["mean_vetoes"] == 0 and "unshielded" in sweep.untrained_eval(runs[0])
+    assert "unshielded" in sweep.pretrained_eval(runs[0]) and "unshielded" not in sweep.final_eval(runs[1])
+    assert sweep.complete(runs, workers=1, progress=False, shields=True) == 0
+    assert sweep.unshielded({"duration": 4}) is None and sweep.unshielded({"av_gap_keeping": True}) == \
         {"av_gap_keeping": False, "safety_supervisor": False}
 
 
@@ -625,32 +626,32 @@ def test_sb3_dqn_learner_writes_a_run_in_the_study_layout(tmp_path):
     pytest.importorskip("stable_baselines3", reason="optional: pip install -r requirements-sb3.txt")
     from stable_baselines3 import DQN
 
-    from platoon import sb3_learner
+    from platoon import evaluation, learned, sb3_learner, sweep
 
     tiny = {**TINY, "algo": "madqn", "episodes": 3}
-    runs = study.plan({"a": {}}, [0], tmp_path / "one", tiny, learner="sb3-dqn")
-    (final,) = study.sweep(runs, workers=1, progress=False)
+    runs = sweep.plan({"a": {}}, [0], tmp_path / "one", tiny, learner="sb3-dqn")
+    (final,) = sweep.sweep(runs, workers=1, progress=False)
     folder = runs[0].folder
     assert {p.name for p in folder.iterdir()} == {"config.json", "episodes.csv", "final_eval.json",
                                                    "untrained_eval.json", "sb3_model.zip"}
     model = DQN.load(folder / "sb3_model.zip", device="cpu")
     config = runs[0].config
-    again = evaluate(sb3_learner.policy_of(model), config.density, study.HELD_OUT_SEEDS, config.env_config)
+    again = evaluate(sb3_learner.policy_of(model), config.density, evaluation.HELD_OUT_SEEDS, config.env_config)
     assert same({k: final[k] for k in again}, again) and final["learner"] == "sb3-dqn"
     fresh, _ = sb3_learner.build(config)
-    start = evaluate(sb3_learner.policy_of(fresh), config.density, study.HELD_OUT_SEEDS, config.env_config)
-    assert same({k: study.untrained_eval(runs[0])[k] for k in start}, start)
+    start = evaluate(sb3_learner.policy_of(fresh), config.density, evaluation.HELD_OUT_SEEDS, config.env_config)
+    assert same({k: sweep.untrained_eval(runs[0])[k] for k in start}, start)
     rows = (folder / "episodes.csv").read_text().splitlines()
     assert rows[0] == "episode,return,steps,wall_s" and len(rows) >= 4  # at least the budget's 3 full episodes
-    twin = study.plan({"a": {}}, [0], tmp_path / "two", tiny, learner="sb3-dqn")
-    assert same({k: v for k, v in study.sweep(twin, workers=1, progress=False)[0].items() if "wall" not in k},
+    twin = sweep.plan({"a": {}}, [0], tmp_path / "two", tiny, learner="sb3-dqn")
+    assert same({k: v for k, v in sweep.sweep(twin, workers=1, progress=False)[0].items() if "wall" not in k},
                 {k: v for k, v in final.items() if "wall" not in k})
-    (row,) = [study.learned_row(runs, {p: {"mean_return": 0.0} for p in study.REFERENCE_POLICIES})]
+    (row,) = [learned.learned_row(runs, {p: {"mean_return": 0.0} for p in evaluation.REFERENCE_POLICIES})]
     assert row["seeds"] == 1
     with pytest.raises(ValueError, match="sb3-dqn learner is ε-greedy DQN"):
-        study.plan({"a": {}}, [0], tmp_path / "x", TINY, learner="sb3-dqn")  # algo noisynet
+        sweep.plan({"a": {}}, [0], tmp_path / "x", TINY, learner="sb3-dqn")  # algo noisynet
     with pytest.raises(ValueError, match="unknown learner"):
-        study.plan({"a": {}}, [0], tmp_path / "x", tiny, learner="ppo")
+        sweep.plan({"a": {}}, [0], tmp_path / "x", tiny, learner="ppo")
     assert not (tmp_path / "x").exists()
 
 
@@ -677,19 +678,19 @@ def test_exploration_choice_rule_by_hand(tmp_path, monkeypatch):
         ("low", "noisynet", "sigma0-0.1"): [22, 24], ("high", "noisynet", "sigma0-0.1"): [6, 6],     # (3 + 1) / 2
         ("low", "madqn", "eps-0.01-100"): [21, 19], ("high", "madqn", "eps-0.01-100"): [5, 5],       # 0: a tie
         ("low", "madqn", "eps-0.1-100"): [18, 20], ("high", "madqn", "eps-0.1-100"): [4, 4]})        # -1
-    choice = study.choose_exploration(out, seeds=range(2))
+    choice = exploration.choose_exploration(out, seeds=range(2))
     assert choice["default", "noisynet"]["scores"] == {"sigma0-0.1": 2.0, "sigma0-0.25": 10.25, "sigma0-0.5": 10.5}
     assert choice["default", "noisynet"]["chosen"] == "sigma0-0.5" and choice["default", "noisynet"]["edge"] == "more"
     assert choice["default", "madqn"]["scores"] == {"eps-0.01-100": 0.0, "eps-0.05-100": 0.0, "eps-0.1-100": -1.0}
     assert choice["default", "madqn"]["chosen"] == "eps-0.05-100" and choice["default", "madqn"]["edge"] is None
-    grown = study.extended_exploration(choice)["default"]  # an edge choice grows both grids on that side
+    grown = exploration.extended_exploration(choice)["default"]  # an edge choice grows both grids on that side
     assert list(grown["noisynet"]) == ["sigma0-0.1", "sigma0-0.25", "sigma0-0.5", "sigma0-1"]
     assert list(grown["madqn"]) == ["eps-0.01-100", "eps-0.05-100", "eps-0.1-100", "eps-0.2-100"]
     (out / "default" / "high" / "madqn" / "eps-0.1-100" / "seed1" / "final_eval.json").unlink()
-    choice = study.choose_exploration(out, seeds=range(2))
+    choice = exploration.choose_exploration(out, seeds=range(2))
     assert choice["default", "madqn"]["scores"]["eps-0.1-100"] is None and choice["default", "madqn"]["chosen"] is None
-    assert "not run yet" in study.format_exploration(choice)
-    rows = study.format_exploration(choice).splitlines()
+    assert "not run yet" in exploration.format_exploration(choice)
+    rows = exploration.format_exploration(choice).splitlines()
     assert rows[2].endswith("| sigma0-0.5 | more | sigma0-0.5, at the more edge: the grids grow |")
     assert rows[3].endswith("| not yet | no | not yet |")
 
@@ -708,17 +709,17 @@ def test_explore_refuses_options_that_would_change_its_fixed_grid(tmp_path, caps
 
 
 def test_each_setting_explores_as_its_screen_chose(monkeypatch):
-    """Oracle: the committed screen, read by the choice rule (`study.screen`). Where a setting's choice is made, the
+    """Oracle: the committed screen, read by the choice rule (`exploration.screen`). Where a setting's choice is made, the
     chosen values are that setting's defaults (`PRESETS["paper"]`; `TrainConfig` for the default setting); where it
     is not made yet, the setting explores as it did before the screen."""
     monkeypatch.chdir(ROOT)  # the screen's folders are named from the repo's root
-    choice, _, _ = study.screen()
-    grids = {a: {**grid_, **{n: f for side in study.EXTENSION.values() for b, (n, f) in side.items() if b == a}}
-             for a, grid_ in study.EXPLORATION.items()}
-    assert set(choice) == {(s, a) for s in study.SCREEN_SETTINGS for a in grids}
+    choice, _, _ = exploration.screen()
+    grids = {a: {**algo_grid, **{n: f for side in exploration.EXTENSION.values() for b, (n, f) in side.items() if b == a}}
+             for a, algo_grid in exploration.EXPLORATION.items()}
+    assert set(choice) == {(s, a) for s in exploration.SCREEN_SETTINGS for a in grids}
     for (setting, algo), c in choice.items():
-        config = TrainConfig.from_dict(study.merge(PRESETS[setting], {"algo": algo}))
-        want = grids[algo][c["chosen"] or study.CURRENT[algo]]
+        config = TrainConfig.from_dict(settings.merge(PRESETS[setting], {"algo": algo}))
+        want = grids[algo][c["chosen"] or exploration.CURRENT[algo]]
         assert {k: getattr(config, k) for k in want} == want, (setting, algo, c["chosen"])
 
 
@@ -726,10 +727,10 @@ def test_the_screen_runs_in_the_settings_before_it_whatever_the_presets_are_now(
     """By hand: a paper-literal screen cell is the paper's scene without demonstrations, 200 episodes, with the
     exploration before the screen except the value screened; a preset changed by the screen's choice (here σ0 of
     "paper") leaves the screen's runs as they were trained."""
-    from platoon.env import PAPER_ENV_CONFIG
+    from platoon.scenes import PAPER_ENV_CONFIG
 
-    monkeypatch.setitem(study.PRESETS, "paper", {**study.PRESETS["paper"], "sigma0": 0.25, "eps_end": 0.1})
-    cells = study.exploration_cells()
+    monkeypatch.setitem(settings.PRESETS, "paper", {**settings.PRESETS["paper"], "sigma0": 0.25, "eps_end": 0.1})
+    cells = exploration.exploration_cells()
     assert cells["paper/low/madqn/eps-0.01-100"] == {
         "episodes": 200, "demo_episodes": 0, "env_config": PAPER_ENV_CONFIG, "sigma0": 0.5, "eps_end": 0.01,
         "eps_decay_episodes": 100, "density": "low", "algo": "madqn"}
@@ -751,7 +752,7 @@ def test_the_screen_grows_the_grids_of_an_edge_choice_and_reports_every_seed(tmp
         ("low", "noisynet", "sigma0-0.1"): [9, 11], ("high", "noisynet", "sigma0-0.1"): [9, 9],
         ("low", "noisynet", "sigma0-0.25"): [2, 2], ("high", "noisynet", "sigma0-0.25"): [2, 2],
         **{(d, "madqn", v): [0, 0] for d in ("low", "high") for v in ("eps-0.01-100", "eps-0.1-100")}})
-    choice, diffs, to_train = study.screen(out, seeds=range(2))
+    choice, diffs, to_train = exploration.screen(out, seeds=range(2))
     assert sorted(to_train) == ["default/high/madqn/eps-0.005-100", "default/high/noisynet/sigma0-0.05",
                                 "default/low/madqn/eps-0.005-100", "default/low/noisynet/sigma0-0.05"]
     assert to_train["default/low/noisynet/sigma0-0.05"]["sigma0"] == 0.05
@@ -759,25 +760,25 @@ def test_the_screen_grows_the_grids_of_an_edge_choice_and_reports_every_seed(tmp
     assert choice["default", "noisynet"]["chosen"] is None  # the grown value is not run yet
     assert choice["default", "noisynet"]["first_grid"] == {"chosen": "sigma0-0.1", "edge": "less"}
     assert choice["default", "madqn"]["first_grid"] == {"chosen": "eps-0.05-100", "edge": None}
-    rows = study.format_exploration(choice).splitlines()
+    rows = exploration.format_exploration(choice).splitlines()
     assert rows[2].startswith("| default | noisynet |") and rows[2].endswith(
         "| not yet | no | sigma0-0.1, at the less edge: the grids grew |")
     assert rows[3].endswith("| eps-0.05-100: the other algorithm's grew them |")
     unmade = {("default", "madqn"): {"scores": {"eps-0.01-100": None}, "chosen": None, "edge": None,
                                      "first_grid": {"chosen": None, "edge": None}}}  # its first grid not all run
-    assert study.format_exploration(unmade).splitlines()[2].endswith(
+    assert exploration.format_exploration(unmade).splitlines()[2].endswith(
         "| not yet | no | not yet: the other algorithm's grew them |")
     assert diffs["default", "low", "noisynet", "sigma0-0.05"] == {}
     _screen_files(out / "default", {(d, "noisynet", "sigma0-0.05"): [4, 4] for d in ("low", "high")} |
                   {(d, "madqn", "eps-0.005-100"): [7, 7] for d in ("low", "high")})
-    choice, diffs, _ = study.screen(out, seeds=range(2))
+    choice, diffs, _ = exploration.screen(out, seeds=range(2))
     assert choice["default", "noisynet"]["chosen"] == "sigma0-0.1"  # 9.5 against 4 one step further
     assert [k[3] for k in diffs if k[1:3] == ("low", "noisynet")] == [  # from less noise to more, for the figure
         "sigma0-0.05", "sigma0-0.1", "sigma0-0.25", "sigma0-0.5"]
     assert [k[3] for k in diffs if k[1:3] == ("high", "madqn")] == ["eps-0.005-100", "eps-0.01-100", "eps-0.05-100",
                                                                      "eps-0.1-100"]
     assert choice["default", "madqn"]["chosen"] == "eps-0.005-100" and choice["default", "madqn"]["edge"] == "less"
-    summary = study.format_screen(choice, diffs)
+    summary = exploration.format_screen(choice, diffs)
     import matplotlib.pyplot as plt
     from scipy import stats
 
@@ -794,7 +795,7 @@ def test_the_screen_grows_the_grids_of_an_edge_choice_and_reports_every_seed(tmp
 
 
 def test_the_exploration_screen_trains_only_the_values_that_are_not_the_comparisons():
-    cells = study.exploration_cells()
+    cells = exploration.exploration_cells()
     assert len(cells) == 2 * 2 * 2 * 2  # settings x densities x algos x the two new values
     assert cells["paper/high/noisynet/sigma0-0.1"]["sigma0"] == 0.1
     assert cells["paper/high/noisynet/sigma0-0.1"]["demo_episodes"] == 0
