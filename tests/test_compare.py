@@ -204,7 +204,8 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
     from PIL import Image
 
     runs, out = tiny
-    text = compare.report(runs, out / "figures", reps=200)
+    result = compare.report(runs, out / "figures", reps=200)
+    text = "\n\n".join(result["sections"].values())
     names = {p.name for p in (out / "figures").iterdir()}
     assert {"table2.md", "metrics.md", "verdict.md", "eval_curves.png", "metrics.png", "overtaking_low.png",
             "overtaking_low.gif"} <= names
@@ -285,13 +286,13 @@ def test_a_report_drawn_mid_sweep_says_how_many_runs_it_reads(tiny):
     runs, out = tiny
     todo = compare.comparison("default", ("high",), ("noisynet", "madqn"), [0], out / "results", TINY,
                               scenes=runs[0].scenes)
-    compare.report(runs + todo, out / "partial", gifs=False, reps=50, progress=False)
+    partial = compare.report(runs + todo, out / "partial", gifs=False, reps=50, progress=False)
     verdict = (out / "partial" / "verdict.md").read_text()
     assert verdict.startswith("Runs finished: 4 of 6; ") and "| high" not in verdict
-    assert "Runs finished: 4 of 6; " in compare.summary(out / "partial")
+    assert "Runs finished: 4 of 6; " in compare.summary(partial, out / "partial")
     assert "| high |" not in (out / "partial" / "table2.md").read_text()
-    compare.report(runs, out / "whole", gifs=False, reps=50, progress=False)
-    assert "Runs finished" not in (out / "whole" / "verdict.md").read_text() + compare.summary(out / "whole")
+    whole = compare.report(runs, out / "whole", gifs=False, reps=50, progress=False)
+    assert "Runs finished" not in (out / "whole" / "verdict.md").read_text() + compare.summary(whole, out / "whole")
 
 
 def test_report_refuses_without_finished_runs(tmp_path):
@@ -395,12 +396,12 @@ def test_training_references_are_saved_as_they_finish(tiny, monkeypatch):
             raise RuntimeError("crash")
         played.append(job)
         return real(job)
-    monkeypatch.setattr(study, "_play", crash_after_one)
+    monkeypatch.setattr(sweep, "_play", crash_after_one)
     with pytest.raises(RuntimeError, match="crash"):
         tables.training_references(runs, refs, out / "crash", workers=1, progress=False)
     saved = json.loads((out / "crash" / "references_training.json").read_text())["low"]
     assert saved["eval"] == whole["low"]["eval"] and saved["returns"] == {}
-    monkeypatch.setattr(study, "_play", lambda job: played.append(job) or real(job))
+    monkeypatch.setattr(sweep, "_play", lambda job: played.append(job) or real(job))
     assert tables.training_references(runs, refs, out / "crash", workers=1, progress=False) == whole
     assert len(played) == 1 + len(tables.finished(runs)[("low", runs[0].config.algo)])
 

@@ -839,5 +839,5 @@ def test_safety_supervisor_lets_an_allowed_change_claim_its_lane_and_leaves_edge
     into the same lane; a LANE_LEFT in the leftmost lane is highway-env's no-op and is left as it is."""
     env = scene(make_env("low", lanes_count=3, safety_supervisor=True),
                 [(250.0, 0, 25.0), (255.0, 2, 25.0), (150.0, 0, 25.0), (100.0, 2, 25.0)], [(600.0, 1, 25.0)])
-    got = env.supervise(np.array([LANE_RIGHT, LANE_LEFT, LANE_LEFT, IDLE]))
+    got = vehicles.supervise(env, np.array([LANE_RIGHT, LANE_LEFT, LANE_LEFT, IDLE]))
     assert got.tolist() == [LANE_RIGHT, IDLE, LANE_LEFT, IDLE]

@@ -684,3 +684,60 @@ def test_05_demo_counts_against_the_buffers_and_a_run(monkeypatch):
     assert step05.demo_counts(20, demo_fraction=0.25) == {  # the previous default (preset dqfd-20)
         "transitions": 8000, "demo_rows": 32, "replay_rows": 96, "pretrain_draws_per_transition": 80.0,
         "training_draws_per_transition": 76.0}
+
+
+# ----- the students' checks (notebooks/check.py): each passes the solution and fails a planted wrong answer ---------
+def load_check():
+    spec = importlib.util.spec_from_file_location("notebook_check", ROOT / "notebooks" / "check.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+CHECKS = [("05", "td_target_by_hand", ()), ("05", "margin_loss_by_hand", ()), ("05", "target_copies", ()),
+          ("05", "demo_counts", ()), ("06", "exact_bootstrap_ci", ()), ("06", "sign_flip_p_value", ()),
+          ("06", "finalist", ()), ("06", "target_by_hand", ()), ("06", "exploration_score", (ROOT,)),
+          ("07", "iqm", ()), ("07", "exact_iqm_ci", ()), ("07", "probability_of_improvement", ()),
+          ("07", "last_interval_ratio", (COMPARE_PAPER,))]
+
+
+def off_by_a_little(value):
+    """A planted wrong answer: the first number in `value` moved (a bool flipped, a name changed)."""
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, (int, float, np.number)):
+        return value + 1 if isinstance(value, (int, np.integer)) else value * 1.1 + 0.5
+    if isinstance(value, str):
+        return value + "-not"
+    if isinstance(value, dict):
+        first = next(iter(value))
+        return {**value, first: off_by_a_little(value[first])}
+    if isinstance(value, np.ndarray):
+        return off_by_a_little(value.tolist())
+    return type(value)([off_by_a_little(value[0]), *value[1:]])
+
+
+@pytest.mark.parametrize("step, name, args", CHECKS, ids=[f"{s}-{n}" for s, n, _ in CHECKS])
+def test_a_students_check_passes_the_solution_and_fails_a_wrong_answer(step, name, args, capsys):
+    check, right = getattr(load_check(), name), getattr(solution(step), name)
+    assert check(right, *args) is True and capsys.readouterr().out == ""  # silent on a right answer
+    assert check(lambda *a, **k: off_by_a_little(right(*a, **k)), *args) is False
+    hint = capsys.readouterr().out.strip().splitlines()
+    assert len(hint) == 1 and "not yet" in hint[0]  # one line that says what is wrong
+
+    def not_written(*a, **k):
+        raise NotImplementedError
+
+    assert check(not_written, *args) is None and "not attempted" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("step", ["05", "06", "07"])
+def test_every_exercise_of_a_later_notebook_has_a_check(step):
+    """The notebook's check cell calls the check of every solution function, and notebooks/check.py has one each."""
+    cells = json.loads((ROOT / "notebooks" / f"{NOTEBOOKS[step]}.ipynb").read_text())["cells"]
+    code = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "code")
+    names = [n for s, n, _ in CHECKS if s == step]
+    public = [n for n, v in vars(solution(step)).items() if callable(v) and getattr(v, "__module__", "").startswith(
+        "solutions_step") and not n.startswith("_")]
+    assert sorted(names) == sorted(public)
+    assert all(f"check.{n}({n}" in code for n in names)

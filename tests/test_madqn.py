@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from platoon import dqfd, evaluation, madqn, runs, scenes, scripted, settings
+from platoon import dqfd, evaluation, madqn, runs, scenes, scripted, settings, vehicles
 from platoon.madqn import QNetwork, TrainConfig, epsilon, td_target, train
 from platoon.noisy import NoisyLinear, reset_noise
 from platoon.replay import Batch
@@ -852,7 +852,7 @@ def test_the_replay_stores_the_actions_the_env_executed(tmp_path):
     steps = replay["size"] // 4
     for t in range(steps):
         stored = replay["action"][4 * t: 4 * t + 4]
-        np.testing.assert_array_equal(env.supervise(stored), stored)
+        np.testing.assert_array_equal(vehicles.supervise(env, stored), stored)
         next_obs, *_ = env.step(stored)
         np.testing.assert_array_equal(next_obs, replay["next_obs"][4 * t: 4 * t + 4])
     assert steps > 5

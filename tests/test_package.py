@@ -28,9 +28,10 @@ LATER = {
     "platoon.tables": ["platoon.figures", "platoon.compare"],
 }
 # Every module of the package in import order: a module may import (at the top or inside a function) only the
-# ones before it, so no two modules import each other. Steps 1-7 in order; a step's benchmark right after it.
-ORDER = ["noisy", "bench_noise", "rewards", "observation", "vehicles", "scenes", "env", "scripted", "bench_env",
-         "pettingzoo_env", "replay", "evaluation", "dqfd", "settings", "runs", "madqn", "diagnostics", "sb3_learner",
+# ones before it, so no two modules import each other. Steps 1-7 in order; a step's benchmark right after it;
+# provenance (what a figure was drawn from) first, so that every notebook can record its figures' inputs.
+ORDER = ["provenance", "noisy", "bench_noise", "rewards", "observation", "vehicles", "scenes", "env", "scripted",
+         "bench_env", "pettingzoo_env", "replay", "evaluation", "dqfd", "settings", "runs", "madqn", "diagnostics", "sb3_learner",
          "stats", "sweep", "learned", "study_cells", "study", "exploration", "tables", "figures", "compare", "cli",
          "bench", "__main__"]
 
@@ -146,3 +147,13 @@ def test_no_tracked_file_outside_results_mentions_an_issue_number():
              for n, line in enumerate(p.read_text(encoding="utf-8", errors="replace").splitlines(), 1)
              if ISSUE.search(line)]
     assert not found, "name the thing itself, not an issue number:\n" + "\n".join(found)
+
+
+def test_the_readme_names_what_each_module_needs():
+    """The README's table of modules lists every module in import order with exactly the modules it imports."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    rows = re.findall(r"^\| `(\w+)\.py` \| (.*) \|$", text, re.M)
+    assert [m for m, _ in rows] == [m for m in ORDER if m != "__main__"]
+    for module, needs in rows:
+        listed = set(re.findall(r"`(\w+)\.py`", needs))
+        assert listed == platoon_imports(ROOT / "platoon" / f"{module}.py"), f"README: what {module}.py needs"

@@ -342,13 +342,13 @@ def ev(*returns, seeds=None) -> dict:
 
 def test_t_interval_and_welch_match_scipys_t_tests():
     """Oracle: scipy's one-sample and Welch t tests' confidence intervals (stats.ttest_1samp, ttest_ind)."""
-    from scipy import stats
+    from scipy import stats as scipy_stats
 
     d = [3.0, -1.0, 4.0, 1.0, 5.0]
-    ci = stats.ttest_1samp(d, 0.0).confidence_interval(0.95)
+    ci = scipy_stats.ttest_1samp(d, 0.0).confidence_interval(0.95)
     assert stats.t_interval(d) == pytest.approx((2.4, ci.low, ci.high))
     x, y = [10.0, 12.0, 9.0, 15.0, 11.0], [8.0, 8.5, 9.0, 7.5, 12.0, 6.0]
-    ci = stats.ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
+    ci = scipy_stats.ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
     assert stats.welch_interval(x, y) == pytest.approx((np.mean(x) - np.mean(y), ci.low, ci.high))
     assert np.isnan(stats.t_interval([1.0])[1]) and np.isnan(stats.welch_interval([1.0], [2.0, 3.0])[2])
 
@@ -465,7 +465,7 @@ def test_references_evaluate_each_scene_once(tmp_path, monkeypatch):
     """Two cells of one scene, and a third cell of it added later: every policy is played once per scene."""
     played = []
     real = sweep.play_all
-    monkeypatch.setattr(study, "play_all", lambda jobs, *a, **k: played.extend(jobs) or real(jobs, *a, **k))
+    monkeypatch.setattr(learned, "play_all", lambda jobs, *a, **k: played.extend(jobs) or real(jobs, *a, **k))
     scene = {"density": "low", "env_config": {"duration": 2}}
     refs = learned.references({"a": scene, "b": {**scene, "lr": 1.0}}, tmp_path, seeds=(200,), workers=1, progress=False)
     assert len(played) == len(evaluation.REFERENCE_POLICIES) and same(refs["a"], refs["b"])
@@ -513,7 +513,7 @@ def _crash_after(monkeypatch, n: int) -> list:
             raise Crash
         played.append(job)
         return real(job)
-    monkeypatch.setattr(study, "_play", play)
+    monkeypatch.setattr(sweep, "_play", play)
     return played
 
 
@@ -665,7 +665,7 @@ def _screen_files(root: Path, returns: dict) -> None:
 
 def test_exploration_choice_rule_by_hand(tmp_path, monkeypatch):
     compare_out, out = tmp_path / "compare", tmp_path / "exploration"
-    monkeypatch.setattr(study, "SCREEN_SETTINGS", {"default": ("default", str(compare_out))})
+    monkeypatch.setattr(exploration, "SCREEN_SETTINGS", {"default": ("default", str(compare_out))})
     compare_out.mkdir()
     (compare_out / "references.json").write_text(json.dumps({  # best constant: 20 at low, 5 at high
         "low": {"policies": {"constant:IDLE": {"mean_return": 10.0}, "constant:FASTER": {"mean_return": 20.0},
@@ -741,7 +741,7 @@ def test_the_screen_runs_in_the_settings_before_it_whatever_the_presets_are_now(
 
 def test_the_screen_grows_the_grids_of_an_edge_choice_and_reports_every_seed(tmp_path, monkeypatch):
     compare_out, out = tmp_path / "compare", tmp_path / "exploration"
-    monkeypatch.setattr(study, "SCREEN_SETTINGS", {"default": ("default", str(compare_out))})
+    monkeypatch.setattr(exploration, "SCREEN_SETTINGS", {"default": ("default", str(compare_out))})
     compare_out.mkdir()
     (compare_out / "references.json").write_text(json.dumps({  # best constant: 0 at both densities
         "low": {"policies": {"constant:IDLE": {"mean_return": 0.0}}},

@@ -1,0 +1,104 @@
+"""The course cannot go stale: every default, seed count and scene range that the notebooks' prose quotes is checked
+here against today's code and the committed results. A fact is (notebook, pattern, what today's code says); its
+pattern must be found in the notebook's markdown, so a fact that was rephrased away fails until it is checked
+again. Results the prose does not quote are printed by the notebooks' cells (each ends with "What we found")."""
+import json
+import re
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+
+from platoon import compare, evaluation, tables
+from platoon.madqn import TrainConfig
+from platoon.settings import PAPER_EXPLORATION, PRESETS
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOKS = {p.name[:2]: p for p in sorted((ROOT / "notebooks").glob("*.ipynb"))}
+
+
+def span(seeds) -> str:
+    """(200, ..., 219) -> "200-219"."""
+    seeds = list(seeds)
+    return f"{seeds[0]}-{seeds[-1]}"
+
+
+def share(fraction: float) -> str:
+    return {0.25: "a quarter", 0.5: "half", 0.75: "three quarters"}[fraction]
+
+
+def finished_runs(preset: str) -> int:
+    return sum(len(g) for g in tables.finished(compare.comparison(preset, out=ROOT / compare.default_out(preset)))
+               .values())
+
+
+D = TrainConfig()
+FACTS = [  # (notebook, pattern with groups, today's value of the groups)
+    ("05", r"falling linearly from (\S+) to (\S+) over\s+(\d+) episodes",
+     lambda: (f"{D.eps_start:g}", f"{D.eps_end:g}", str(D.eps_decay_episodes))),
+    ("05", r"`HELD_OUT_SEEDS`, env seeds (\d+-\d+)", lambda: span(evaluation.HELD_OUT_SEEDS)),
+    ("05", r"`compare.CONFIRMATION_SCENES`,\s+(\d+-\d+)", lambda: span(compare.CONFIRMATION_SCENES)),
+    ("05", r"`PERIODIC_EVAL_SEEDS`, (\d+-\d+)", lambda: span(evaluation.PERIODIC_EVAL_SEEDS)),
+    ("05", r"Rewards are scaled by ([\d.]+) inside the learner", lambda: f"{D.reward_scale:g}"),
+    ("05", r"(\d+) scripted episodes in a demonstration buffer", lambda: str(D.demo_episodes)),
+    ("05", r"([\d,]+) pre-training steps on them alone, then (\w+) of every minibatch",
+     lambda: (f"{D.demo_pretrain_steps:,}", share(D.demo_fraction))),
+    ("06", r"held-out greedy\s+evaluation on env seeds (\d+-\d+)", lambda: span(evaluation.HELD_OUT_SEEDS)),
+    ("07", r"training seeds \| (\d+-\d+) in a confirmation, (\d+-\d+) in a record",
+     lambda: (span(compare.CONFIRMATION_SEEDS), span(compare.RECORD_SEEDS))),
+    ("07", r"env seeds (\d+-\d+) in a confirmation, (\d+-\d+) in a record",
+     lambda: (span(compare.CONFIRMATION_SCENES), span(evaluation.HELD_OUT_SEEDS))),
+    ("07", r"(\d+) episodes \(the paper's\), a greedy evaluation every (\d+) episodes on env seeds (\d+-\d+)",
+     lambda: (str(D.episodes), str(D.eval_every), span(D.eval_seeds))),
+    ("07", r"with (\d+) training seeds in a confirmation \((\d+) in\s+a record\)",
+     lambda: (str(len(compare.CONFIRMATION_SEEDS)), str(len(compare.RECORD_SEEDS)))),
+    ("07", r"(\d+) fresh\s+training seeds \((\d+-\d+)\), held out on (\d+) fresh scenes \((\d+-\d+)\)",
+     lambda: (str(len(compare.CONFIRMATION_SEEDS)), span(compare.CONFIRMATION_SEEDS),
+              str(len(compare.CONFIRMATION_SCENES)), span(compare.CONFIRMATION_SCENES))),
+    ("07", r"held-out episodes \((\d+) in a confirmation, (\d+) in a record\)",
+     lambda: (str(len(compare.CONFIRMATION_SCENES)), str(len(evaluation.HELD_OUT_SEEDS)))),
+    ("07", r"\((\d+) in a confirmation, (\d+) in a\s+record;",
+     lambda: (str(len(compare.CONFIRMATION_SEEDS)), str(len(compare.RECORD_SEEDS)))),
+    ("07", r"the\s+exploration its screen chose, σ0 ([\d.]+) and ε floor ([\d.]+)\) and",
+     lambda: (f"{D.sigma0:g}", f"{D.eps_end:g}")),
+    ("07", r"demonstrations, and the exploration its screen chose, σ0 ([\d.]+) and ε floor ([\d.]+)\)",
+     lambda: (f"{PAPER_EXPLORATION['sigma0']:g}", f"{PAPER_EXPLORATION['eps_end']:g}")),
+    ("07", r"compare --report` drew it from its (\d+) committed runs", lambda: str(finished_runs("default"))),
+    ("07", r"compare --preset paper --report` drew it from its\s+(\d+) committed runs",
+     lambda: str(finished_runs("paper"))),
+]
+
+
+def markdown(step: str) -> str:
+    cells = json.loads(NOTEBOOKS[step].read_text(encoding="utf-8"))["cells"]
+    return "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "markdown")
+
+
+@pytest.mark.parametrize("step, pattern, today", FACTS, ids=[f"{s}:{p[:40]}" for s, p, _ in FACTS])
+def test_the_prose_quotes_todays_facts(step, pattern, today):
+    found = re.findall(pattern, markdown(step))
+    assert found, f"notebook {step} no longer says {pattern!r}: check the new wording and update FACTS"
+    expected = today()
+    stale = [f for f in found if f != expected]
+    assert not stale, f"notebook {step} says {stale[0]} where today's code and results say {expected}"
+
+
+def test_the_defaults_the_facts_read_are_the_presets():
+    """FACTS read TrainConfig() for the default setting: the preset "default" sets nothing on top of it."""
+    assert PRESETS["default"] == {} and asdict(TrainConfig.from_dict(PRESETS["default"])) == asdict(D)
+
+
+@pytest.mark.parametrize("step", ["05", "06", "07"])
+def test_each_later_notebook_ends_with_what_it_found(step):
+    cells = json.loads(NOTEBOOKS[step].read_text(encoding="utf-8"))["cells"]
+    assert "".join(cells[-2]["source"]).startswith("## What we found") and cells[-1]["cell_type"] == "code"
+    assert "print(" in "".join(cells[-1]["source"])
+
+
+def test_quoted_quick_mode_times_match_the_readme():
+    """Each notebook's "takes about N s" in quick mode is the README's course table figure."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    for step, path in NOTEBOOKS.items():
+        quoted = re.search(r"takes about (\d+) s on this project's 2-core CPU", markdown(step))
+        row = re.search(rf"`notebooks/{path.name}`[^|]*\| [^|]*; (\d+) s \|", readme)
+        assert quoted and row and quoted.group(1) == row.group(1), path.name
