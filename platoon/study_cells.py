@@ -31,7 +31,7 @@ def default(**values) -> dict:
 
 # The first screen: the scene, one deviation from the paper-literal one (make_env's defaults) at a time, 600 episodes.
 SCENE_CELLS = {name: {"episodes": 600, "env_config": env_config} for name, env_config in {
-    "today": {},  # the paper-literal scene
+    "paper-scene": {},  # make_env's defaults: the paper-literal scene
     "slow-hdvs": SLOW_HDVS,
     "penalty-rh": PENALTY_ONLY,
     "slow-hdvs+penalty-rh": {**SLOW_HDVS, **PENALTY_ONLY},

@@ -83,7 +83,7 @@ SETTINGS = [
     (["train", "--out", "{t}/afile/x"], "which is a file"),
     (["train", "--out", "/proc/platoon-run"], "cannot be written"),
     (["evaluate", "--policy", "scripted", "--seeds", "0-100000000000"], "at most 100_000 seeds"),
-    (["study", "--episodes", "0", "--cells", "today", "--out", "{t}/s"], "--episodes must be >= 1"),
+    (["study", "--episodes", "0", "--cells", "paper-scene", "--out", "{t}/s"], "--episodes must be >= 1"),
     (["compare", "--episodes", "0", "--out", "{t}/c", "--figures", "{t}/f"], "--episodes must be >= 1"),
     (["compare", "--out", "{t}/c", "--figures", "{t}/afile"], "--figures {t}/afile is a file"),
     (["explore", "--report", "--out", "{t}/nothing"], "no finished runs in"),
@@ -105,7 +105,7 @@ def test_every_bad_setting_is_one_line_and_writes_nothing(tmp_path, capsys, argv
 
 def test_ray_missing_is_named_in_one_line(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # what an environment without requirements-ray.txt has
-    err = one_line(capsys, ["study", "--backend", "ray", "--cells", "today", "--out", str(tmp_path / "s")])
+    err = one_line(capsys, ["study", "--backend", "ray", "--cells", "paper-scene", "--out", str(tmp_path / "s")])
     assert "pip install -r requirements-ray.txt" in err and not (tmp_path / "s").exists()
 
 
@@ -345,11 +345,11 @@ def alive(pid: int) -> bool:
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
 def test_a_killed_sweep_leaves_no_worker_and_its_rerun_logs_one_row_per_episode(tmp_path):
     out, episodes = tmp_path / "study", 60
-    argv = [sys.executable, "-m", "platoon", "study", "--cells", "today", "--seeds", "0,1", "--workers", "2",
+    argv = [sys.executable, "-m", "platoon", "study", "--cells", "paper-scene", "--seeds", "0,1", "--workers", "2",
             "--episodes", str(episodes), "--out", str(out), "--set", *TINY_SET]
     sweep = subprocess.Popen(argv, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                              start_new_session=True)
-    logs = [out / "low-noisynet-today" / f"seed{k}" / "episodes.csv" for k in (0, 1)]
+    logs = [out / "low-noisynet-paper-scene" / f"seed{k}" / "episodes.csv" for k in (0, 1)]
     try:
         wait_for(lambda: all(p.exists() and len(rows(p)) >= 3 for p in logs), what="both workers training")
         workers = [pid for pid in children(sweep.pid) if "spawn_main" in Path(f"/proc/{pid}/cmdline").read_text()]
@@ -398,10 +398,10 @@ def test_a_study_with_retired_cells_trains_the_others_and_names_the_retired_in_o
 
     retired = "default+double"
     assert settings.removed_variants(study_cells.STUDY_CELLS[retired])
-    code = main(["study", "--cells", f"{retired},today", "--seeds", "0", "--episodes", "1", "--workers", "1",
+    code = main(["study", "--cells", f"{retired},paper-scene", "--seeds", "0", "--episodes", "1", "--workers", "1",
                  "--out", str(tmp_path), "--set", *TINY_SET])
     out = capsys.readouterr().out
-    assert code == 0 and (tmp_path / "low-noisynet-today" / "seed0" / "final_eval.json").exists()
+    assert code == 0 and (tmp_path / "low-noisynet-paper-scene" / "seed0" / "final_eval.json").exists()
     named = [line for line in out.splitlines() if "variants the code no longer has" in line]
     assert len(named) == 1 and f"low-noisynet-{retired}" in named[0]
     assert not (tmp_path / f"low-noisynet-{retired}").exists()

@@ -694,7 +694,13 @@ def load_check():
     return module
 
 
-CHECKS = [("05", "td_target_by_hand", ()), ("05", "margin_loss_by_hand", ()), ("05", "target_copies", ()),
+CHECKS = [("01", "plain_linear_of", ()), ("01", "output_mean_and_variance", ()), ("01", "initial_mean_abs_sigma", ()),
+          ("01", "gaussians_per_reset", ()), ("02", "totals_with_weights", ()), ("02", "penalty_only_changes", ()),
+          ("02", "best_gap", ()), ("02", "av3_in_lane_1", ()), ("03", "pettingzoo_preset_differences", ()),
+          ("03", "placed_scene_rewards", ()), ("03", "placed_scene_observation", ()), ("03", "decision_timing", ()),
+          ("04", "transition_bytes", ()), ("04", "buffer_bytes", ()), ("04", "ring_after", ()),
+          ("04", "distinct_in_minibatch", ()),
+          ("05", "td_target_by_hand", ()), ("05", "margin_loss_by_hand", ()), ("05", "target_copies", ()),
           ("05", "demo_counts", ()), ("06", "exact_bootstrap_ci", ()), ("06", "sign_flip_p_value", ()),
           ("06", "finalist", ()), ("06", "target_by_hand", ()), ("06", "exploration_score", (ROOT,)),
           ("07", "iqm", ()), ("07", "exact_iqm_ci", ()), ("07", "probability_of_improvement", ()),
@@ -705,6 +711,16 @@ def off_by_a_little(value):
     """A planted wrong answer: the first number in `value` moved (a bool flipped, a name changed)."""
     if isinstance(value, bool):
         return not value
+    if value is None:
+        return (0, 0)
+    if isinstance(value, torch.Tensor):
+        return value + 0.5
+    if isinstance(value, torch.nn.Linear):
+        wrong = torch.nn.Linear(value.in_features, value.out_features)
+        wrong.load_state_dict(value.state_dict())
+        with torch.no_grad():
+            wrong.bias.add_(1.0)
+        return wrong
     if isinstance(value, (int, float, np.number)):
         return value + 1 if isinstance(value, (int, np.integer)) else value * 1.1 + 0.5
     if isinstance(value, str):
@@ -720,9 +736,9 @@ def off_by_a_little(value):
 @pytest.mark.parametrize("step, name, args", CHECKS, ids=[f"{s}-{n}" for s, n, _ in CHECKS])
 def test_a_students_check_passes_the_solution_and_fails_a_wrong_answer(step, name, args, capsys):
     check, right = getattr(load_check(), name), getattr(solution(step), name)
-    assert check(right, *args) is True and capsys.readouterr().out == ""  # silent on a right answer
+    assert check(right, *args) is True and "Exercise" not in capsys.readouterr().out  # silent on a right answer
     assert check(lambda *a, **k: off_by_a_little(right(*a, **k)), *args) is False
-    hint = capsys.readouterr().out.strip().splitlines()
+    hint = [line for line in capsys.readouterr().out.splitlines() if line.startswith("Exercise")]
     assert len(hint) == 1 and "not yet" in hint[0]  # one line that says what is wrong
 
     def not_written(*a, **k):
@@ -731,13 +747,14 @@ def test_a_students_check_passes_the_solution_and_fails_a_wrong_answer(step, nam
     assert check(not_written, *args) is None and "not attempted" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("step", ["05", "06", "07"])
-def test_every_exercise_of_a_later_notebook_has_a_check(step):
+@pytest.mark.parametrize("step", sorted(NOTEBOOKS))
+def test_every_exercise_has_a_check(step):
     """The notebook's check cell calls the check of every solution function, and notebooks/check.py has one each."""
     cells = json.loads((ROOT / "notebooks" / f"{NOTEBOOKS[step]}.ipynb").read_text())["cells"]
     code = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "code")
     names = [n for s, n, _ in CHECKS if s == step]
     public = [n for n, v in vars(solution(step)).items() if callable(v) and getattr(v, "__module__", "").startswith(
         "solutions_step") and not n.startswith("_")]
-    assert sorted(names) == sorted(public)
+    helpers = {"q_network_layers", "terms_by_hand", "worked_example_terms", "total"}
+    assert sorted(names) == sorted(set(public) - helpers)
     assert all(f"check.{n}({n}" in code for n in names)

@@ -61,7 +61,7 @@ def test_study_cells_are_explicit_deviations_from_the_paper_scene():
     """Every screening cell names its whole env_config (so a change of the defaults cannot change a cell); the
     paper-literal cell is make_env's own scene."""
     assert all("env_config" in values for values in study_cells.STUDY_CELLS.values())
-    assert study_cells.STUDY_CELLS["today"]["env_config"] == {}
+    assert study_cells.STUDY_CELLS["paper-scene"]["env_config"] == {}
 
 
 @pytest.mark.parametrize("cells, seeds, overrides, match", [
@@ -142,7 +142,7 @@ def test_the_default_setting_is_the_second_choice_and_every_committed_run_keeps_
 
 
 def run_study(out: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "platoon", "study", "--cells", "today", "--seeds", "0-1",
+    return subprocess.Popen([sys.executable, "-m", "platoon", "study", "--cells", "paper-scene", "--seeds", "0-1",
                              "--workers", "1", "--out", str(out), *TINY_ARGS, *extra],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True,  # its own process group, as a terminal's foreground job
@@ -156,7 +156,7 @@ def test_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_pa
     whole = run_study(tmp_path / "whole", *longer)
     assert whole.wait(timeout=300) == 0, whole.stderr.read()
     cut = run_study(tmp_path / "cut", *longer)
-    first = tmp_path / "cut" / "low-noisynet-today" / "seed0" / "final_eval.json"
+    first = tmp_path / "cut" / "low-noisynet-paper-scene" / "seed0" / "final_eval.json"
     second = first.parent.parent / "seed1" / "episodes.csv"
     deadline = time.time() + 240
     while not (first.exists() and second.exists() and len(second.read_text().splitlines()) >= 2):
@@ -171,8 +171,8 @@ def test_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_pa
     assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
     assert first.read_bytes() == finished  # the finished run was skipped
     for seed in (0, 1):
-        a = tmp_path / "whole" / "low-noisynet-today" / f"seed{seed}"
-        b = tmp_path / "cut" / "low-noisynet-today" / f"seed{seed}"
+        a = tmp_path / "whole" / "low-noisynet-paper-scene" / f"seed{seed}"
+        b = tmp_path / "cut" / "low-noisynet-paper-scene" / f"seed{seed}"
         strip = lambda p: [line.rsplit(",", 1)[0] for line in p.read_text().splitlines()]  # noqa: E731 (wall_s)
         assert strip(a / "episodes.csv") == strip(b / "episodes.csv")
         ours, theirs = json.loads((a / "final_eval.json").read_text()), json.loads((b / "final_eval.json").read_text())
@@ -569,7 +569,7 @@ def test_a_selection_prints_its_summary_without_rewriting_summary_md(tmp_path):
     out = tmp_path / "o"
     out.mkdir()
     (out / "summary.md").write_text("the whole study\n")
-    proc = subprocess.run([sys.executable, "-m", "platoon", "study", "--cells", "today", "--seeds", "0", "--out",
+    proc = subprocess.run([sys.executable, "-m", "platoon", "study", "--cells", "paper-scene", "--seeds", "0", "--out",
                            str(out), "--report", *TINY_ARGS], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert "is written only for the whole of it" in proc.stdout
@@ -598,14 +598,14 @@ def test_the_report_reads_every_seed_on_disk_unless_told_which(tmp_path):
     assert study.seeds_on_disk({"low-noisynet-a": {}, "low-noisynet-b": {}}, tmp_path) == [1, 4]
     assert study.seeds_on_disk({"low-noisynet-b": {}}, tmp_path) == []
     out = tmp_path / "o"
-    command = [sys.executable, "-m", "platoon", "study", "--cells", "today", "--out", str(out), "--workers", "1"]
+    command = [sys.executable, "-m", "platoon", "study", "--cells", "paper-scene", "--out", str(out), "--workers", "1"]
     trained = subprocess.run(command + ["--seeds", "3", *TINY_ARGS], cwd=ROOT, capture_output=True, text=True,
                              timeout=300)
     assert trained.returncode == 0, trained.stderr
     proc = subprocess.run(command + ["--report", *TINY_ARGS], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert any(line.startswith("| low-noisynet-today | 1 |") for line in proc.stdout.splitlines())  # seed 3's run
-    assert sorted(p.name for p in (out / "low-noisynet-today").iterdir()) == ["seed3"]  # nothing else trained
+    assert any(line.startswith("| low-noisynet-paper-scene | 1 |") for line in proc.stdout.splitlines())  # seed 3's run
+    assert sorted(p.name for p in (out / "low-noisynet-paper-scene").iterdir()) == ["seed3"]  # nothing else trained
 
 
 def test_the_whole_study_of_the_sb3_learner_on_a_folder_without_runs_writes_nothing(tmp_path):
