@@ -21,7 +21,7 @@ test sweeps each polygon over v dt; lane changes stay stable (tested).
 
 Decisions and deviations (docs/deviations.md):
 - HDV target speeds are drawn below the AVs' top speed (``hdv_target_speed`` = 20-25 m/s) so overtaking pays
-  (the project's default scene, ``DEFAULT_ENV_CONFIG`` below, draws them at 15-20 m/s).
+  (the project's default scene, ``scenes.DEFAULT_ENV_CONFIG``, draws them at 15-20 m/s).
 - d_headway is centre-to-centre to the nearest vehicle ahead in the agent's lane within 150 m ([chen2021]).
 - The episode ends (terminated) when any AV crashes; ``info["agents_terminated"]`` says which AVs crashed.
 - A platoon pass (``overtakes``) counts an HDV that started ahead of the rear AV and is now behind every AV, in

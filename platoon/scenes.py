@@ -17,10 +17,10 @@ import math
 import numpy as np
 
 DENSITIES = {"low": (1, 2), "middle": (2, 3), "high": (3, 4)}  # Table 1: HDV count range per density
-# The named scenes: keys on top of make_env's own defaults, which are the paper's (module docstring, "Scenes").
-# The project's scene and reward (step 6's study, docs/deviations.md, deviation 17): HDVs slower than the AVs' slowest
-# speed, AVs that keep a gap to the vehicle ahead, and [chen2021]'s penalty-only r_h; since step 6's first choice also
-# the AVs flagged in the observation and the lateral safety supervisor (deviations 27, 29). Training's default.
+# The named scenes: keys on top of make_env's own defaults, which are the paper's (module docstring).
+# The project's scene and reward, training's default (chosen by step 6's study; docs/deviations.md 17, 27, 29): HDVs
+# slower than the AVs' slowest speed, AVs that keep a gap to the vehicle ahead, [chen2021]'s penalty-only r_h, the
+# AVs flagged in the observation and the lateral safety supervisor.
 DEFAULT_ENV_CONFIG = {"hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True, "reward": {"penalty_only": True},
                       "av_flags": True, "safety_supervisor": True}
 # The paper-literal scene: its HDV speeds, no AV safety layer, the literal r_h (the preset "paper").

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from platoon import compare, evaluation, figures, learned, stats, study, sweep, tables
+from platoon import compare, evaluation, figures, learned, stats, sweep, tables
 from platoon.scenes import DEFAULT_ENV_CONFIG
 from platoon.settings import PRESETS
 
@@ -335,16 +335,15 @@ def test_compare_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_resul
         (tmp_path / "cut" / "figures" / "table2.md").read_text()
 
 
-def test_compare_cli_errors_are_one_line_and_write_nothing(tmp_path):
+def test_compare_cli_errors_are_one_line_and_write_nothing(tmp_path, capsys):
+    from test_madqn import one_line_error  # exit 2, one line on stderr, no traceback
+
     for extra, message in ((["--densities", "rush"], "unknown density"), (["--preset", "fast"], "invalid choice"),
                            (["--set", "lr=-1"], "lr must be > 0"), (["--report"], "no finished runs"),
                            (["--algos", "ppo"], "unknown algo"), (["--workers", "0"], "parallel runs >= 1"),
                            (["--set", "env_config=[1,2]"], "env_config must be a JSON object")):
-        proc = subprocess.run([sys.executable, "-m", "platoon", "compare", "--out", str(tmp_path / "o"),
-                               "--figures", str(tmp_path / "f"), *extra],
-                              cwd=ROOT, capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, \
-            proc.stderr
+        assert message in one_line_error(capsys, ["compare", "--out", str(tmp_path / "o"), "--figures",
+                                                  str(tmp_path / "f"), *extra])
     assert not (tmp_path / "o").exists() and not (tmp_path / "f").exists()
 
 

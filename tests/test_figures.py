@@ -67,3 +67,15 @@ def test_a_report_was_drawn_from_every_finished_run(preset):
 def test_figures_of_todays_default_are_the_default_presets():
     """TODAY reads TrainConfig() for notebook 05: the default preset is TrainConfig() itself."""
     assert PRESETS["default"] == {}
+
+
+def test_the_exploration_figure_was_drawn_from_every_finished_screen_run(monkeypatch):
+    """`results/exploration/summary.runs.json` lists the screen's runs that `explore --report` read for its summary
+    and figures/exploration.png; it must be every finished run of the screen on disk."""
+    from platoon import exploration
+
+    monkeypatch.chdir(ROOT)  # the screen's folders are named from the repo's root
+    _, diffs, _ = exploration.screen()
+    finished = sorted(f"{'/'.join(cell)}/seed{k}" for cell, per_seed in diffs.items() for k in per_seed)
+    read = sorted(json.loads((ROOT / "results" / "exploration" / "summary.runs.json").read_text())["finished_runs"])
+    assert read == finished, "run python -m platoon explore --report to redraw figures/exploration.png"

@@ -179,16 +179,15 @@ def test_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_result(tmp_pa
         assert same({k: ours[k] for k in study.SUMMARY_METRICS}, {k: theirs[k] for k in study.SUMMARY_METRICS})
 
 
-def test_study_cli_errors_are_one_line_before_any_work(tmp_path):
+def test_study_cli_errors_are_one_line_before_any_work(tmp_path, capsys):
+    from test_madqn import one_line_error  # exit 2, one line on stderr, no traceback
+
     for extra, message in ((["--densities", "rush"], "unknown density"), (["--cells", "nope"], "unknown cell"),
                            (["--set", "lr=-1"], "lr must be > 0"), (["--seeds", "5-1"], "seeds must look like"),
                            (["--workers", "-1"], "--workers takes a number of parallel runs >= 1"),
                            (["--workers", "0"], "--workers takes a number of parallel runs >= 1"),
                            (["--set", "env_config=[1,2]"], "env_config must be a JSON object")):
-        proc = subprocess.run([sys.executable, "-m", "platoon", "study", "--out", str(tmp_path / "o"), *extra],
-                              cwd=ROOT, capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, \
-            proc.stderr
+        assert message in one_line_error(capsys, ["study", "--out", str(tmp_path / "o"), *extra])
     assert not (tmp_path / "o").exists()
 
 
