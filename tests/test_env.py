@@ -841,3 +841,20 @@ def test_safety_supervisor_lets_an_allowed_change_claim_its_lane_and_leaves_edge
                 [(250.0, 0, 25.0), (255.0, 2, 25.0), (150.0, 0, 25.0), (100.0, 2, 25.0)], [(600.0, 1, 25.0)])
     got = vehicles.supervise(env, np.array([LANE_RIGHT, LANE_LEFT, LANE_LEFT, IDLE]))
     assert got.tolist() == [LANE_RIGHT, IDLE, LANE_LEFT, IDLE]
+
+
+def test_rollout_is_the_episode_loop_by_hand():
+    """Oracle: the same episode stepped by hand (reset with the seed, step until terminated or truncated): the same
+    observations, actions, rewards and end; `max_steps` stops it early."""
+    env, policy = make_env("high"), scripted.scripted_policy
+    steps = list(penv.rollout(env, policy, 7))
+    obs, _ = env.reset(seed=7)
+    for k, step in enumerate(steps):
+        np.testing.assert_array_equal(step.obs, obs)
+        action = policy(env, obs)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        np.testing.assert_array_equal(step.action, action)
+        np.testing.assert_array_equal(step.next_obs, obs)
+        assert (step.reward, step.terminated, step.truncated) == (reward, terminated, truncated)
+        assert (terminated or truncated) == (k == len(steps) - 1)
+    assert len(list(penv.rollout(env, policy, 7, max_steps=3))) == 3
