@@ -130,8 +130,8 @@ def penalty_only_changes(fn):
     _, penalty = worked_example(reward={"penalty_only": True})
     changed = sorted(i for i in range(4) if abs(literal["total"][i] - penalty["total"][i]) > 1e-9)
     got = fn()
-    assert sorted(got) == changed, f"the totals of agents {changed} change, you said {sorted(got)} (hint: min(0, r_h) " \
-                                   "changes only a positive r_h)"
+    assert sorted(got) == changed, (f"the totals of agents {changed} change, you said {sorted(got)} (hint: "
+                                    "min(0, r_h) changes only a positive r_h)")
     close([got[i] for i in changed], [(literal["total"][i], penalty["total"][i]) for i in changed],
           "(literal, penalty-only) totals", rel=1e-9)
 
@@ -226,7 +226,8 @@ def decision_timing(fn):
     env.step([IDLE] * 4)
     got = fn(2)
     expected = {"frames_per_decision": len(frames), "seconds_per_decision": sum(frames),
-                "episode_seconds": 100 * sum(frames), "metres_per_decision": env.controlled_vehicles[0].position[0] - x0}
+                "episode_seconds": 100 * sum(frames),
+                "metres_per_decision": env.controlled_vehicles[0].position[0] - x0}
     for key, value in expected.items():
         close(got[key], value, f"{key} (hint: highway-env simulates int(f_s // f_p) frames per decision)", rel=1e-6)
 
@@ -265,8 +266,8 @@ def ring_after(fn):
         marks = [None if i >= len(ring) else divmod(int(ring.reward[i]), 10) for i in range(capacity)]
         got = fn(capacity, 4, steps)
         assert tuple(got) == (marks, ring.pos, len(ring)), (
-            f"capacity {capacity}, {steps} steps of 4 agents: slots {marks}, pos {ring.pos}, size {len(ring)}; you said "
-            f"{got}")
+            f"capacity {capacity}, {steps} steps of 4 agents: slots {marks}, pos {ring.pos}, size {len(ring)}; "
+            f"you said {got}")
 
 
 @grades("Exercise 3 (distinct transitions in a minibatch)")

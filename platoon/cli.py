@@ -285,7 +285,8 @@ def main_study(argv: list[str] | None = None) -> int:
     check_sweep_args(parser, args, out)
     sb3 = args.learner == "sb3-dqn"
     # the whole study of a learner: every cell for ours, the reference-learner cell for SB3's
-    names = parse_choices(parser, args.cells, study_cells.STUDY_CELLS, "cell(s)", ["reference-learner"] if sb3 else study_cells.STUDY_CELLS)
+    cells = study_cells.STUDY_CELLS
+    names = parse_choices(parser, args.cells, cells, "cell(s)", ["reference-learner"] if sb3 else cells)
     if sb3 and args.algos is not None and args.algos != "madqn":
         parser.error("the sb3-dqn learner is ε-greedy DQN: give --algos madqn or leave it out")
     if sb3:
@@ -336,9 +337,9 @@ def main_study(argv: list[str] | None = None) -> int:
     if whole:
         finished = [str(r.folder.relative_to(out)) for r in runs if sweep.is_done(r)]
         check_not_fewer(stamp, finished, args.force)
-        summary.write_text(f"Held-out evaluation on env seeds {evaluation.HELD_OUT_SEEDS[0]}-"
-                           f"{evaluation.HELD_OUT_SEEDS[-1]}: median [95% bootstrap CI] over seeds (a screen's summary; "
-                           f"the learned test below uses t intervals).\n\n{text}\n")
+        seeds = evaluation.HELD_OUT_SEEDS
+        summary.write_text(f"Held-out evaluation on env seeds {seeds[0]}-{seeds[-1]}: median [95% bootstrap CI] over "
+                           f"seeds (a screen's summary; the learned test below uses t intervals).\n\n{text}\n")
         write_stamp(stamp, finished)
     else:
         print(f"\n(a selection of the study: {summary} is written only for the whole of it)")

@@ -271,7 +271,8 @@ def learned_tests(runs: list[Run], refs: dict[str, dict]) -> dict[tuple[str, str
 
 def format_learned_tests(tests: dict[tuple[str, str], dict]) -> str:
     """The learned test per (density, algo) as `learned.format_learned`'s table, rows named "<density> / <algo>"."""
-    return format_learned({f"{d} / {ALGO_NAMES[a]}": tests[(d, a)] for d in DENSITIES for a in ALGOS if (d, a) in tests})
+    return format_learned({f"{d} / {ALGO_NAMES[a]}": tests[(d, a)]
+                           for d in DENSITIES for a in ALGOS if (d, a) in tests})
 
 
 def what_is_compared(tests: dict[tuple[str, str], dict], density: str) -> str:

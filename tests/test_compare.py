@@ -330,7 +330,8 @@ def test_compare_ctrl_c_then_the_same_command_resumes_to_the_uninterrupted_resul
     for seed in (0, 1):
         a, b = (json.loads((tmp_path / w / "results" / "low" / "madqn" / f"seed{seed}" / "final_eval.json").read_text())
                 for w in ("whole", "cut"))
-        assert json.dumps({k: a[k] for k in evaluation.EVAL_METRICS}) == json.dumps({k: b[k] for k in evaluation.EVAL_METRICS})
+        metrics = evaluation.EVAL_METRICS
+        assert json.dumps({k: a[k] for k in metrics}) == json.dumps({k: b[k] for k in metrics})
     assert (tmp_path / "whole" / "figures" / "table2.md").read_text() == \
         (tmp_path / "cut" / "figures" / "table2.md").read_text()
 

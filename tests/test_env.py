@@ -542,13 +542,14 @@ def scene_of(env):
 
 
 def test_pettingzoo_parallel_env_defaults_to_trains_scene_and_the_paper_preset_to_its():
-    """One source of truth: the scenes are defined in platoon.env, and train (TrainConfig's default, PRESETS) and
+    """One source of truth: the scenes are defined in platoon.scenes, and train (TrainConfig's default, PRESETS) and
     parallel_env read the same dicts. By hand: the default scene has HDVs at 15-20 m/s, gap keeping and the
     penalty-only r_h; the paper's has HDVs at 20-25 m/s, neither, and is make_env's own."""
     from platoon import madqn, scenes, settings
     from platoon.pettingzoo_env import parallel_env
 
-    assert scenes.DEFAULT_ENV_CONFIG is scenes.DEFAULT_ENV_CONFIG and scenes.SCENES["default"] is scenes.DEFAULT_ENV_CONFIG
+    assert madqn.TrainConfig().env_config == scenes.DEFAULT_ENV_CONFIG and \
+        scenes.SCENES["default"] is scenes.DEFAULT_ENV_CONFIG
     assert settings.PRESETS["paper"]["env_config"] is scenes.PAPER_ENV_CONFIG is scenes.SCENES["paper"]
     assert scenes.PAPER_ENV_CONFIG == {"hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False,
                                      "reward": {"penalty_only": False}}

@@ -474,15 +474,15 @@ def test_06_exploration_score_against_study_choose_exploration(monkeypatch):
     known = 0
     for (setting, algo), c in choice.items():
         for value, score in c["scores"].items():
-            mine = step06.exploration_score(ROOT, exploration.SCREEN_SETTINGS[setting][1], "results/exploration", setting,
-                                            algo, value, exploration.CURRENT[algo])
+            mine = step06.exploration_score(ROOT, exploration.SCREEN_SETTINGS[setting][1], "results/exploration",
+                                            setting, algo, value, exploration.CURRENT[algo])
             assert (mine is None) == (score is None), (setting, algo, value)
             if score is not None:
                 assert mine == pytest.approx(score, rel=1e-12)
                 known += 1
     assert known >= 4  # at least the four current values (the comparisons' runs)
-    low = step06.exploration_score(ROOT, exploration.SCREEN_SETTINGS["paper"][1], "results/exploration", "paper", "noisynet",
-                                   "sigma0-0.5", "sigma0-0.5", statistic=np.median)
+    low = step06.exploration_score(ROOT, exploration.SCREEN_SETTINGS["paper"][1], "results/exploration", "paper",
+                                   "noisynet", "sigma0-0.5", "sigma0-0.5", statistic=np.median)
     assert low > choice["paper", "noisynet"]["scores"]["sigma0-0.5"]  # two crashed seeds pull the mean, not the median
 
 

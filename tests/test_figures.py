@@ -58,7 +58,8 @@ def test_a_report_was_drawn_from_every_finished_run(preset):
     runs = compare.comparison(preset, out=out)
     finished = sorted(str(r.folder.relative_to(out)) for g in tables.finished(runs).values() for r in g)
     stamp = figures / "report.runs.json"
-    assert stamp.exists(), f"{stamp.relative_to(ROOT)} is missing; run python -m platoon compare --preset {preset} --report"
+    redraw = f"run python -m platoon compare --preset {preset} --report"
+    assert stamp.exists(), f"{stamp.relative_to(ROOT)} is missing; {redraw}"
     read = sorted(json.loads(stamp.read_text())["finished_runs"])
     assert read == finished, (f"{figures.relative_to(ROOT)} was drawn from {len(read)} runs, {len(finished)} are "
                               f"finished: run python -m platoon compare --preset {preset} --report")

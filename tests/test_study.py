@@ -118,9 +118,9 @@ def test_a_run_without_demonstrations_is_the_same_run_whatever_its_dqfd_fields(t
 
 def test_the_default_setting_is_the_second_choice_and_every_committed_run_keeps_its_settings():
     """Step 6's second choice: TrainConfig's defaults, with the exploration before the exploration screen (preset
-    default-before-screen), are the cell `study_cells.CHOSEN` (100 demonstration episodes, half of each minibatch), so its
-    study runs and the record's are the same runs; the previous default is the preset dqfd-20. Every committed study
-    cell and comparison plans against its saved config.json unchanged."""
+    default-before-screen), are the cell `study_cells.CHOSEN` (100 demonstration episodes, half of each minibatch), so
+    its study runs and the record's are the same runs; the previous default is the preset dqfd-20. Every committed
+    study cell and comparison plans against its saved config.json unchanged."""
     chosen = TrainConfig.from_dict(settings.merge(study_cells.STUDY_CELLS[study_cells.CHOSEN], {}))
     before_screen = TrainConfig.from_dict(settings.merge(PRESETS["default-before-screen"], {}))
     assert sweep._comparable(asdict(chosen)) == sweep._comparable(asdict(before_screen))
@@ -129,7 +129,8 @@ def test_the_default_setting_is_the_second_choice_and_every_committed_run_keeps_
                                   "eps_decay_episodes": 100}  # as trained, before the exploration screen
     assert PRESETS["default-before-screen"] == {"sigma0": 0.5, "eps_end": 0.05, "eps_decay_episodes": 100}
     assert all(study_cells.STUDY_CELLS[c]["sigma0"] == 0.5 for c in study_cells.STUDY_CELLS if "sigma0-" not in c)
-    assert study_cells.STUDY_CELLS[study_cells.FINALIST]["demo_fraction"] == 0.25  # frozen at the value it was trained with
+    # frozen at the value it was trained with
+    assert study_cells.STUDY_CELLS[study_cells.FINALIST]["demo_fraction"] == 0.25
     results = ROOT / "results"
     cells = {name: values for name, values in study.grid(study_cells.STUDY_CELLS, ("low", "middle", "high"),
                                                           ("noisynet", "madqn")).items()
@@ -425,7 +426,8 @@ def test_learned_test_starts_from_the_better_of_untrained_and_pre_trained_and_na
     assert better["learned"] and better["vs_start"] == pytest.approx((5.0, 5.0, 5.0))
     assert learned.learned_or_imitated(better, teacher=30.0) == "learned"
     none = learned.learned_test(learner, ev(-5.0), untrained)
-    assert none["start"] == "untrained" and learned.learned_or_imitated(none | {"learned": False}, 25.0) == "not learned"
+    assert none["start"] == "untrained"
+    assert learned.learned_or_imitated(none | {"learned": False}, 25.0) == "not learned"
 
 
 def test_one_seed_is_undecided_and_prints_no_interval():
@@ -466,7 +468,8 @@ def test_references_evaluate_each_scene_once(tmp_path, monkeypatch):
     real = sweep.play_all
     monkeypatch.setattr(learned, "play_all", lambda jobs, *a, **k: played.extend(jobs) or real(jobs, *a, **k))
     scene = {"density": "low", "env_config": {"duration": 2}}
-    refs = learned.references({"a": scene, "b": {**scene, "lr": 1.0}}, tmp_path, seeds=(200,), workers=1, progress=False)
+    refs = learned.references({"a": scene, "b": {**scene, "lr": 1.0}}, tmp_path, seeds=(200,), workers=1,
+                              progress=False)
     assert len(played) == len(evaluation.REFERENCE_POLICIES) and same(refs["a"], refs["b"])
     again = learned.references({"c": scene}, tmp_path, seeds=(200,), workers=1, progress=False)
     assert len(played) == len(evaluation.REFERENCE_POLICIES) and same(again["c"], refs["a"])
@@ -527,7 +530,8 @@ def test_evaluations_are_saved_as_they_finish_and_a_crash_loses_none_of_them(tmp
     assert sorted(cached) == sorted(job.policy for job in played) and len(cached) == 2
     played = _crash_after(monkeypatch, 99)
     refs = learned.references({"a": scene}, tmp_path, seeds=(200,), workers=1, progress=False)
-    assert len(played) == len(evaluation.REFERENCE_POLICIES) - 2 and set(refs["a"]) == set(evaluation.REFERENCE_POLICIES)
+    policies = evaluation.REFERENCE_POLICIES
+    assert len(played) == len(policies) - 2 and set(refs["a"]) == set(policies)
 
     monkeypatch.undo()  # the sweep trains for real
     runs = sweep.plan({"b": {}}, [0], tmp_path / "runs", TINY)
@@ -708,12 +712,13 @@ def test_explore_refuses_options_that_would_change_its_fixed_grid(tmp_path, caps
 
 
 def test_each_setting_explores_as_its_screen_chose(monkeypatch):
-    """Oracle: the committed screen, read by the choice rule (`exploration.screen`). Where a setting's choice is made, the
-    chosen values are that setting's defaults (`PRESETS["paper"]`; `TrainConfig` for the default setting); where it
-    is not made yet, the setting explores as it did before the screen."""
+    """Oracle: the committed screen, read by the choice rule (`exploration.screen`). Where a setting's choice is made,
+    the chosen values are that setting's defaults (`PRESETS["paper"]`; `TrainConfig` for the default setting); where
+    it is not made yet, the setting explores as it did before the screen."""
     monkeypatch.chdir(ROOT)  # the screen's folders are named from the repo's root
     choice, _, _ = exploration.screen()
-    grids = {a: {**algo_grid, **{n: f for side in exploration.EXTENSION.values() for b, (n, f) in side.items() if b == a}}
+    grids = {a: {**algo_grid, **{n: f for side in exploration.EXTENSION.values() for b, (n, f) in side.items()
+                                 if b == a}}
              for a, algo_grid in exploration.EXPLORATION.items()}
     assert set(choice) == {(s, a) for s in exploration.SCREEN_SETTINGS for a in grids}
     for (setting, algo), c in choice.items():
