@@ -9,6 +9,7 @@
             demonstrations and pre-training (step 5b) reported apart (step 5)
     learn   a gradient step's parts, and what torch.compile or fewer tensor operations would save (step 5)
     acting  each agent's own noise sample agent by agent or in one pass: the time of both (step 5)
+    planner the look-ahead planner's env steps and seconds per decision and per episode (the ceiling)
 
 These machines are shared and noisy: every figure that is compared is measured inside one run (alternating
 where possible), and the minimum or best of several repeats is kept (`bench_noise.best_of`). The timings of step 1
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from platoon import dqfd, madqn
+from platoon import dqfd, madqn, planner
 from platoon.bench_env import bench_steps, profile_step
 from platoon.bench_noise import best_of, format_table, time_noise
 from platoon.cli import Parser, at_least
@@ -34,8 +35,9 @@ from platoon.env import ACTIONS, PlatoonOvertakingEnv, make_env, rollout
 from platoon.evaluation import training_seeds
 from platoon.madqn import ALGOS, QNetwork, TrainConfig, act, learn, td_target, train
 from platoon.noisy import NoisyLinear, reset_noise
+from platoon.planner import PlannerBudget
 from platoon.replay import Batch
-from platoon.scenes import DENSITIES
+from platoon.scenes import DEFAULT_ENV_CONFIG, DENSITIES
 from platoon.settings import PRESETS, merge
 
 
@@ -95,9 +97,11 @@ class PartTimer(contextlib.ContextDecorator):
 
     def __init__(self, parts: dict[str, tuple[object, str]]):
         self.parts, self.seconds, self._inside = parts, dict.fromkeys(parts, 0.0), False
+        self.calls = dict.fromkeys(parts, 0)
 
     def _timed(self, name: str, fn):
         def timed(*args, **kwargs):
+            self.calls[name] += 1
             if self._inside:
                 return fn(*args, **kwargs)
             self._inside, start = True, time.perf_counter()
@@ -314,7 +318,32 @@ def bench_learn(argv: list[str] | None = None) -> int:
     return 0
 
 
-BENCHES = {"noise": bench_noise, "env": bench_env, "train": bench_train, "acting": bench_acting, "learn": bench_learn}
+# ----- the ceiling: what the look-ahead planner costs ----------------------------------------------------------
+def bench_planner(argv: list[str] | None = None) -> int:
+    """``python -m platoon bench planner``: the look-ahead planner's env steps and seconds per decision and per
+    episode, in the default scene."""
+    parser = Parser(prog="python -m platoon bench planner", description=bench_planner.__doc__)
+    parser.add_argument("--density", choices=list(DENSITIES), default="high")
+    parser.add_argument("--horizon", type=at_least(1), default=PlannerBudget().horizon)
+    parser.add_argument("--seed", type=at_least(0), default=300, help="the env seed of the episode")
+    parser.add_argument("--decisions", type=at_least(1), default=100, help="decisions played (100: a whole episode)")
+    args = parser.parse_args(argv)
+    budget = PlannerBudget(horizon=args.horizon)
+    env = make_env(args.density, **DEFAULT_ENV_CONFIG)
+    start = time.perf_counter()
+    with PartTimer({"plan": (planner, "plan"), "env": (PlatoonOvertakingEnv, "step")}) as timer:
+        played = list(rollout(env, planner.planner_policy(budget), args.seed, max_steps=args.decisions))
+    seconds, decisions = time.perf_counter() - start, len(played)
+    steps = timer.calls["env"]  # the planner's simulated steps and the episode's own
+    print(f"planner, horizon {budget.horizon}, {args.density} density, env seed {args.seed}: {decisions} decisions "
+          f"({'crashed' if played[-1].info['crashed'] else 'no crash'}), return {sum(s.reward for s in played):.1f}")
+    print(f"  {steps / decisions:7.1f} env steps and {seconds / decisions:6.3f} s per decision; "
+          f"{steps:,} env steps, {seconds:.1f} s for the {decisions} decisions")
+    print(f"  a whole episode (100 decisions) at this rate: {100 * seconds / decisions / 60:.1f} min")
+    return 0
+
+
+BENCHES = {"noise": bench_noise, "planner": bench_planner, "env": bench_env, "train": bench_train, "acting": bench_acting, "learn": bench_learn}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from platoon.evaluation import REFERENCE_POLICIES, evaluate, greedy_policy, reference_policy
 from platoon.madqn import ALGOS, TrainConfig, load_network, train, untrained_network
+from platoon.planner import PlannerBudget, planner_policy
 from platoon.runs import CheckpointError, check_not_fewer, writable_folder, write_stamp
 from platoon.scenes import DENSITIES
 from platoon.settings import PRESETS, merge
@@ -122,11 +123,11 @@ def main_train(argv: list[str] | None = None) -> int:
 def main_evaluate(argv: list[str] | None = None) -> int:
     """``python -m platoon evaluate --checkpoint runs/x/checkpoint.pt --seeds 100-119 --json``"""
     parser = Parser(prog="python -m platoon evaluate", description="Greedy evaluation on held-out seeds of a "
-                    "checkpoint, a reference platoon (scripted, random, or every AV on one action) or the untrained "
-                    "network of a training seed. With a checkpoint, its own density and env_config are the defaults.")
+                    "checkpoint, a reference platoon (scripted, random, or every AV on one action), the look-ahead "
+                    "planner (the ceiling) or the untrained network of a training seed. With a checkpoint, its own density and env_config are the defaults.")
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", type=Path)
-    policies = [*REFERENCE_POLICIES, "untrained"]
+    policies = [*REFERENCE_POLICIES, "untrained", "planner"]
     source.add_argument("--policy", metavar="POLICY", help=f"one of {', '.join(policies)}")
     parser.add_argument("--seed", type=int, default=None,
                         help="with --policy untrained: the training seed whose initial network is evaluated")
@@ -169,7 +170,8 @@ def main_evaluate(argv: list[str] | None = None) -> int:
         name = f"untrained {cfg.algo} network of training seed {cfg.seed}"
     else:
         base, density = PRESETS[args.preset or "default"], density or "low"
-        policy, name = reference_policy(args.policy), args.policy
+        policy = planner_policy() if args.policy == "planner" else reference_policy(args.policy)
+        name = f"planner (horizon {PlannerBudget().horizon})" if args.policy == "planner" else args.policy
     env_config = merge(base, {"env_config": extra})["env_config"]
     try:
         metrics = evaluate(policy, density, args.seeds, env_config)
