@@ -343,7 +343,8 @@ def bench_planner(argv: list[str] | None = None) -> int:
     return 0
 
 
-BENCHES = {"noise": bench_noise, "planner": bench_planner, "env": bench_env, "train": bench_train, "acting": bench_acting, "learn": bench_learn}
+BENCHES = {"noise": bench_noise, "env": bench_env, "train": bench_train, "acting": bench_acting, "learn": bench_learn,
+           "planner": bench_planner}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -124,7 +124,8 @@ def main_evaluate(argv: list[str] | None = None) -> int:
     """``python -m platoon evaluate --checkpoint runs/x/checkpoint.pt --seeds 100-119 --json``"""
     parser = Parser(prog="python -m platoon evaluate", description="Greedy evaluation on held-out seeds of a "
                     "checkpoint, a reference platoon (scripted, random, or every AV on one action), the look-ahead "
-                    "planner (the ceiling) or the untrained network of a training seed. With a checkpoint, its own density and env_config are the defaults.")
+                    "planner (the ceiling) or the untrained network of a training seed. With a checkpoint, its own "
+                    "density and env_config are the defaults.")
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", type=Path)
     policies = [*REFERENCE_POLICIES, "untrained", "planner"]

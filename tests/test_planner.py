@@ -30,8 +30,9 @@ def test_the_leader_changes_lane_behind_a_slow_hdv_with_the_other_lane_free(base
 
 
 def test_the_leader_does_not_change_into_an_hdv_alongside():
-    """By hand: LANE_LEFT puts the leader into the HDV beside it (a crash: r_c = -1 at weight 200, averaged into the platoon's reward); the planner's
-    leader keeps its lane, and the rollout of that lane change is indeed far worse than keeping the lane."""
+    """By hand: LANE_LEFT puts the leader into the HDV beside it (a crash: r_c = -1 at weight 200, averaged into the
+    platoon's reward); the planner's leader keeps its lane, and the rollout of that lane change is indeed far worse
+    than keeping the lane."""
     env = scene(ALONGSIDE)
     actions = plan(env, BUDGET)
     assert actions[0] != LANE_LEFT
