@@ -178,14 +178,10 @@ def pettingzoo_preset_differences(fn):
         if get(default) != get(paper):
             expected[key] = (get(default), get(paper))
     got = fn()
+    from platoon.provenance import plain
+
     assert plain(got) == plain(expected), f"the scenes differ in {sorted(expected)}: {plain(expected)}; you said " \
                                           f"{plain(got)}"
-
-
-def plain(value):
-    import json
-
-    return json.loads(json.dumps(value))
 
 
 @grades("Exercise 2 (the rewards of a placed scene)")

@@ -120,13 +120,13 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
     unshielded_refs = {d: both[f"{d}/unshielded"] for d in unshielded_scenes}
     training_refs = training_references(runs, refs, out, workers, progress)  # <out>/references_training.json
     tests = learned_tests(runs, refs)
-    rows = verdicts(runs, reps, tests)
+    rows, progress = verdicts(runs, reps, tests), progress_line(runs)
     sections = {"table2.md": TABLE2_TEXT.format(training=format_table2(runs, "training", training_refs),
                                                 eval=format_table2(runs, "eval", training_refs)),
                 "metrics.md": METRICS_TEXT.format(held_out=scene_range(runs), metrics=format_metrics(runs, refs),
                                                   shields=format_shields(runs, refs, unshielded_refs),
                                                   target=format_target(runs, refs)),
-                "verdict.md": progress_line(runs) + VERDICT_TEXT.format(learned=format_learned_tests(tests),
+                "verdict.md": progress + VERDICT_TEXT.format(learned=format_learned_tests(tests),
                                                                        verdicts=format_verdicts(rows))}
     figures.mkdir(parents=True, exist_ok=True)
     for name, text in sections.items():
@@ -136,7 +136,7 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
     for density in DENSITIES:
         if (density, "noisynet") in groups:
             draw_overtaking(best_run(groups[(density, "noisynet")]), figures, density, gifs)
-    return {"sections": sections, "tests": tests, "verdicts": rows, "progress": progress_line(runs)}
+    return {"sections": sections, "tests": tests, "verdicts": rows, "progress": progress}
 
 
 def draw_overtaking(run: Run, figures: Path, density: str, gifs: bool) -> None:

@@ -15,7 +15,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib import animation
 
-from platoon.env import make_env
+from platoon.env import make_env, rollout
 from platoon.evaluation import EVAL_METRICS, LABELS, greedy_policy
 from platoon.exploration import EXPLORATION, EXTENSION, SCREEN_DENSITIES, SCREEN_SETTINGS
 from platoon.learned import best_constant
@@ -117,17 +117,19 @@ def render_overtaking(run: Run, png: Path, gif: Path | None, seed: int | None = 
     policy = greedy_policy(q_net)
 
     def episode(env, s):
-        obs, info = env.reset(seed=s)
-        images, passed = ([env.render()] if env.render_mode else []), [0]  # passed[t]: HDVs passed after t decisions
-        lanes = [info["lanes"]]  # each AV's lane after every decision
-        while True:
-            obs, _, terminated, truncated, info = env.step(policy(env, obs))
-            passed.append(info["overtakes"])
-            lanes.append(info["lanes"])
-            if env.render_mode:
-                images.append(env.render())
-            if terminated or truncated:
-                return images, info, passed, np.array(lanes)
+        images, passed, lanes = [], [0], []  # passed[t]: HDVs passed after t decisions; lanes: each AV's lane
+
+        def watched(env, obs):  # the scene before the first decision
+            if not lanes:
+                lanes.append(np.array([v.lane_index[2] for v in env.controlled_vehicles]))
+                images.extend([env.render()] if env.render_mode else [])
+            return policy(env, obs)
+
+        for step in rollout(env, watched, s):
+            passed.append(step.info["overtakes"])
+            lanes.append(step.info["lanes"])
+            images.extend([env.render()] if env.render_mode else [])
+        return images, step.info, passed, np.array(lanes)
 
     if seed is None:
         plain = make_env(config.density, **config.env_config)
