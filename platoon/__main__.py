@@ -13,6 +13,7 @@ Each command is the `main(argv)` of the module that owns it, so every module sta
     diagnose        step 6: a trained network's Q-values in canonical scenes, its action gaps (platoon.diagnostics)
     explore         the exploration screen: sigma0 and the epsilon schedule, tuned equally (platoon.exploration)
     compare         step 7: NoisyNet-MADQN vs MADQN at three densities, then its report (platoon.compare)
+    ceiling         step 7: the look-ahead planner's episodes for the report's ceiling rows (platoon.ceiling)
 """
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ COMMANDS = {
     "diagnose": ("platoon.cli", "main_diagnose"),
     "compare": ("platoon.cli", "main_compare"),
     "explore": ("platoon.cli", "main_explore"),
+    "ceiling": ("platoon.cli", "main_ceiling"),
 }
 
 

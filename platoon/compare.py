@@ -17,7 +17,9 @@ for several seeds into `<out>/<density>/<algo>/seed<k>/`, and this module turns 
                      paired, Student-t intervals over seeds above 0), imitated or neither? Then NoisyNet-MADQN vs
                      MADQN: the difference of means with Welch's t interval, rliable's interquartile mean (IQM)
                      with stratified-bootstrap CIs, and the probability of improvement P(NoisyNet-MADQN > MADQN)
-                     [Agarwal et al., NeurIPS 2021], and whether that compares two learners
+                     [Agarwal et al., NeurIPS 2021], and whether that compares two learners; both end with the
+                     ceiling (`platoon.ceiling`): the look-ahead planner, shielded and unshielded, on the scenes it
+                     has played, and each learner's share of the headroom above the best constant platoon
     eval_curves.png  Fig. 4: the greedy evaluation return during training, mean and 95% CI band over seeds
     metrics.png      the held-out metrics per density, learners beside the reference policies
     overtaking_<density>.png / .gif   Fig. 5: the best NoisyNet-MADQN seed's greedy platoon (most own-lane
@@ -33,6 +35,7 @@ import json
 import os
 from pathlib import Path
 
+from platoon.ceiling import CACHE, budget_check, format_budget_check, format_ceiling, planner_summary, read_ceiling
 from platoon.evaluation import HELD_OUT_SEEDS
 from platoon.figures import best_run, plot_eval_curves, plot_metrics, render_key, render_overtaking
 from platoon.learned import references
@@ -41,8 +44,9 @@ from platoon.scenes import DENSITIES
 from platoon.settings import PRESETS, merge
 from platoon.stats import format_interval
 from platoon.sweep import Run, complete, is_done, plan, unshielded
-from platoon.tables import (ALGO_NAMES, finished, format_learned_tests, format_metrics, format_shields, format_table2,
-                            format_target, format_verdicts, learned_tests, scene_range, training_references, verdicts)
+from platoon.tables import (ALGO_NAMES, final_evals, finished, format_learned_tests, format_metrics, format_shields,
+                            format_table2, format_target, format_verdicts, learned_tests, scene_range,
+                            training_references, verdicts)
 
 # The confirmation: training seeds and held-out scenes that no screen and no choice has used (the exploration
 # screen and the earlier comparisons trained seeds 0-4 and were read on scenes 200-219). A setting's comparison is
@@ -99,12 +103,12 @@ def scenes_of(runs: list[Run]) -> tuple[dict, dict]:
 
 
 def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps: int = 2000,
-           workers: int | None = None, progress: bool = True) -> dict:
+           workers: int | None = None, progress: bool = True, ceiling: str | os.PathLike = CACHE) -> dict:
     """Every table and figure of the comparison from the finished runs on disk, written to `<figures>/` ->
     {"sections": {file name: markdown}, "tests": the learned tests per (density, algo), "verdicts": the rows of
     NoisyNet-MADQN vs MADQN, "progress": `progress_line`}. Evaluations the runs lack (untrained networks, metrics
     added since they ran, the unshielded twins) and the reference platoons are computed first and cached beside
-    them."""
+    them. The planner's episodes are read from `ceiling` (`platoon.ceiling.CACHE`), never played here."""
     figures = Path(figures)
     groups = finished(runs)
     if not groups:
@@ -121,13 +125,16 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
     training_refs = training_references(runs, refs, out, workers, progress)  # <out>/references_training.json
     tests = learned_tests(runs, refs)
     rows, progress = verdicts(runs, reps, tests), progress_line(runs)
+    cache = read_ceiling(ceiling)
+    ceiling = the_ceiling(runs, refs, scenes, unshielded_scenes, cache)
     sections = {"table2.md": TABLE2_TEXT.format(training=format_table2(runs, "training", training_refs),
                                                 eval=format_table2(runs, "eval", training_refs)),
                 "metrics.md": METRICS_TEXT.format(held_out=scene_range(runs), metrics=format_metrics(runs, refs),
                                                   shields=format_shields(runs, refs, unshielded_refs),
-                                                  target=format_target(runs, refs)),
+                                                  target=format_target(runs, refs), ceiling=ceiling,
+                                                  check=format_budget_check(budget_check(cache))),
                 "verdict.md": progress + VERDICT_TEXT.format(learned=format_learned_tests(tests),
-                                                                       verdicts=format_verdicts(rows))}
+                                                             verdicts=format_verdicts(rows), ceiling=ceiling)}
     figures.mkdir(parents=True, exist_ok=True)
     for name, text in sections.items():
         (figures / name).write_text(text + "\n")
@@ -137,6 +144,18 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
         if (density, "noisynet") in groups:
             draw_overtaking(best_run(groups[(density, "noisynet")]), figures, density, gifs)
     return {"sections": sections, "tests": tests, "verdicts": rows, "progress": progress}
+
+
+def the_ceiling(runs: list[Run], refs: dict, scenes: dict, unshielded_scenes: dict, cache: dict) -> str:
+    """The ceiling's table (`ceiling.format_ceiling`) from the planner's episodes (`ceiling.read_ceiling`) on the
+    runs' held-out scenes."""
+    seeds = runs[0].scenes
+    planners = {d: planner_summary(cache, d, v["env_config"], seeds) for d, v in scenes.items()}
+    # a scene without safety layers is its own unshielded twin
+    off = {d: planner_summary(cache, d, unshielded_scenes[d]["env_config"], seeds) if d in unshielded_scenes
+           else planners[d] for d in scenes}
+    learners = {f"{d} / {ALGO_NAMES[a]}": final_evals(g) for (d, a), g in finished(runs).items()}
+    return format_ceiling(learners, refs, planners, off, len(seeds))
 
 
 def draw_overtaking(run: Run, figures: Path, density: str, gifs: bool) -> None:
@@ -150,6 +169,12 @@ def draw_overtaking(run: Run, figures: Path, density: str, gifs: bool) -> None:
         stamp.write_text(json.dumps(key, indent=2) + "\n")
 
 
+CEILING_TEXT = (
+    "The ceiling: the look-ahead planner (`platoon.planner`; it reads the simulator, so it is an upper reference, "
+    "not a competitor) with the safety layers on and unshielded, on the held-out scenes it has played (`python -m "
+    "platoon ceiling` plays the rest); how far above the best constant platoon and the scripted platoon it gets, "
+    "scene by scene; and each learner's share of that headroom, (learner - best constant) / (planner - best "
+    "constant) per seed, with its Student-t 95% interval over seeds\n\n{ceiling}")
 TABLE2_TEXT = (
     "Training return per interval (episodes.csv), mean [Student-t 95% interval] over seeds; below each density the "
     "best constant platoon (by held-out return) on the same training episodes' env seeds\n\n{training}\n\n"
@@ -166,7 +191,7 @@ METRICS_TEXT = (
     "layers on (the setting's scene) and unshielded (safety_supervisor and av_gap_keeping off); means over seeds"
     "\n\n{shields}\n\nThe learner target (`study.LearnerTarget`), medians over seeds, the collision clause judged "
     "unshielded; the scripted platoon and the two-phase plan (LANE_LEFT once, then FASTER) are in the first table"
-    "\n\n{target}")
+    "\n\n{target}\n\n" + CEILING_TEXT + "\n\n{check}")
 VERDICT_TEXT = (
     "Has each learner learned? Its held-out return against the best constant platoon of its scene and against its "
     "start, the better of its own training seeds' untrained and pre-trained networks: per seed the mean over scenes "
@@ -175,7 +200,7 @@ VERDICT_TEXT = (
     "pre-trained network); or not learned\n\n{learned}\n\nNoisyNet-MADQN vs MADQN per density: the difference of "
     "the means over seeds with Welch's t 95% interval (the verdict: better only if it excludes 0); rliable's IQM and "
     "probability of improvement with their stratified-bootstrap 95% CIs; compares: what the learned test says the "
-    "two are\n\n{verdicts}")
+    "two are\n\n{verdicts}\n\n" + CEILING_TEXT)
 
 
 def progress_line(runs: list[Run]) -> str:

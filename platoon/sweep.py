@@ -43,6 +43,7 @@ from platoon.env import make_env
 from platoon.evaluation import (EPISODE_FIELDS, EVAL_METRICS, HELD_OUT_SEEDS, evaluate, greedy_policy, play,
                                 reference_policy, summarise_episodes)
 from platoon.madqn import TrainConfig, load_network, train, untrained_network
+from platoon.planner import PlannerBudget, planner_policy
 from platoon.runs import RunLock, read_json, write_atomically, write_json
 from platoon.settings import REMOVED, merge, removed_variants, with_defaults
 
@@ -163,8 +164,8 @@ def _train_and_evaluate(run: Run) -> dict:
 # ----- evaluations in parallel: reference platoons, untrained and trained networks ------------------------------
 @dataclass(frozen=True)
 class Job:
-    """One greedy evaluation: `policy` (a REFERENCE_POLICIES name, "untrained" with a run's `config`, or "network"
-    with a network.pt `path`) in a scene, on env seeds."""
+    """One greedy evaluation: `policy` (a REFERENCE_POLICIES name, "untrained" with a run's `config`, "network"
+    with a network.pt `path`, or "planner" with a `PlannerBudget`'s fields as `config`) in a scene, on env seeds."""
 
     policy: str
     density: str
@@ -185,6 +186,8 @@ def _play(job: Job) -> list[dict]:
 
         config = TrainConfig.from_dict(job.config)
         policy = policy_of(load_model(job.path, config) if job.policy == "sb3" else build(config)[0])
+    elif job.policy == "planner":  # the ceiling, its budget in `config`
+        policy = planner_policy(PlannerBudget(**job.config))
     else:
         policy = reference_policy(job.policy)
     return play(policy, job.density, job.seeds, job.env_config)

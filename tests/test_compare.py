@@ -262,6 +262,38 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
     assert f"| low | {best}, the same env seeds | 2 | {first:.0f} [" in text
 
 
+def test_the_report_puts_the_planner_beside_every_learner(tiny):
+    """The planner on 2 of the tiny comparison's 20 scenes, shielded and unshielded (cached as `python -m platoon
+    ceiling` caches it): metrics.md and verdict.md both carry its row, with its return and each learner's share of
+    the headroom computed here from the cache, references.json and final_eval.json (scene-paired on those 2)."""
+    from platoon import ceiling
+    from platoon.planner import PlannerBudget
+
+    runs, out = tiny
+    env_config, path, seeds = runs[0].config.env_config, out / "ceiling.json", (200, 201)
+    ceiling.play_ceiling([("low", env_config, PlannerBudget(), seeds),
+                          ("low", sweep.unshielded(env_config), PlannerBudget(), seeds)], path, progress=False)
+    compare.report(runs, out / "ceiling", gifs=False, reps=50, progress=False, ceiling=path)
+    saved = json.loads(path.read_text())
+    on, off = (np.mean([saved[ceiling.scene_key("low", c, PlannerBudget())][str(s)]["return"] for s in seeds])
+               for c in (env_config, sweep.unshielded(env_config)))
+    refs = json.loads((out / "results" / "references.json").read_text())["low"]["policies"]
+    best = max((p for p in refs if p.startswith("constant:")), key=lambda p: refs[p]["mean_return"])
+    c = np.mean(refs[best]["returns"][:2])  # scenes 200 and 201 are the first two
+    shares = []
+    for algo in ("noisynet", "madqn"):
+        evals = [json.loads((r.folder / "final_eval.json").read_text()) for r in runs if r.config.algo == algo]
+        shares.append(f"{tables.ALGO_NAMES[algo]} " + (stats.format_interval(stats.t_interval(
+            [(np.mean(e["returns"][:2]) - c) / (on - c) for e in evals]), 2) if on > c else "no headroom"))
+    row = (f"| low | 2 of 20 | {on:.1f} | {off:.1f} (2 scenes) | ")
+    for name in ("metrics.md", "verdict.md"):
+        text = (out / "ceiling" / name).read_text()
+        line = next(x for x in text.splitlines() if x.startswith("| low | 2 of 20 |"))
+        assert line.startswith(row) and line.endswith(f"| {'; '.join(shares)} |"), (name, line)
+        assert f"+{on - c:.1f} ({best})" in line or f"{on - c:+.1f} ({best})" in line
+    assert "| low | 0 of 20 |" in (out / "ceiling" / "metrics.md").read_text()  # the budget check: nothing yet
+
+
 def test_the_metrics_figure_marks_each_learners_untrained_and_pre_trained_networks(tiny, tmp_path, monkeypatch):
     """Oracle: the means over seeds of each run's untrained_eval.json and pretrained_eval.json, read here."""
     import matplotlib.pyplot as plt

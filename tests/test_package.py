@@ -33,7 +33,7 @@ LATER = {
 ORDER = ["provenance", "noisy", "bench_noise", "rewards", "observation", "vehicles", "scenes", "env", "scripted",
          "planner", "bench_env", "pettingzoo_env", "replay", "evaluation", "dqfd", "settings", "runs", "madqn",
          "diagnostics", "sb3_learner", "stats", "sweep", "learned", "study_cells", "study", "exploration", "tables",
-         "figures", "compare", "cli", "bench", "__main__"]
+         "figures", "ceiling", "compare", "cli", "bench", "__main__"]
 
 
 def platoon_imports(path: Path) -> set[str]:

@@ -3,8 +3,8 @@ and that planning never advances the env it plans for."""
 import numpy as np
 import pytest
 
-from platoon.env import IDLE, LANE_LEFT, make_env
-from platoon.planner import PlannerBudget, plan, planner_policy, rollout_return
+from platoon.env import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER, make_env
+from platoon.planner import PlannerBudget, base_policy, candidates, plan, planner_policy, rollout_return
 from platoon.scripted import hand_scene
 
 PLATOON = [(250.0, 1, 25.0), (205.0, 1, 25.0), (160.0, 1, 25.0), (115.0, 1, 25.0)]  # lane 1, 45 m apart, 25 m/s
@@ -20,13 +20,12 @@ def scene(hdvs, **config):
     return env
 
 
-@pytest.mark.parametrize("base", ["scripted", "idle"])
-def test_the_leader_changes_lane_behind_a_slow_hdv_with_the_other_lane_free(base):
+@pytest.mark.parametrize("bases", [("scripted", "FASTER"), ("IDLE",)])
+def test_the_leader_changes_lane_behind_a_slow_hdv_with_the_other_lane_free(bases):
     """Whatever the base policy (the scripted platoon changes lane here itself; IDLE would run into the HDV), the
     planner's leader moves to the free lane."""
     env = scene(SLOW_AHEAD)
-    kwargs = {} if base == "scripted" else {"base": lambda env, obs: np.full(4, IDLE)}
-    assert plan(env, BUDGET, **kwargs)[0] == LANE_LEFT
+    assert plan(env, PlannerBudget(horizon=6, bases=bases))[0] == LANE_LEFT
 
 
 def test_the_leader_does_not_change_into_an_hdv_alongside():
@@ -62,10 +61,45 @@ def test_two_runs_on_one_scene_give_the_same_actions_and_the_env_is_not_advanced
     assert np.array_equal(planner_policy(BUDGET)(env, None), plan(env, BUDGET))
 
 
-@pytest.mark.parametrize("horizon", [0, 101, 2.5, True])
-def test_a_bad_horizon_is_one_line(horizon):
-    with pytest.raises(ValueError, match="horizon must be a whole number of decisions in"):
-        PlannerBudget(horizon=horizon)
+@pytest.mark.parametrize("field, value", [("horizon", 0), ("horizon", 101), ("horizon", 2.5), ("horizon", True),
+                                          ("avs", 0), ("avs", 9)])
+def test_a_bad_budget_is_one_line(field, value):
+    with pytest.raises(ValueError, match=f"{field} must be a whole number in"):
+        PlannerBudget(**{field: value})
+
+
+@pytest.mark.parametrize("bases", [(), ("scripted", "scripted"), ("NITRO",), "scripted"])
+def test_bad_bases_name_the_valid_ones(bases):
+    with pytest.raises(ValueError, match="bases must be distinct names among scripted, LANE_LEFT"):
+        PlannerBudget(bases=bases)
+
+
+def test_a_budget_from_json_is_the_same_budget():
+    """A cache key holds the budget as JSON, where the bases are a list: read back, it is the same budget."""
+    assert PlannerBudget(bases=["scripted", "FASTER"]) == PlannerBudget()
+    assert PlannerBudget().doubled() == PlannerBudget(horizon=2 * PlannerBudget().horizon)
+
+
+def test_with_several_bases_a_candidate_is_valued_by_the_best_of_them():
+    """By hand, on a real scene: the planner's start is the base joint action with the best rollout, and no
+    candidate it keeps is worth less than that start under the best base."""
+    env = make_env("high")
+    env.reset(seed=200)
+    budget = PlannerBudget(horizon=4)
+    starts = [base_policy(b)(env, None) for b in budget.bases]
+    best = max(max(rollout_return(env, s, 4, base_policy(b)) for b in budget.bases) for s in starts)
+    chosen = plan(env, budget)
+    assert max(rollout_return(env, chosen, 4, base_policy(b)) for b in budget.bases) >= best - 1e-9
+
+
+def test_a_lane_change_off_the_road_is_not_a_candidate():
+    """The platoon starts in lane 1 of two (the right one): LANE_RIGHT drives exactly as IDLE there (the oracle:
+    the same rollout, step by step), so it is skipped; LANE_LEFT is not."""
+    env = scene(SLOW_AHEAD)
+    assert env.controlled_vehicles[0].target_lane_index[2] == 1
+    assert candidates(env, 0, FASTER) == [LANE_LEFT, IDLE, SLOWER]
+    keep, right, left = (np.array([a, IDLE, IDLE, IDLE]) for a in (IDLE, LANE_RIGHT, LANE_LEFT))
+    assert rollout_return(env, right, 3) == rollout_return(env, keep, 3) != rollout_return(env, left, 3)
 
 
 def test_evaluate_plays_the_planner_as_a_reference_policy(capsys):

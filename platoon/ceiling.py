@@ -1,0 +1,177 @@
+"""Step 7, the ceiling: the look-ahead planner (`platoon.planner`) on a comparison's scenes, the check of its budget,
+and each learner's share of the headroom above the trivial platoons.
+
+The planner takes about a second per decision, a minute or more per episode, so a report never plays it:
+`python -m platoon ceiling` does, one episode per job, saving each in `results/ceiling.json` as it finishes
+(resumable: run it again to go on), and a report reads what is there and says how many of its scenes that is.
+
+The headroom at a density, on the scenes the planner has played: the planner's return P above the best constant
+platoon's C is what looking ahead could add to pressing one button. A learner's share of it, per training seed k,
+
+    share_k = (L_k - C) / (P - C),    L_k: seed k's mean held-out return on the same scenes,
+
+with the Student-t 95% interval over seeds (C and P are the same for every seed). 0: no better than the best
+constant platoon; 1: as good as the planner. The planner reads the simulator, the HDVs' future included, which a
+deployed platoon cannot: it is an upper reference, not a competitor, and only a lower bound on the best possible
+platoon (it searches one AV's action per decision over a finite horizon).
+
+The budget check: `PlannerBudget()`'s defaults are the budget, kept only if doubling its horizon changes the mean
+return on the screen's scenes (`evaluation.HELD_OUT_SEEDS`, the default scene) by less than `TOLERANCE` at every
+density.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from platoon.evaluation import HELD_OUT_SEEDS, summarise_episodes
+from platoon.learned import best_constant
+from platoon.planner import PlannerBudget
+from platoon.runs import RunFileError, read_json, write_json
+from platoon.scenes import DEFAULT_ENV_CONFIG, DENSITIES
+from platoon.stats import format_interval, t_interval
+from platoon.sweep import Job, play_all
+
+CACHE = Path("results") / "ceiling.json"  # every planner episode played, by scene and budget
+TOLERANCE = 0.02  # the budget check: |mean return at twice the horizon / mean return - 1| below it
+
+
+def scene_key(density: str, env_config: dict, budget: PlannerBudget) -> str:
+    """The cache's key of a scene and budget: what determines the planner's episodes besides the env seed."""
+    return json.dumps({"density": density, "env_config": env_config, "budget": asdict(budget)}, sort_keys=True)
+
+
+def read_ceiling(path: str | os.PathLike = CACHE) -> dict[str, dict]:
+    """The cache -> {scene_key: {str(env seed): the episode's row (`evaluation.play`'s)}} ({} if there is none);
+    RunFileError naming the file where it is not that."""
+    path = Path(path)
+    if not path.exists():
+        return {}
+    saved = read_json(path)
+    for key, episodes in saved.items():
+        ok = isinstance(episodes, dict) and all(
+            isinstance(row, dict) and isinstance(row.get("return"), (int, float)) and np.isfinite(row["return"])
+            for row in episodes.values())
+        if not ok:
+            raise RunFileError(f"{path}: the entry {key[:60]!r} is not episodes by env seed; delete the file to "
+                               "have the planner's episodes played again")
+    return saved
+
+
+def planner_summary(cache: dict, density: str, env_config: dict, seeds, budget: PlannerBudget = PlannerBudget()
+                    ) -> dict | None:
+    """The planner's metrics (`summarise_episodes`) on the seeds among `seeds` it has played, in their order; None
+    if it has played none of them."""
+    episodes = cache.get(scene_key(density, env_config, budget), {})
+    rows = [episodes[str(s)] for s in seeds if str(s) in episodes]
+    return summarise_episodes(rows) if rows else None
+
+
+def play_ceiling(groups: list[tuple[str, dict, PlannerBudget, tuple]], path: str | os.PathLike = CACHE,
+                 workers: int | None = None, progress: bool = True) -> int:
+    """Play the planner on every (density, env_config, budget, seeds) group's seeds it has not played yet, scene by
+    scene across the groups (every group grows evenly), saving each episode as it finishes -> episodes played."""
+    path = Path(path)
+    cache = read_ceiling(path)
+    todo = []
+    for i in range(max((len(g[3]) for g in groups), default=0)):
+        for density, env_config, budget, seeds in groups:
+            key = scene_key(density, env_config, budget)
+            if i < len(seeds) and str(seeds[i]) not in cache.get(key, {}) and (key, seeds[i]) not in todo:
+                todo.append((key, seeds[i]))
+    jobs = [Job("planner", json.loads(key)["density"], json.loads(key)["env_config"], (seed,),
+                config=json.loads(key)["budget"]) for key, seed in todo]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for (key, seed), rows in zip(todo, play_all(jobs, workers, progress)):
+        cache.setdefault(key, {})[str(seed)] = rows[0]
+        write_json(path, cache)  # as each episode finishes: a crash or Ctrl-C keeps the finished ones
+    return len(todo)
+
+
+def check_groups(budget: PlannerBudget = PlannerBudget(), seeds=HELD_OUT_SEEDS) -> list[tuple]:
+    """The budget check's groups for `play_ceiling`: the budget and its double on the screen's scenes."""
+    return [(d, DEFAULT_ENV_CONFIG, b, tuple(seeds)) for d in DENSITIES for b in (budget, budget.doubled())]
+
+
+def budget_check(cache: dict, budget: PlannerBudget = PlannerBudget(), seeds=HELD_OUT_SEEDS) -> list[dict]:
+    """Per density, the planner's mean return at `budget` and at twice its horizon on the scenes both have played
+    -> rows {"density", "scenes", "of", "mean", "doubled", "change", "passes"} (None values before any scene)."""
+    rows = []
+    for density in DENSITIES:
+        one, two = (cache.get(scene_key(density, DEFAULT_ENV_CONFIG, b), {}) for b in (budget, budget.doubled()))
+        both = [str(s) for s in seeds if str(s) in one and str(s) in two]
+        mean = float(np.mean([one[s]["return"] for s in both])) if both else None
+        doubled = float(np.mean([two[s]["return"] for s in both])) if both else None
+        change = doubled / mean - 1 if both else None
+        rows.append({"density": density, "scenes": len(both), "of": len(seeds), "mean": mean, "doubled": doubled,
+                     "change": change, "passes": None if change is None else abs(change) < TOLERANCE})
+    return rows
+
+
+def format_budget_check(rows: list[dict], budget: PlannerBudget = PlannerBudget(), seeds=HELD_OUT_SEEDS) -> str:
+    """The budget check's rows (`budget_check`) as a captioned table."""
+    lines = [f"The planner's budget check: its mean return at its budget ({budget}) and at twice its horizon on the "
+             f"screen's scenes (env seeds {seeds[0]}-{seeds[-1]}, the default scene), on the scenes both have "
+             f"played; the budget is kept where the change is below {TOLERANCE:.0%}", "",
+             f"| density | scenes | horizon {budget.horizon} | horizon {budget.doubled().horizon} | change | "
+             f"below {TOLERANCE:.0%} |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["scenes"]:
+            lines.append(f"| {r['density']} | {r['scenes']} of {r['of']} | {r['mean']:.1f} | {r['doubled']:.1f} | "
+                         f"{r['change']:+.1%} | {'yes' if r['passes'] else 'no'} |")
+        else:
+            lines.append(f"| {r['density']} | 0 of {r['of']} | | | | not checked yet |")
+    return "\n".join(lines)
+
+
+def on_seeds(evaluation: dict, seeds) -> np.ndarray:
+    """An evaluation's per-episode returns on `seeds` (a subset of its own), in that order."""
+    where = {int(s): i for i, s in enumerate(evaluation["seeds"])}
+    return np.array([evaluation["returns"][where[int(s)]] for s in seeds])
+
+
+def headroom(learner: list[dict], planner: dict, constant: dict) -> tuple[float, float, float] | None:
+    """A learner's share of the headroom (the module docstring) from its seeds' held-out evaluations, the
+    planner's and the best constant platoon's, on the scenes the planner has played -> (mean, low, high) over
+    seeds; None where the planner is not above the constant platoon (no headroom to share)."""
+    seeds = planner["seeds"]
+    c, p = on_seeds(constant, seeds).mean(), float(np.mean(planner["returns"]))
+    if p - c <= 0:
+        return None
+    # share_k = (L_k - C) / (P - C)
+    return t_interval([(on_seeds(e, seeds).mean() - c) / (p - c) for e in learner])
+
+
+def format_ceiling(learners: dict[str, list[dict]], refs: dict[str, dict], planners: dict[str, dict | None],
+                   unshielded: dict[str, dict | None], scenes: int) -> str:
+    """The ceiling per density: the planner with the safety layers on and unshielded, how far above the best
+    constant platoon and the scripted platoon it gets on the scenes it has played (scene by scene), and each
+    learner's share of that headroom. `learners`: {"<density> / <name>": its seeds' held-out evaluations};
+    `planners`, `unshielded`: {density: `planner_summary`}; `scenes`: how many the report holds out."""
+    lines = ["| density | scenes played | planner | unshielded | collision rate (unshielded) | - best constant | "
+             "- scripted | learner: share of the headroom [95% CI over seeds] |", "|" + "---|" * 8]
+    for density in DENSITIES:
+        planner, policies = planners.get(density), refs.get(density)
+        if not policies:
+            continue
+        if planner is None:
+            lines.append(f"| {density} | 0 of {scenes} | | | | | | `python -m platoon ceiling` plays them |")
+            continue
+        seeds, best = planner["seeds"], best_constant(policies)
+        above = {p: planner["mean_return"] - on_seeds(policies[p], seeds).mean() for p in (best, "scripted")}
+        off = unshielded.get(density)
+        off_text = (f"{off['mean_return']:.1f} ({off['episodes']} scenes)", f"{planner['collision_rate']:.2f} "
+                    f"({off['collision_rate']:.2f})") if off else ("", f"{planner['collision_rate']:.2f}")
+        shares = []
+        for name, evals in learners.items():
+            if name.startswith(f"{density} / "):
+                share = headroom(evals, planner, policies[best])
+                shares.append(f"{name.split(' / ')[1]} {'no headroom' if share is None else format_interval(share, 2)}")
+        lines.append(f"| {density} | {len(seeds)} of {scenes} | {planner['mean_return']:.1f} | {off_text[0]} | "
+                     f"{off_text[1]} | {above[best]:+.1f} ({best}) | {above['scripted']:+.1f} | "
+                     f"{'; '.join(shares)} |")
+    return "\n".join(lines)
