@@ -88,7 +88,7 @@ class TrainConfig:
     torch_threads: int = 1
     """torch threads: the networks are tiny, runs are parallelised across processes [ours]."""
     demo_episodes: int = 100
-    """DQfD (step 5b): scripted-platoon episodes in the demonstration buffer; 0: none, Alg. 1 [deviation 30]."""
+    """DQfD (step 5b): the teacher's episodes in the demonstration buffer; 0: none, Alg. 1 [deviation 30]."""
     demo_pretrain_steps: int = 5_000
     """DQfD: gradient steps on the demonstrations alone before the first env step [ours; DQfD: 750,000]."""
     demo_margin: float = 0.05
@@ -96,6 +96,8 @@ class TrainConfig:
     demo_fraction: float = 0.5
     """DQfD: share of each minibatch drawn from the demonstrations after pre-training [ours, step 6's second
     choice; DQfD: prioritised replay with a bonus for demonstrations]."""
+    demo_teacher: str = "scripted"
+    """DQfD: who drives the demonstrations, "scripted" (the scripted platoon) or "planner" (the ceiling) [ours]."""
 
     def __post_init__(self):
         settings.check_config(self, ALGOS)  # every field's type, finiteness and range; ValueError in one line
@@ -241,10 +243,12 @@ def episode_row(q_net, config: TrainConfig, episode: int, seen: np.ndarray, prob
 
 
 # ----- the training loop (Alg. 1) ----------------------------------------------------------------------------
-def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None = None, progress: bool = True) -> dict:
+def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None = None, progress: bool = True,
+          demo_cache: str | os.PathLike | None = None) -> dict:
     """Run Alg. 1 for ``config.episodes`` episodes, resuming from ``out_dir/checkpoint.pt`` if there is one (with
     ``out_dir`` None nothing is written; else one process at a time writes it, `runs.RunLock`) -> {"config",
-    "episodes" (rows), "evals" (rows), "q_net", "out_dir"}."""
+    "episodes" (rows), "evals" (rows), "q_net", "out_dir"}. With DQfD, the demonstrations are read from (or saved
+    to) the folder `demo_cache` (`dqfd.cached_episodes`; None: computed)."""
     config = config or TrainConfig()
     torch.set_num_threads(config.torch_threads)
     out = runs.writable_folder(out_dir) if out_dir is not None else None
@@ -267,7 +271,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
         if ckpt and ckpt.exists():  # resume; a checkpoint of other settings is refused before anything is written
             counters, episodes_log, evals_log = runs.resume(ckpt, config, parts(), TrainConfig.from_saved)
         elif demos is not None:  # DQfD (step 5b): the demonstrations, then pre-training on them alone
-            dqfd.fill_demonstrations(demos, config, make_env(config.density, **config.env_config))  # an env of its own
+            dqfd.fill_demonstrations(demos, config, make_env(config.density, **config.env_config), demo_cache)
             step = lambda batch, is_demo: learn(q_net, target_net, optimizer, batch, config, noise, is_demo)  # noqa: E731
             dqfd.pretrain(demos, config, step, lambda: update_target(q_net, target_net), progress)
             if out:  # the network imitation alone gives, before any RL

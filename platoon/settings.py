@@ -65,6 +65,8 @@ def check_config(c, algos: tuple[str, ...]) -> None:
          f"with demonstrations, episodes must be <= {DEMO_SEED_OFFSET} (their env seeds follow the training "
          f"episodes'), got {c.episodes}"),
         (0 < c.demo_fraction < 1, f"demo_fraction must be in (0, 1), got {c.demo_fraction}"),
+        (c.demo_teacher in ("scripted", "planner"),
+         f"demo_teacher must be scripted or planner, got {c.demo_teacher!r}"),
         (len(c.eval_seeds) > 0, "eval_seeds must be a non-empty list of env seeds, e.g. [100, 101]"),
         (all(0 <= s < MAX_SEED for s in c.eval_seeds), f"eval_seeds must be env seeds in [0, {MAX_SEED})"),
         (not any(s in training_seeds(c.seed, c.episodes) for s in c.eval_seeds),

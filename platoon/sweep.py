@@ -64,6 +64,8 @@ class Run:
     """(field, value) pairs of a variant the code no longer has (`platoon.runs.REMOVED`): read, not trained."""
     scenes: tuple = HELD_OUT_SEEDS
     """the env seeds of its held-out evaluation (final_eval.json and the files beside it)"""
+    demo_cache: Path | None = None
+    """where its demonstrations are cached, shared by the sweep's runs (`dqfd.cached_episodes`; None: not cached)"""
 
 
 def _comparable(config: dict) -> dict:
@@ -99,7 +101,7 @@ def plan(cells: dict[str, dict], seeds, out: str | os.PathLike, overrides: dict 
             make_env(config.density, **config.env_config)  # unknown env keys or values raise here, not mid-sweep
             if learner == "sb3-dqn" and config.algo != "madqn":
                 raise ValueError(f"cell {name!r}: the sb3-dqn learner is ε-greedy DQN; give algo madqn")
-            run = Run(name, seed, config, out / name / f"seed{seed}", learner, retired, scenes)
+            run = Run(name, seed, config, out / name / f"seed{seed}", learner, retired, scenes, out / "demonstrations")
             saved = run.folder / "config.json"
             before = _comparable(with_defaults(read_json(saved), asdict(TrainConfig()))) if saved.exists() else None
             if before is not None and before != _comparable(asdict(config)):
@@ -146,7 +148,7 @@ def run_one(run: Run) -> dict:
 def _train_and_evaluate(run: Run) -> dict:
     torch.set_num_threads(run.config.torch_threads)
     start = time.perf_counter()
-    result = train(run.config, run.folder, progress=False)
+    result = train(run.config, run.folder, progress=False, demo_cache=run.demo_cache)
     held_out = lambda q_net: evaluate(greedy_policy(q_net), run.config.density, run.scenes,  # noqa: E731
                                       run.config.env_config) | {"eval_seeds": list(run.scenes)}
     metrics = held_out(result["q_net"]) | {

@@ -1,4 +1,5 @@
 """Step 5: the Q-network, Alg. 1's pieces checked by hand, and the training loop's run/stop/resume behaviour."""
+import dataclasses
 import csv
 import json
 import os
@@ -813,6 +814,67 @@ def test_demonstrations_are_the_scripted_platoon_on_seeds_of_their_own():
                        ({"demo_margin": -0.1}, "demo_margin must be")):
         with pytest.raises(ValueError, match=match):
             TrainConfig(**bad)
+
+
+def buffer_rows(demos) -> list[np.ndarray]:
+    return [getattr(demos, k)[: len(demos)] for k in ("obs", "action", "reward", "next_obs", "terminated")]
+
+
+def test_cached_demonstrations_equal_fresh_ones_and_a_changed_setting_misses(tmp_path, monkeypatch):
+    """Oracle: the buffer filled without a cache. The second fill reads the file (the teacher is never asked:
+    `dqfd.rollout` is made to fail), and any setting the demonstrations depend on (the density, the scene, the
+    seeds, the teacher) writes a file of its own; one they do not depend on (the learner's algo) reads the same."""
+    cfg = TrainConfig(**{**TINY, "demo_episodes": 2, "env_config": {"duration": 4}})
+    fresh = buffer_rows(dqfd.demonstrations(cfg))
+    first = buffer_rows(dqfd.demonstrations(cfg, tmp_path))
+    assert len(list(tmp_path.glob("*.npz"))) == 1
+    real = dqfd.rollout
+    monkeypatch.setattr(dqfd, "rollout", lambda *a, **k: pytest.fail("the cache was not read"))
+    again = buffer_rows(dqfd.demonstrations(dataclasses.replace(cfg, algo="madqn"), tmp_path))
+    for a, b, c in zip(fresh, first, again):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
+    monkeypatch.setattr(dqfd, "rollout", real)
+    for change in ({"density": "high"}, {"env_config": {"duration": 5}}, {"seed": 1}, {"demo_episodes": 3},
+                   {"demo_teacher": "planner"}):
+        before = len(list(tmp_path.glob("*.npz")))
+        dqfd.demonstrations(dataclasses.replace(cfg, **change), tmp_path)
+        assert len(list(tmp_path.glob("*.npz"))) == before + 1, change
+
+
+def test_the_planner_teaches_its_own_actions(tmp_path):
+    """Oracle: the planner replayed by hand on the first demonstration seed (2 decisions)."""
+    from platoon.planner import PlannerBudget, plan
+
+    cfg = TrainConfig(**{**TINY, "demo_episodes": 1, "batch_size": 8, "demo_teacher": "planner",
+                         "env_config": {"duration": 2}})
+    demos = dqfd.demonstrations(cfg)
+    env = madqn.make_env("low", **cfg.env_config)
+    env.reset(seed=evaluation.demo_seeds(cfg.seed, 1)[0])
+    actions = []
+    for _ in range(2):
+        actions.append(plan(env, PlannerBudget()))
+        env.step(actions[-1])
+    np.testing.assert_array_equal(demos.action[:8], np.concatenate(actions))
+    with pytest.raises(ValueError, match="demo_teacher must be scripted or planner, got 'oracle'"):
+        TrainConfig(demo_teacher="oracle")
+
+
+@pytest.mark.parametrize("content", [b"not a zip", None])
+def test_a_crafted_demonstration_file_is_one_line_and_left_as_it_is(tmp_path, content):
+    """A file that does not load, or one whose key is not its name's: RunFileError in one line, the file kept."""
+    from platoon.runs import RunFileError
+
+    cfg = TrainConfig(**{**TINY, "demo_episodes": 2, "env_config": {"duration": 4}})
+    dqfd.demonstrations(cfg, tmp_path)
+    path = next(tmp_path.glob("*.npz"))
+    if content is None:  # another setting's demonstrations under this name
+        dqfd.demonstrations(dataclasses.replace(cfg, seed=1), tmp_path / "other")
+        content = next((tmp_path / "other").glob("*.npz")).read_bytes()
+    path.write_bytes(content)
+    with pytest.raises(RunFileError) as err:
+        dqfd.demonstrations(cfg, tmp_path)
+    assert path.name in str(err.value) and "\n" not in str(err.value) and path.read_bytes() == content
 
 
 def test_mixed_batch_takes_its_last_quarter_from_the_demonstrations():
