@@ -32,12 +32,14 @@ from platoon.bench_env import bench_steps, profile_step
 from platoon.bench_noise import best_of, format_table, time_noise
 from platoon.cli import Parser, at_least
 from platoon.env import ACTIONS, PlatoonOvertakingEnv, make_env, rollout
-from platoon.evaluation import training_seeds
+from platoon.compare import CONFIRMATION_SCENES
+from platoon.evaluation import HELD_OUT_SEEDS, REFERENCE_POLICIES, training_seeds
 from platoon.madqn import ALGOS, QNetwork, TrainConfig, act, learn, td_target, train
 from platoon.noisy import NoisyLinear, reset_noise
 from platoon.planner import PlannerBudget
 from platoon.replay import Batch
 from platoon.scenes import DEFAULT_ENV_CONFIG, DENSITIES
+from platoon.scripted import scripted_policy
 from platoon.settings import PRESETS, merge
 
 
@@ -321,7 +323,8 @@ def bench_learn(argv: list[str] | None = None) -> int:
 # ----- the ceiling: what the look-ahead planner costs ----------------------------------------------------------
 def bench_planner(argv: list[str] | None = None) -> int:
     """``python -m platoon bench planner``: the look-ahead planner's env steps and seconds per decision and per
-    episode, in the default scene."""
+    episode, in the default scene, against the scripted platoon's episode on the same seed, and what a report's
+    planner rows and its reference platoons take at that rate."""
     parser = Parser(prog="python -m platoon bench planner", description=bench_planner.__doc__)
     parser.add_argument("--density", choices=list(DENSITIES), default="high")
     parser.add_argument("--horizon", type=at_least(1), default=PlannerBudget().horizon)
@@ -339,7 +342,19 @@ def bench_planner(argv: list[str] | None = None) -> int:
           f"({'crashed' if played[-1].info['crashed'] else 'no crash'}), return {sum(s.reward for s in played):.1f}")
     print(f"  {steps / decisions:7.1f} env steps and {seconds / decisions:6.3f} s per decision; "
           f"{steps:,} env steps, {seconds:.1f} s for the {decisions} decisions")
-    print(f"  a whole episode (100 decisions) at this rate: {100 * seconds / decisions / 60:.1f} min")
+    episode = 100 * seconds / decisions  # [s] a whole episode (100 decisions) at this rate
+    start = time.perf_counter()
+    list(rollout(env, scripted_policy, args.seed, max_steps=args.decisions))
+    reference = 100 * (time.perf_counter() - start) / decisions  # [s] the scripted platoon's episode
+    print(f"  a whole episode (100 decisions) at this rate: {episode / 60:.1f} min; the scripted platoon's on the same "
+          f"seed: {reference:.2f} s (a planner episode costs {episode / reference:.0f} of those)")
+    # a confirmation's report: every density's held-out scenes, shielded and unshielded; the budget check: the
+    # screen's scenes at the budget and at twice its horizon (about 1 + 2 episodes' cost)
+    scenes, n = len(CONFIRMATION_SCENES), len(DENSITIES)
+    rows, check, refs = n * scenes * 2, n * len(HELD_OUT_SEEDS) * 3, len(REFERENCE_POLICIES) * n * scenes * 2
+    print(f"  at this density's rate, on one core: a report's planner rows ({rows} episodes) "
+          f"{rows * episode / 3600:.1f} h, its budget check {check * episode / 3600:.1f} h; its "
+          f"{len(REFERENCE_POLICIES)} reference platoons ({refs} episodes) {refs * reference / 60:.1f} min")
     return 0
 
 

@@ -441,22 +441,23 @@ if __name__ == "__main__":
 
 
 def main_ceiling(argv: list[str] | None = None) -> int:
-    """``python -m platoon ceiling [--preset default] [--only check|rows] [--workers N]``: the look-ahead planner's
-    episodes (resumable) for the budget check and for a comparison's report, then the check's table."""
+    """``python -m platoon ceiling [--presets default,paper] [--only check|rows] [--workers N]``: the look-ahead
+    planner's episodes (resumable) for the budget check and for the presets' reports, then the check's table."""
     from platoon import ceiling, compare
     from platoon.sweep import unshielded
 
     parser = Parser(prog="python -m platoon ceiling", description="The ceiling: the look-ahead planner on the "
-                    "screen's scenes at its budget and twice its horizon (the budget check), and on a preset's "
-                    "held-out scenes with the safety layers on and unshielded (the report's planner rows), scene by "
+                    "screen's scenes at its budget and twice its horizon (the budget check), and on each preset's "
+                    "held-out scenes with the safety layers on and unshielded (the reports' planner rows), scene by "
                     "scene; each episode is saved in results/ceiling.json as it finishes (run it again to go on).")
-    parser.add_argument("--preset", choices=list(compare.PLANS), default="default",
-                        help="whose report's scenes the planner rows are on")
+    parser.add_argument("--presets", default="default,paper", help="comma-separated, of " + ", ".join(compare.PLANS)
+                        + ": whose reports' scenes the planner rows are on (default: the two confirmations)")
     parser.add_argument("--only", choices=("check", "rows"), default=None, help="play only the budget check, or "
-                        "only the report's rows (default: both, the check's scenes first)")
+                        "only the reports' rows (default: both, scene by scene)")
     parser.add_argument("--workers", type=workers_count, default=None, help="parallel episodes (default: one per "
                         "core)")
     args = parser.parse_args(argv)
+    presets = parse_choices(parser, args.presets, list(compare.PLANS), "preset", ())
     try:
         writable_folder(ceiling.CACHE.parent, "results/")
     except ValueError as err:
@@ -464,12 +465,12 @@ def main_ceiling(argv: list[str] | None = None) -> int:
     budget, groups = PlannerBudget(), []
     if args.only != "rows":
         groups += ceiling.check_groups(budget)
-    if args.only != "check":
-        runs = compare.comparison(args.preset)
+    for preset in presets if args.only != "check" else ():
+        runs = compare.comparison(preset)
         for density in DENSITIES:
             env_config = next(r.config.env_config for r in runs if r.config.density == density)
             for config in (env_config, unshielded(env_config)):
-                if config is not None:
+                if config is not None and (density, config, budget, tuple(runs[0].scenes)) not in groups:
                     groups.append((density, config, budget, tuple(runs[0].scenes)))
     played = ceiling.play_ceiling(groups, ceiling.CACHE, workers=args.workers)
     print(f"The planner ({budget}) played {played} episodes; all of them are in {ceiling.CACHE}")

@@ -20,12 +20,12 @@ two-lane road with two bases. The copies start from the env's own random state a
 deterministic, so a rollout predicts the env exactly, the planner is deterministic for a given scene, and the env
 it plans for is never advanced.
 
-Why these defaults (one episode each on env seed 200, an anecdote; the budget check in `platoon.ceiling` tests the
-horizon on the screen's scenes): with the scripted platoon as the only base, horizon 10 scored below its own base
-at low density (183.0 to 195.6) and horizon 20 or 40 only matched it, while at high density, where the scripted
-platoon is weak (42.0), it stayed below every AV on FASTER (110.5 at horizon 10, 103.5 at 20, to 108.5); with both
-bases, horizon 10 beat both at both densities (197.1 at low, 112.8 at high). Searching all 4 AVs instead of the
-leader alone cost 3.4 times as much for 2 points (185.3 to 183.0, low density, the scripted base, horizon 10).
+Why these defaults (a pilot of one episode per choice, an anecdote; the budget check in `platoon.ceiling` tests the
+horizon on the screen's scenes): with the scripted platoon as the only base, a horizon of 10 scored below its own
+base at low density (a short look-ahead trades the passes that pay later for speed now) and longer horizons only
+matched it, while at high density, where the scripted platoon is weak, it stayed below every AV on FASTER; with
+both bases it beat both at both densities. Searching all 4 AVs instead of the leader alone cost 3.4 times as
+much for a difference of about 1% of the return.
 """
 from __future__ import annotations
 

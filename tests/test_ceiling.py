@@ -137,7 +137,7 @@ def test_the_command_plays_the_check_and_a_presets_rows(monkeypatch, tmp_path, c
     seen = []
     monkeypatch.setattr(ceiling, "play_ceiling", lambda groups, path, workers=None: seen.append(groups) or 0)
     monkeypatch.setattr(ceiling, "CACHE", tmp_path / "ceiling.json")
-    assert main(["ceiling"]) == 0
+    assert main(["ceiling", "--presets", "default"]) == 0
     groups = seen[0]
     assert len(groups) == 12
     check, rows = groups[:6], groups[6:]
@@ -148,5 +148,9 @@ def test_the_command_plays_the_check_and_a_presets_rows(monkeypatch, tmp_path, c
     assert "The planner's budget check" in capsys.readouterr().out
     assert main(["ceiling", "--only", "check"]) == 0 and len(seen[1]) == 6
     # the paper's scene has no safety layer: it is its own unshielded twin, 3 groups
-    assert main(["ceiling", "--only", "rows", "--preset", "paper"]) == 0 and len(seen[2]) == 3
+    assert main(["ceiling", "--only", "rows", "--presets", "paper"]) == 0 and len(seen[2]) == 3
     assert json.dumps(seen[2][0][1], sort_keys=True) != json.dumps(rows[0][1], sort_keys=True)
+    assert main(["ceiling"]) == 0 and len(seen[3]) == 6 + 6 + 3  # the two confirmations' reports
+    with pytest.raises(SystemExit):
+        main(["ceiling", "--presets", "default,nope"])
+    assert "unknown preset ['nope']; valid: default, paper" in capsys.readouterr().err

@@ -9,8 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from platoon import compare, evaluation, tables
+from platoon import ceiling, compare, evaluation, tables
 from platoon.madqn import TrainConfig
+from platoon.planner import PlannerBudget
 from platoon.settings import PAPER_EXPLORATION, PRESETS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,6 +65,9 @@ FACTS = [  # (notebook, pattern with groups, today's value of the groups)
     ("07", r"demonstrations, and the exploration its screen chose, σ0 ([\d.]+) and ε floor ([\d.]+)\)",
      lambda: (f"{PAPER_EXPLORATION['sigma0']:g}", f"{PAPER_EXPLORATION['eps_end']:g}")),
     ("07", r"compare --report` drew it from its (\d+) committed runs", lambda: str(finished_runs("default"))),
+    ("07", r"if the mean\s+return moves by less than (\d+)%", lambda: f"{ceiling.TOLERANCE:.0%}".rstrip("%")),
+    ("07", r"followed by a \*base policy\* \(the scripted platoon, or every AV on (\w+)\)",
+     lambda: tuple(b for b in PlannerBudget().bases if b != "scripted")[0]),
     ("07", r"compare --preset paper --report` drew it from its\s+(\d+) committed runs",
      lambda: str(finished_runs("paper"))),
 ]

@@ -123,3 +123,5 @@ def test_bench_planner_prints_its_cost_per_decision(capsys):
     assert main(["bench", "planner", "--density", "low", "--decisions", "1", "--horizon", "2"]) == 0
     out = capsys.readouterr().out
     assert "env steps and" in out and "per decision" in out and "a whole episode" in out
+    assert "the scripted platoon's on the same seed" in out
+    assert "a report's planner rows (300 episodes)" in out and "its 8 reference platoons (2400 episodes)" in out
