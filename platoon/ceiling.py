@@ -34,9 +34,12 @@ from platoon.planner import PlannerBudget
 from platoon.runs import RunFileError, read_json, write_json
 from platoon.scenes import DEFAULT_ENV_CONFIG, DENSITIES
 from platoon.stats import format_interval, t_interval
-from platoon.sweep import Job, play_all
+from platoon.sweep import Job, Run, play_all, unshielded
 
 CACHE = Path("results") / "ceiling.json"  # every planner episode played, by scene and budget
+# an episode's row as `evaluation.play` writes it: the fields `summarise_episodes` reads
+ROW_FIELDS = ("seed", "return", "crashed", "steps", "hdvs_to_pass", "overtakes", "own_lane_to_pass",
+              "own_lane_overtakes", "cohesion", "mean_speed", "vetoes", "gap_keeping", "headway_violations")
 TOLERANCE = 0.02  # the budget check: |mean return at twice the horizon / mean return - 1| below it
 
 
@@ -52,10 +55,10 @@ def read_ceiling(path: str | os.PathLike = CACHE) -> dict[str, dict]:
     if not path.exists():
         return {}
     saved = read_json(path)
+    number = lambda v: isinstance(v, (int, float)) and np.isfinite(v)  # noqa: E731  (a bool is an int: crashed)
     for key, episodes in saved.items():
         ok = isinstance(episodes, dict) and all(
-            isinstance(row, dict) and isinstance(row.get("return"), (int, float)) and np.isfinite(row["return"])
-            for row in episodes.values())
+            isinstance(row, dict) and all(number(row.get(field)) for field in ROW_FIELDS) for row in episodes.values())
         if not ok:
             raise RunFileError(f"{path}: the entry {key[:60]!r} is not episodes by env seed; delete the file to "
                                "have the planner's episodes played again")
@@ -95,6 +98,18 @@ def play_ceiling(groups: list[tuple[str, dict, PlannerBudget, tuple]], path: str
 def check_groups(budget: PlannerBudget = PlannerBudget(), seeds=HELD_OUT_SEEDS) -> list[tuple]:
     """The budget check's groups for `play_ceiling`: the budget and its double on the screen's scenes."""
     return [(d, DEFAULT_ENV_CONFIG, b, tuple(seeds)) for d in DENSITIES for b in (budget, budget.doubled())]
+
+
+def row_groups(runs: list[Run], budget: PlannerBudget = PlannerBudget()) -> list[tuple]:
+    """A comparison's planner rows as groups for `play_ceiling`: per density, its runs' scene with the safety
+    layers on and unshielded (one group where the scene has no layer), on the runs' held-out scenes."""
+    groups = []
+    for density in DENSITIES:
+        env_config = next((r.config.env_config for r in runs if r.config.density == density), None)
+        for config in (env_config, unshielded(env_config) if env_config is not None else None):
+            if config is not None:
+                groups.append((density, config, budget, tuple(runs[0].scenes)))
+    return groups
 
 
 def budget_check(cache: dict, budget: PlannerBudget = PlannerBudget(), seeds=HELD_OUT_SEEDS) -> list[dict]:
@@ -162,7 +177,8 @@ def format_ceiling(learners: dict[str, list[dict]], refs: dict[str, dict], plann
             lines.append(f"| {density} | 0 of {scenes} | | | | | | `python -m platoon ceiling` plays them |")
             continue
         seeds, best = planner["seeds"], best_constant(policies)
-        above = {p: planner["mean_return"] - on_seeds(policies[p], seeds).mean() for p in (best, "scripted")}
+        above_best = planner["mean_return"] - on_seeds(policies[best], seeds).mean()
+        above_scripted = planner["mean_return"] - on_seeds(policies["scripted"], seeds).mean()
         off = unshielded.get(density)
         off_text = (f"{off['mean_return']:.1f} ({off['episodes']} scenes)", f"{planner['collision_rate']:.2f} "
                     f"({off['collision_rate']:.2f})") if off else ("", f"{planner['collision_rate']:.2f}")
@@ -172,6 +188,6 @@ def format_ceiling(learners: dict[str, list[dict]], refs: dict[str, dict], plann
                 share = headroom(evals, planner, policies[best])
                 shares.append(f"{name.split(' / ')[1]} {'no headroom' if share is None else format_interval(share, 2)}")
         lines.append(f"| {density} | {len(seeds)} of {scenes} | {planner['mean_return']:.1f} | {off_text[0]} | "
-                     f"{off_text[1]} | {above[best]:+.1f} ({best}) | {above['scripted']:+.1f} | "
+                     f"{off_text[1]} | {above_best:+.1f} ({best}) | {above_scripted:+.1f} | "
                      f"{'; '.join(shares)} |")
     return "\n".join(lines)

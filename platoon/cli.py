@@ -444,7 +444,6 @@ def main_ceiling(argv: list[str] | None = None) -> int:
     """``python -m platoon ceiling [--presets default,paper] [--only check|rows] [--workers N]``: the look-ahead
     planner's episodes (resumable) for the budget check and for the presets' reports, then the check's table."""
     from platoon import ceiling, compare
-    from platoon.sweep import unshielded
 
     parser = Parser(prog="python -m platoon ceiling", description="The ceiling: the look-ahead planner on the "
                     "screen's scenes at its budget and twice its horizon (the budget check), and on each preset's "
@@ -466,12 +465,7 @@ def main_ceiling(argv: list[str] | None = None) -> int:
     if args.only != "rows":
         groups += ceiling.check_groups(budget)
     for preset in presets if args.only != "check" else ():
-        runs = compare.comparison(preset)
-        for density in DENSITIES:
-            env_config = next(r.config.env_config for r in runs if r.config.density == density)
-            for config in (env_config, unshielded(env_config)):
-                if config is not None and (density, config, budget, tuple(runs[0].scenes)) not in groups:
-                    groups.append((density, config, budget, tuple(runs[0].scenes)))
+        groups += [g for g in ceiling.row_groups(compare.comparison(preset), budget) if g not in groups]
     played = ceiling.play_ceiling(groups, ceiling.CACHE, workers=args.workers)
     print(f"The planner ({budget}) played {played} episodes; all of them are in {ceiling.CACHE}")
     print(ceiling.format_budget_check(ceiling.budget_check(ceiling.read_ceiling(ceiling.CACHE), budget), budget))

@@ -43,7 +43,6 @@ from platoon.env import ACTIONS, make_env, rollout
 from platoon.evaluation import demo_seeds
 from platoon.planner import PlannerBudget, planner_policy
 from platoon.replay import Batch, ReplayBuffer
-from platoon.runs import RunFileError
 from platoon.scripted import scripted_policy
 
 TEACHERS = ("scripted", "planner")  # who drives the demonstration episodes (`TrainConfig.demo_teacher`)
@@ -58,6 +57,10 @@ def empty_buffer(config, env) -> ReplayBuffer:
     capacity = max(config.demo_episodes * env.config["duration"] * n_agents, 1)
     seeds = demo_seeds(config.seed, config.demo_episodes)
     return ReplayBuffer(capacity, (vehicles, 5), seed=seeds.start, n_actions=len(ACTIONS))
+
+
+class DemonstrationFileError(ValueError):
+    """A cached demonstration file that cannot be read or is not the one its name stands for (one line)."""
 
 
 def teacher(config):
@@ -94,7 +97,7 @@ def teacher_episodes(config, env) -> dict[str, np.ndarray]:
 def cached_episodes(config, env, cache: str | os.PathLike | None) -> dict[str, np.ndarray]:
     """`teacher_episodes`, read from `<cache>/<hash of demo_key>.npz` when it holds them (loaded without pickle),
     else computed and saved there (atomically); with cache None, computed. A file there that is not what it should
-    be raises RunFileError in one line and is left as it is."""
+    be raises DemonstrationFileError in one line and is left as it is."""
     if cache is None:
         return teacher_episodes(config, env)
     key = json.dumps(demo_key(config), sort_keys=True)
@@ -105,11 +108,11 @@ def cached_episodes(config, env, cache: str | os.PathLike | None) -> dict[str, n
                 episodes, saved_key = {c: saved[c] for c in COLUMNS}, str(saved["key"])
             ok = saved_key == key and len({len(v) for v in episodes.values()}) == 1
         except (OSError, ValueError, KeyError, EOFError) as err:
-            raise RunFileError(f"{path}: not a demonstration file ({type(err).__name__}); delete it to have the "
-                               "demonstrations computed again") from None
+            raise DemonstrationFileError(f"{path}: not a demonstration file ({type(err).__name__}); delete it to "
+                                         "have the demonstrations computed again") from None
         if not ok:
-            raise RunFileError(f"{path}: its demonstrations are not the ones its name stands for; delete it to have "
-                               "them computed again")
+            raise DemonstrationFileError(f"{path}: its demonstrations are not the ones its name stands for; "
+                                         "delete it to have them computed again")
         return episodes
     episodes = teacher_episodes(config, env)
     path.parent.mkdir(parents=True, exist_ok=True)

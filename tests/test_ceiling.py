@@ -69,6 +69,11 @@ def cached(density, returns, budget=PlannerBudget(), env_config=DEFAULT_ENV_CONF
     return {ceiling.scene_key(density, env_config, budget): {str(s): {"return": r} for s, r in returns.items()}}
 
 
+def test_a_cached_row_has_every_field_a_summary_reads():
+    """Oracle: the fields of a row `evaluation.play` writes are exactly ROW_FIELDS."""
+    assert set(play(planner_policy(CHEAP), "low", [200], SHORT)[0]) == set(ceiling.ROW_FIELDS)
+
+
 def test_the_budget_check_by_hand():
     """low: 100 -> 101 on the two scenes both have (the third is only at the budget): +1%, passes; middle: 50 -> 45,
     -10%, fails; high: nothing played."""
@@ -118,7 +123,8 @@ def test_the_ceiling_table_says_how_many_scenes_and_how_far_above_the_references
     assert "| low | 0 of 50 |" in ceiling.format_ceiling(learners, refs, {"low": None}, {}, 50)
 
 
-@pytest.mark.parametrize("content", ['{"k": {"200": {"return": "high"}}}', '{"k": [1, 2]}', "{not json"])
+@pytest.mark.parametrize("content", ['{"k": {"200": {"return": "high"}}}', '{"k": [1, 2]}', "{not json",
+                                     '{"k": {"200": {"return": 1.0}}}'])
 def test_a_crafted_cache_is_one_line_and_left_as_it_is(tmp_path, content):
     path = tmp_path / "ceiling.json"
     path.write_text(content)

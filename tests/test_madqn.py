@@ -862,9 +862,7 @@ def test_the_planner_teaches_its_own_actions(tmp_path):
 
 @pytest.mark.parametrize("content", [b"not a zip", None])
 def test_a_crafted_demonstration_file_is_one_line_and_left_as_it_is(tmp_path, content):
-    """A file that does not load, or one whose key is not its name's: RunFileError in one line, the file kept."""
-    from platoon.runs import RunFileError
-
+    """A file that does not load, or one whose key is not its name's: one line naming it, the file kept."""
     cfg = TrainConfig(**{**TINY, "demo_episodes": 2, "env_config": {"duration": 4}})
     dqfd.demonstrations(cfg, tmp_path)
     path = next(tmp_path.glob("*.npz"))
@@ -872,7 +870,7 @@ def test_a_crafted_demonstration_file_is_one_line_and_left_as_it_is(tmp_path, co
         dqfd.demonstrations(dataclasses.replace(cfg, seed=1), tmp_path / "other")
         content = next((tmp_path / "other").glob("*.npz")).read_bytes()
     path.write_bytes(content)
-    with pytest.raises(RunFileError) as err:
+    with pytest.raises(dqfd.DemonstrationFileError) as err:
         dqfd.demonstrations(cfg, tmp_path)
     assert path.name in str(err.value) and "\n" not in str(err.value) and path.read_bytes() == content
 
