@@ -25,7 +25,8 @@ horizon on the screen's scenes): with the scripted platoon as the only base, a h
 base at low density (a short look-ahead trades the passes that pay later for speed now) and longer horizons only
 matched it, while at high density, where the scripted platoon is weak, it stayed below every AV on FASTER; with
 both bases it beat both at both densities. Searching all 4 AVs instead of the leader alone cost 3.4 times as
-much for a difference of about 1% of the return.
+much for a difference of about 1% of the return. The horizon was 10 until the budget check's first scenes at high
+density moved far more than 2% at twice that horizon; it is 20 since (`results/ceiling.json` keeps both).
 """
 from __future__ import annotations
 
@@ -52,7 +53,7 @@ def base_policy(name: str):
 class PlannerBudget:
     """How far and how the planner looks ahead."""
 
-    horizon: int = 10
+    horizon: int = 20
     """decisions simulated per candidate joint action (the candidate first, then a base policy)"""
     avs: int = 1
     """AVs that search their action, the leader first (the others keep the start's)"""

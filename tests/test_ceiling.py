@@ -147,7 +147,8 @@ def test_the_command_plays_the_check_and_a_presets_rows(monkeypatch, tmp_path, c
     groups = seen[0]
     assert len(groups) == 12
     check, rows = groups[:6], groups[6:]
-    assert {(d, b.horizon) for d, _, b, _ in check} == {(d, h) for d in ("low", "middle", "high") for h in (10, 20)}
+    h = PlannerBudget().horizon
+    assert {(d, b.horizon) for d, _, b, _ in check} == {(d, k) for d in ("low", "middle", "high") for k in (h, 2 * h)}
     assert all(s == tuple(range(200, 220)) for *_, s in check)
     assert all(s == tuple(range(300, 350)) for *_, s in rows)
     assert sorted(c.get("safety_supervisor", False) for _, c, _, _ in rows) == [False] * 3 + [True] * 3
