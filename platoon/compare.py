@@ -126,15 +126,15 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
     tests = learned_tests(runs, refs)
     rows, progress = verdicts(runs, reps, tests), progress_line(runs)
     cache = read_ceiling(ceiling)
-    ceiling = the_ceiling(runs, refs, scenes, unshielded_scenes, cache)
+    ceiling_table = the_ceiling(runs, refs, scenes, unshielded_scenes, cache)
     sections = {"table2.md": TABLE2_TEXT.format(training=format_table2(runs, "training", training_refs),
                                                 eval=format_table2(runs, "eval", training_refs)),
                 "metrics.md": METRICS_TEXT.format(held_out=scene_range(runs), metrics=format_metrics(runs, refs),
                                                   shields=format_shields(runs, refs, unshielded_refs),
-                                                  target=format_target(runs, refs), ceiling=ceiling,
+                                                  target=format_target(runs, refs), ceiling=ceiling_table,
                                                   check=format_budget_check(budget_check(cache))),
                 "verdict.md": progress + VERDICT_TEXT.format(learned=format_learned_tests(tests),
-                                                             verdicts=format_verdicts(rows), ceiling=ceiling)}
+                                                             verdicts=format_verdicts(rows), ceiling=ceiling_table)}
     figures.mkdir(parents=True, exist_ok=True)
     for name, text in sections.items():
         (figures / name).write_text(text + "\n")
