@@ -45,7 +45,6 @@ from platoon.planner import PlannerBudget, planner_policy
 from platoon.replay import Batch, ReplayBuffer
 from platoon.scripted import scripted_policy
 
-TEACHERS = ("scripted", "planner")  # who drives the demonstration episodes (`TrainConfig.demo_teacher`)
 # the modules whose code decides what a demonstration episode is: a change to any of them misses the cache
 EPISODE_MODULES = ("rewards", "observation", "vehicles", "scenes", "env", "scripted", "planner")
 COLUMNS = ("obs", "action", "reward", "next_obs", "terminated")  # one row per decision, every agent in it
