@@ -32,9 +32,9 @@ from platoon.evaluation import HELD_OUT_SEEDS, summarise_episodes
 from platoon.learned import best_constant
 from platoon.planner import PlannerBudget
 from platoon.runs import RunFileError, read_json, write_json
-from platoon.scenes import DEFAULT_ENV_CONFIG, DENSITIES
+from platoon.scenes import DEFAULT_ENV_CONFIG, DENSITIES, unshielded
 from platoon.stats import format_interval, t_interval
-from platoon.sweep import Job, Run, play_all, unshielded
+from platoon.sweep import Job, Run, play_all
 
 CACHE = Path("results") / "ceiling.json"  # every planner episode played, by scene and budget
 # an episode's row as `evaluation.play` writes it: the fields `summarise_episodes` reads

@@ -40,10 +40,10 @@ from platoon.evaluation import HELD_OUT_SEEDS
 from platoon.figures import best_run, plot_eval_curves, plot_metrics, render_key, render_overtaking
 from platoon.learned import references
 from platoon.madqn import ALGOS
-from platoon.scenes import DENSITIES
+from platoon.scenes import DENSITIES, unshielded
 from platoon.settings import PRESETS, merge
 from platoon.stats import format_interval
-from platoon.sweep import Run, complete, is_done, plan, unshielded
+from platoon.sweep import Run, complete, is_done, plan
 from platoon.tables import (ALGO_NAMES, final_evals, finished, format_learned_tests, format_metrics, format_shields,
                             format_table2, format_target, format_verdicts, learned_tests, scene_range,
                             training_references, verdicts)

@@ -197,7 +197,7 @@ class PlatoonOvertakingEnv(AbstractEnv):
             hdv.randomize_behavior()
             self.hdvs.append(hdv)
             self.road.vehicles.append(hdv)
-        self._decisions = 0
+        self._decisions, self._vetoed = 0, np.zeros(n_av, dtype=bool)
         self.mark_start()
         self._stats = {"steps": 0, "cohesive_steps": 0, "speed_sum": 0.0, "headway_violations": 0,
                        "collisions": 0, "cut_ins": 0, "beside_steps": 0, "vetoes": 0, "gap_keeping": 0}
@@ -217,10 +217,10 @@ class PlatoonOvertakingEnv(AbstractEnv):
     # ----- step ---------------------------------------------------------------------------------------------
     def step(self, action):
         action = check_action(action, self.config["controlled_vehicles"])
-        if self.config["safety_supervisor"]:
-            executed = supervise(self, action)  # info["action"] is what was executed
-            self._stats["vetoes"] += int((executed != action).sum())
-            action = executed
+        executed = supervise(self, action) if self.config["safety_supervisor"] else action
+        self._vetoed = executed != action  # (n_agents,) the AVs whose lane change became IDLE
+        self._stats["vetoes"] += int(self._vetoed.sum())
+        action = executed  # info["action"] is what was executed
         for av in self.controlled_vehicles:
             av.gap_kept = False
         self._decisions += 1
@@ -323,6 +323,9 @@ class PlatoonOvertakingEnv(AbstractEnv):
             # the safety layers: lane changes the supervisor replaced by IDLE, AV-steps on which gap keeping braked
             "vetoes": st["vetoes"],
             "gap_keeping": st["gap_keeping"],
+            # ... and which AVs they overrode on this decision (the learner's shield penalty reads these)
+            "agents_vetoed": tuple(bool(v) for v in self._vetoed),
+            "agents_gap_kept": tuple(bool(getattr(v, "gap_kept", False)) for v in self.controlled_vehicles),
             "action": action,
         }
 

@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from platoon import dqfd, runs, settings
+from platoon import dqfd, runs, settings, shield
 from platoon.env import ACTIONS, make_env
 from platoon.evaluation import (PERIODIC_EVAL_SEEDS, TRAIN_SEED_BASE, evaluate, greedy_policy, q_diagnostics,
                                 training_seeds)
@@ -98,6 +98,14 @@ class TrainConfig:
     choice; DQfD: prioritised replay with a bonus for demonstrations]."""
     demo_teacher: str = "scripted"
     """DQfD: who drives the demonstrations, "scripted" (the scripted platoon) or "planner" (the ceiling) [ours]."""
+    store_proposed: bool = False
+    """Shield (step 5c): store the action the agent proposed, not the one a safety layer executed [alshiekh2018]."""
+    veto_penalty: float = 0.0
+    """Shield: subtracted from an AV's stored reward when the supervisor vetoes its lane change [krasowski2022]."""
+    gap_keeping_penalty: float = 0.0
+    """Shield: subtracted from an AV's stored reward on a decision gap keeping lowers its acceleration [ours]."""
+    unshielded_episodes: int = 0
+    """Shield curriculum: the last this many training episodes are played with both safety layers off [ours]."""
 
     def __post_init__(self):
         settings.check_config(self, ALGOS)  # every field's type, finiteness and range; ValueError in one line
@@ -254,6 +262,7 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
     out = runs.writable_folder(out_dir) if out_dir is not None else None
     torch.manual_seed(config.seed)
     env = make_env(config.density, **config.env_config)
+    envs = shield.curriculum_envs(config, env)  # {layers on: env, off: its unshielded twin (step 5c)}
     n_agents, vehicles = env.config["controlled_vehicles"], env.config["vehicles_count"]
     q_net, target_net = q_network(config), q_network(config)  # q_net is what `untrained_network(config)` gives
     update_target(q_net, target_net)
@@ -283,16 +292,16 @@ def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None =
         bar = tqdm(total=config.episodes, initial=counters["episode"], disable=not progress, desc=config.algo,
                    unit="ep", file=sys.stderr)
         while counters["episode"] < config.episodes:  # line 2: for each episode
+            env = envs[shield.layers_on(config, counters["episode"])]
             obs, info = env.reset(seed=seeds[counters["episode"]])
             ret, local, losses, steps, seen = 0.0, np.zeros(n_agents), [], 0, []
             while True:  # line 4: for each step
                 seen.append(obs)
                 action = act(q_net, obs, config, counters["episode"], rng, noise)  # lines 6-7
                 next_obs, reward, terminated, truncated, info = env.step(action)  # line 8
-                # line 9: the n agents' transitions (the actions the env executed); a crash ends the episode for all,
-                # truncation is not terminal
-                replay.push(obs, np.asarray(info["action"]), np.asarray(info["agents_rewards"], dtype=np.float32),
-                            next_obs, np.full(n_agents, terminated))
+                # line 9: the n agents' transitions (the executed actions; step 5c: or the proposed, and a shield
+                # penalty); a crash ends the episode for all, truncation is not terminal
+                replay.push(obs, *shield.stored(action, info, config), next_obs, np.full(n_agents, terminated))
                 obs, ret, local = next_obs, ret + reward, local + info["agents_rewards"]
                 counters["step"], steps = counters["step"] + 1, steps + 1
                 if counters["step"] > config.warmup_steps and len(replay) >= config.batch_size:  # lines 10-20

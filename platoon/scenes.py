@@ -26,6 +26,7 @@ DEFAULT_ENV_CONFIG = {"hdv_target_speed": [15.0, 20.0], "av_gap_keeping": True, 
 # The paper-literal scene: its HDV speeds, no AV safety layer, the literal r_h (the preset "paper").
 PAPER_ENV_CONFIG = {"hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False, "reward": {"penalty_only": False}}
 SCENES = {"default": DEFAULT_ENV_CONFIG, "paper": PAPER_ENV_CONFIG}
+SAFETY_LAYERS_OFF = {"safety_supervisor": False, "av_gap_keeping": False}  # the unshielded scene's keys
 # What each key of this env accepts (`check_config`): (kind, low, high); ranges are [low, high], a pair is [lo, hi].
 INT, NUMBER, PAIR, BOOL = "a whole number", "a finite number", "a pair [low, high] of finite numbers", "true or false"
 CONFIG_RULES = {
@@ -80,3 +81,10 @@ def scene_config(preset: str | None = "default", **config) -> dict:
         else:
             scene[key] = value
     return scene
+
+
+def unshielded(env_config: dict) -> dict | None:
+    """A scene's env_config with both safety layers off, or None where neither is on (nothing to take off)."""
+    if not any(env_config.get(k) for k in SAFETY_LAYERS_OFF):
+        return None
+    return {**env_config, **SAFETY_LAYERS_OFF}

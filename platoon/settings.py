@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 
 from platoon.evaluation import DEMO_SEED_OFFSET, training_seeds
-from platoon.scenes import DEFAULT_ENV_CONFIG, DENSITIES, PAPER_ENV_CONFIG
+from platoon.scenes import DEFAULT_ENV_CONFIG, DENSITIES, PAPER_ENV_CONFIG, unshielded
 
 SEED_STRIDE = 10_000  # env seeds between two training seeds' first episodes (`evaluation.training_seeds`)
 MAX_SEED = 2**31  # training and env seeds are below it
@@ -18,19 +18,21 @@ MAX_BUFFER = 10_000_000  # agent transitions; a 10^4-episode run of 4 AVs makes 
 
 
 def as_type(name: str, value, kind: str):
-    """`value` as a field's type ("int", "float", "str", "dict", "tuple[int, ...]"), or ValueError naming the
+    """`value` as a field's type ("int", "float", "str", "bool", "dict", "tuple[int, ...]"), or ValueError naming the
     field and what is valid: a bool is no number, an int-valued float (1e3) is an int, a float must be finite."""
     number = isinstance(value, (int, float)) and not isinstance(value, bool)
     if kind == "int" and number and math.isfinite(value) and value == int(value):
         return int(value)
     if kind == "float" and number and math.isfinite(value):
         return float(value)
-    if kind == "str" and isinstance(value, str) or kind == "dict" and isinstance(value, dict):
+    if kind == "str" and isinstance(value, str) or kind == "dict" and isinstance(value, dict) or \
+            kind == "bool" and isinstance(value, bool):
         return value
     if kind.startswith("tuple") and isinstance(value, (list, tuple)):
         return tuple(as_type(f"{name}[{i}]", v, "int") for i, v in enumerate(value))
-    valid = {"int": "a whole number", "float": "a finite number", "str": "a string", "dict": "a JSON object of "
-             "platoon.env keys such as {\"duration\": 20}"}.get(kind, "a list of whole numbers such as [100, 101]")
+    valid = {"int": "a whole number", "float": "a finite number", "str": "a string", "bool": "true or false",
+             "dict": "a JSON object of platoon.env keys such as {\"duration\": 20}"}.get(
+        kind, "a list of whole numbers such as [100, 101]")
     raise ValueError(f"{name} must be {valid}, got {value!r}")
 
 
@@ -43,7 +45,8 @@ def check_config(c, algos: tuple[str, ...]) -> None:
         setattr(c, f.name, as_type(f.name, getattr(c, f.name), f.type))
     positive = ("episodes", "lr", "batch_size", "target_period", "eps_decay_episodes", "reward_scale", "grad_clip",
                 "checkpoint_every", "torch_threads")
-    at_least_0 = ("warmup_steps", "sigma0", "eval_every", "demo_pretrain_steps", "demo_margin")
+    at_least_0 = ("warmup_steps", "sigma0", "eval_every", "demo_pretrain_steps", "demo_margin", "veto_penalty",
+                  "gap_keeping_penalty", "unshielded_episodes")
     checks = [  # (ok, what is wrong), in order
         (c.algo in algos, f"algo must be one of {algos}, got {c.algo!r}"),
         (c.density in DENSITIES, f"density must be one of {list(DENSITIES)}, got {c.density!r}"),
@@ -67,6 +70,15 @@ def check_config(c, algos: tuple[str, ...]) -> None:
         (0 < c.demo_fraction < 1, f"demo_fraction must be in (0, 1), got {c.demo_fraction}"),
         (c.demo_teacher in ("scripted", "planner"),
          f"demo_teacher must be scripted or planner, got {c.demo_teacher!r}"),
+        (c.unshielded_episodes <= c.episodes,
+         f"unshielded_episodes must be at most episodes ({c.episodes}), got {c.unshielded_episodes}"),
+        (c.unshielded_episodes == 0 or unshielded(c.env_config) is not None,
+         "unshielded_episodes takes the safety layers off, but env_config has none on (safety_supervisor, "
+         "av_gap_keeping)"),
+        (not (c.store_proposed or c.veto_penalty) or c.env_config.get("safety_supervisor") is True,
+         "store_proposed and veto_penalty act on the supervisor's vetoes: they need env_config safety_supervisor true"),
+        (not c.gap_keeping_penalty or c.env_config.get("av_gap_keeping") is True,
+         "gap_keeping_penalty acts on gap keeping: it needs env_config av_gap_keeping true"),
         (len(c.eval_seeds) > 0, "eval_seeds must be a non-empty list of env seeds, e.g. [100, 101]"),
         (all(0 <= s < MAX_SEED for s in c.eval_seeds), f"eval_seeds must be env seeds in [0, {MAX_SEED})"),
         (not any(s in training_seeds(c.seed, c.episodes) for s in c.eval_seeds),

@@ -45,6 +45,7 @@ from platoon.evaluation import (EPISODE_FIELDS, EVAL_METRICS, HELD_OUT_SEEDS, ev
 from platoon.madqn import TrainConfig, load_network, train, untrained_network
 from platoon.planner import PlannerBudget, planner_policy
 from platoon.runs import RunLock, read_json, write_atomically, write_json
+from platoon.scenes import unshielded
 from platoon.settings import REMOVED, merge, removed_variants, with_defaults
 
 RUN_FILES = ("config.json", "episodes.csv", "evals.csv", "final_eval.json", "network.pt", "untrained_eval.json",
@@ -209,16 +210,6 @@ def play_all(jobs: list[Job], workers: int | None = None, progress: bool = True)
         yield from tqdm(pool.map(_play, jobs), total=len(jobs), desc="evaluate", unit="job", disable=not progress)
     finally:  # a caller that stops early (an error) does not wait for the jobs not yet started
         pool.shutdown(cancel_futures=True)
-
-
-SAFETY_LAYERS_OFF = {"safety_supervisor": False, "av_gap_keeping": False}  # the unshielded scene's keys
-
-
-def unshielded(env_config: dict) -> dict | None:
-    """A scene's env_config with both safety layers off, or None where neither is on (nothing to take off)."""
-    if not any(env_config.get(k) for k in SAFETY_LAYERS_OFF):
-        return None
-    return {**env_config, **SAFETY_LAYERS_OFF}
 
 
 def stale(metrics: dict | None) -> bool:

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from platoon import compare, evaluation, figures, learned, stats, sweep, tables
+from platoon import compare, evaluation, figures, learned, scenes, stats, sweep, tables
 from platoon.scenes import DEFAULT_ENV_CONFIG
 from platoon.settings import PRESETS
 
@@ -272,11 +272,11 @@ def test_the_report_puts_the_planner_beside_every_learner(tiny):
     runs, out = tiny
     env_config, path, seeds = runs[0].config.env_config, out / "ceiling.json", (200, 201)
     ceiling.play_ceiling([("low", env_config, PlannerBudget(), seeds),
-                          ("low", sweep.unshielded(env_config), PlannerBudget(), seeds)], path, progress=False)
+                          ("low", scenes.unshielded(env_config), PlannerBudget(), seeds)], path, progress=False)
     compare.report(runs, out / "ceiling", gifs=False, reps=50, progress=False, ceiling=path)
     saved = json.loads(path.read_text())
     on, off = (np.mean([saved[ceiling.scene_key("low", c, PlannerBudget())][str(s)]["return"] for s in seeds])
-               for c in (env_config, sweep.unshielded(env_config)))
+               for c in (env_config, scenes.unshielded(env_config)))
     refs = json.loads((out / "results" / "references.json").read_text())["low"]["policies"]
     best = max((p for p in refs if p.startswith("constant:")), key=lambda p: refs[p]["mean_return"])
     c = np.mean(refs[best]["returns"][:2])  # scenes 200 and 201 are the first two

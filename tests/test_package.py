@@ -31,9 +31,9 @@ LATER = {
 # ones before it, so no two modules import each other. Steps 1-7 in order; a step's benchmark right after it;
 # provenance (what a figure was drawn from) first, so that every notebook can record its figures' inputs.
 ORDER = ["provenance", "noisy", "bench_noise", "rewards", "observation", "vehicles", "scenes", "env", "scripted",
-         "planner", "bench_env", "pettingzoo_env", "replay", "evaluation", "dqfd", "settings", "runs", "madqn",
-         "diagnostics", "sb3_learner", "stats", "sweep", "learned", "study_cells", "study", "exploration", "tables",
-         "figures", "ceiling", "compare", "cli", "bench", "__main__"]
+         "planner", "bench_env", "pettingzoo_env", "replay", "evaluation", "dqfd", "shield", "settings", "runs",
+         "madqn", "diagnostics", "sb3_learner", "stats", "sweep", "learned", "study_cells", "study", "exploration",
+         "tables", "figures", "ceiling", "compare", "cli", "bench", "__main__"]
 
 
 def platoon_imports(path: Path) -> set[str]:

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from platoon import (compare, evaluation, exploration, figures, learned, madqn, settings, stats, study, study_cells,
-                     sweep)
+from platoon import (compare, evaluation, exploration, figures, learned, madqn, scenes, settings, stats, study,
+                     study_cells, sweep)
 from platoon.evaluation import evaluate, greedy_policy
 from platoon.madqn import TrainConfig, load_network
 from platoon.scenes import DEFAULT_ENV_CONFIG
@@ -563,7 +563,7 @@ def test_complete_with_shields_adds_the_unshielded_twin_of_every_evaluation(tmp_
     assert final["unshielded"]["mean_vetoes"] == 0 and "unshielded" in sweep.untrained_eval(runs[0])
     assert "unshielded" in sweep.pretrained_eval(runs[0]) and "unshielded" not in sweep.final_eval(runs[1])
     assert sweep.complete(runs, workers=1, progress=False, shields=True) == 0
-    assert sweep.unshielded({"duration": 4}) is None and sweep.unshielded({"av_gap_keeping": True}) == \
+    assert scenes.unshielded({"duration": 4}) is None and scenes.unshielded({"av_gap_keeping": True}) == \
         {"av_gap_keeping": False, "safety_supervisor": False}
 
 
