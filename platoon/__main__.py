@@ -12,6 +12,7 @@ Each command is the `main(argv)` of the module that owns it, so every module sta
     study           step 6: train every study cell x seed in parallel (resumable), summarise (platoon.study)
     diagnose        step 6: a trained network's Q-values in canonical scenes, its action gaps (platoon.diagnostics)
     explore         the exploration screen: sigma0 and the epsilon schedule, tuned equally (platoon.exploration)
+    safety-screen   step 6: the shield-aware options, then exploration down to none (platoon.safety_screen)
     compare         step 7: NoisyNet-MADQN vs MADQN at three densities, then its report (platoon.compare)
     ceiling         step 7: the look-ahead planner's episodes for the report's ceiling rows (platoon.ceiling)
 """
@@ -28,8 +29,9 @@ COMMANDS = {
     "study": ("platoon.cli", "main_study"),
     "diagnose": ("platoon.cli", "main_diagnose"),
     "compare": ("platoon.cli", "main_compare"),
-    "explore": ("platoon.cli", "main_explore"),
-    "ceiling": ("platoon.cli", "main_ceiling"),
+    "explore": ("platoon.cli_screens", "main_explore"),
+    "safety-screen": ("platoon.cli_screens", "main_safety"),
+    "ceiling": ("platoon.cli_screens", "main_ceiling"),
 }
 
 

@@ -20,6 +20,7 @@ from platoon.evaluation import EVAL_METRICS, LABELS, greedy_policy
 from platoon.exploration import EXPLORATION, EXTENSION, SCREEN_DENSITIES, SCREEN_SETTINGS
 from platoon.learned import best_constant
 from platoon.madqn import ALGOS, load_network
+from platoon.safety_screen import SHIELD, frontier
 from platoon.scenes import DENSITIES
 from platoon.stats import t_interval
 from platoon.study import CLAUSES, LearnerTarget, pareto
@@ -256,5 +257,36 @@ def plot_exploration(choice: dict[tuple[str, str], dict], diffs: dict[tuple[str,
     fig.suptitle("The exploration screen (training seeds as dots; mean and Student-t 95% interval in black; "
                  "the rule's choice in bold); it only chooses", fontsize=10)
     fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_safety_screen(result: dict, path: str | os.PathLike) -> None:
+    """The safety screen as a figure, one panel per density: each finished cell at (its unshielded collision rate,
+    learner - the best constant platoon with the layers on), means over its seeds with Student-t 95% intervals
+    on both axes; colour: the algorithm, marker: the shield option; the frontier's safest cell circled."""
+    colours, markers = dict(zip(ALGOS, ("tab:blue", "tab:orange"))), dict(zip(SHIELD, "osD"))
+    safest = {d: row["cell"] for d, row in frontier(result).items()}
+    fig, axes = plt.subplots(1, len(DENSITIES), figsize=(4.6 * len(DENSITIES), 4.0), squeeze=False)
+    for ax, density in zip(axes[0], DENSITIES):
+        for name, per_seed in result["metrics"].items():
+            d, algo, shield, value = name.split("/")
+            if d != density:
+                continue
+            (x, *xs), (y, *ys) = (t_interval([m[k] for m in per_seed.values()]) for k in ("collision", "vs_constant"))
+            err = lambda mean, bounds: None if np.isnan(bounds[0]) else [[mean - bounds[0]], [bounds[1] - mean]]  # noqa
+            ax.errorbar(x, y, xerr=err(x, xs), yerr=err(y, ys), fmt=markers[shield], color=colours[algo], ms=6,
+                        capsize=2, alpha=0.8, label=f"{ALGO_NAMES[algo]}, {shield}, {value}")
+            if name == safest.get(density):
+                ax.scatter([x], [y], s=260, facecolors="none", edgecolors="black")
+        ax.axhline(0, color="grey", lw=0.8)
+        ax.set(title=f"{density} density", xlabel="unshielded collision rate", xlim=(-0.03, 1.03))
+    axes[0][0].set_ylabel("learner - best constant platoon (layers on)")
+    handles, labels = axes[0][-1].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=7, frameon=False)
+    fig.suptitle("The safety screen (means over training seeds, Student-t 95% intervals; the safest cell circled); "
+                 "it only chooses", fontsize=10)
+    fig.tight_layout(rect=(0, 0.16 if handles else 0, 1, 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)

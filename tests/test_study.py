@@ -701,7 +701,7 @@ def test_exploration_choice_rule_by_hand(tmp_path, monkeypatch):
 @pytest.mark.parametrize("option", [["--densities", "low"], ["--algos", "madqn"], ["--episodes", "10"],
                                     ["--set", "lr=0.01"]])
 def test_explore_refuses_options_that_would_change_its_fixed_grid(tmp_path, capsys, option):
-    from platoon.cli import main_explore
+    from platoon.cli_screens import main_explore
 
     with pytest.raises(SystemExit) as err:
         main_explore([*option, "--report", "--out", str(tmp_path / "out"), "--figures", str(tmp_path / "f")])
@@ -790,7 +790,7 @@ def test_the_screen_grows_the_grids_of_an_edge_choice_and_reports_every_seed(tmp
     half = stats.t.ppf(0.975, n - 1) * sd / np.sqrt(n)
     assert f"| default | low | noisynet | sigma0-0.1 | 2 | 0: +9.0, 1: +11.0 | +{mean:.1f} [{mean - half:+.1f}, " \
            f"{mean + half:+.1f}] |" in summary
-    from platoon.cli import main_explore
+    from platoon.cli_screens import main_explore
 
     assert main_explore(["--report", "--seeds", "0-1", "--out", str(out), "--figures", str(tmp_path / "f")]) == 0
     assert (out / "summary.md").read_text() == summary + "\n"

@@ -1,0 +1,121 @@
+"""Step 6, the safety screen (platoon.safety_screen): its grid, its rule checked by hand on made-up scores, the
+per-seed metrics read from run files against hand computation, the noise control against scipy, and its
+command's report."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats as scipy_stats
+
+from platoon import safety_screen as screen
+from platoon.madqn import TrainConfig
+from platoon.scenes import DENSITIES
+
+ROOT = Path(__file__).resolve().parents[1]
+SEEDS = range(3)
+
+
+def scores(**per_option):
+    """{option: (collision, vs_constant, vs_teacher)} -> metrics of one cell per option, the same on every seed."""
+    return {o: {s: dict(zip(screen.METRICS, v)) for s in SEEDS} for o, v in per_option.items()}
+
+
+def test_the_grid_is_equal_for_both_algorithms_and_spells_out_what_it_tries():
+    first = screen.cells()
+    assert len(first) == len(DENSITIES) * 2 * len(screen.SHIELD)
+    for name, values in first.items():
+        density, algo, shield, value = name.split("/")
+        config = TrainConfig.from_dict(values)  # every cell is a valid config
+        assert (config.density, config.algo, config.episodes) == (density, algo, 200)
+        assert {k: getattr(config, k) for k in screen.OFF} == screen.SHIELD[shield]
+        assert value == screen.CURRENT[algo]
+    assert [len(v) for v in screen.EXPLORATION.values()] == [3, 3]
+    assert TrainConfig.from_dict(first["low/noisynet/layers/sigma0-0.05"]).sigma0 == 0.05
+    assert TrainConfig.from_dict(screen.cells(values={"noisynet": ["sigma0-0"], "madqn": ["eps-0"]})[
+        "high/noisynet/layers/sigma0-0"]).sigma0 == 0.0
+    curriculum = TrainConfig.from_dict(first["middle/madqn/teach-curriculum/eps-0.1"])
+    assert curriculum.unshielded_episodes == 50 and curriculum.store_proposed and curriculum.veto_penalty == 10.0
+
+
+def test_the_rule_takes_the_safe_options_first_then_the_return():
+    """By hand: the lowest collision rate is B's 0.20; C (0.24) is within 0.05 of it, A (0.50) is not. Of B and C,
+    C has the higher return against the best constant (5 > 3), so C, although A's return (9) is the highest."""
+    metrics = scores(A=(0.50, 9.0, -1.0), B=(0.20, 3.0, -7.0), C=(0.24, 5.0, -5.0))
+    choice = screen.choose({o: [o] for o in "ABC"}, metrics, SEEDS)
+    assert choice["eligible"] == ["B", "C"] and choice["chosen"] == "C"
+    assert choice["scores"]["C"] == pytest.approx({"collision": 0.24, "vs_constant": 5.0, "vs_teacher": -5.0})
+    # a tie in return among the eligible goes to the earlier option, today's first
+    tied = screen.choose({o: [o] for o in "ABC"}, scores(A=(0.1, 2.0, 0), B=(0.12, 2.0, 0), C=(0.3, 8.0, 0)), SEEDS)
+    assert tied["chosen"] == "A" and tied["eligible"] == ["A", "B"]
+    # an option pools its cells and seeds: the mean over all of them
+    pooled = {"x1": {0: dict(collision=0.0, vs_constant=1.0, vs_teacher=0.0)},
+              "x2": {0: dict(collision=1.0, vs_constant=3.0, vs_teacher=0.0)}}
+    assert screen.choose({"X": ["x1", "x2"]}, pooled, [0])["scores"]["X"]["vs_constant"] == 2.0
+    missing = {**metrics, "B": {0: metrics["B"][0]}}
+    assert screen.choose({o: [o] for o in "ABC"}, missing, SEEDS)["chosen"] is None
+
+
+def test_the_metrics_are_read_from_the_runs_and_the_references_by_hand(tmp_path):
+    """One run's final_eval.json (made up): mean return 150, unshielded collision rate 0.3; the references' best
+    constant scores 130 (FASTER over IDLE's 120), the scripted platoon 160: +20 and -10. A run without its
+    unshielded evaluation is not counted yet."""
+    refs = {"low": {"scripted": {"mean_return": 160.0}, "constant:IDLE": {"mean_return": 120.0},
+                    "constant:FASTER": {"mean_return": 130.0}, "random": {"mean_return": 500.0}}}
+    name = "low/noisynet/layers/sigma0-0.05"
+    for seed, final in ((0, {"mean_return": 150.0, "unshielded": {"collision_rate": 0.3}}), (1, {"mean_return": 1.0})):
+        folder = tmp_path / name / f"seed{seed}"
+        folder.mkdir(parents=True)
+        (folder / "final_eval.json").write_text(json.dumps(final))
+    metrics = screen.seed_metrics(tmp_path, [name], refs)
+    assert metrics == {name: {0: {"collision": 0.3, "vs_constant": 20.0, "vs_teacher": -10.0}}}
+
+
+def test_the_noise_control_is_a_t_interval_over_seeds_of_the_density_means():
+    """σ0 = 0 minus the chosen σ0 per seed, averaged over the densities, and scipy's t interval of those."""
+    rng = np.random.default_rng(0)
+    metrics, by_hand = {}, []
+    for seed in SEEDS:
+        gaps = []
+        for d in DENSITIES:
+            zero, chosen = rng.normal(0, 5), rng.normal(2, 5)
+            for value, v in (("sigma0-0", zero), ("sigma0-0.05", chosen), ("sigma0-0.02", -50.0)):
+                metrics.setdefault(screen.cell_name(d, "noisynet", "teach", value), {})[seed] = {
+                    "collision": 0.0, "vs_constant": v, "vs_teacher": 0.0}
+            gaps.append(zero - chosen)
+        by_hand.append(np.mean(gaps))
+    control = screen.noise_control(metrics, "teach", "sigma0-0.05", SEEDS)
+    low, high = scipy_stats.t.interval(0.95, len(by_hand) - 1, loc=np.mean(by_hand), scale=scipy_stats.sem(by_hand))
+    assert control["per_seed"] == pytest.approx(by_hand) and control["interval"] == pytest.approx((low, high))
+    assert control["third_learner"] == (low <= 0 <= high) and control["against"] == "sigma0-0.05"
+    # σ0 = 0 chosen: it is held against the better of the noisy values (0.05 here, 0.02 scores -50)
+    assert screen.noise_control(metrics, "teach", "sigma0-0", SEEDS)["against"] == "sigma0-0.05"
+    assert screen.noise_control(metrics, "layers", "sigma0-0.05", SEEDS) is None  # nothing run on that shield
+
+
+def test_the_report_reads_what_has_finished_and_refuses_an_empty_screen(tmp_path, capsys):
+    """`--report` trains nothing. On an empty screen it is one line and writes nothing; with one finished run (its
+    final_eval.json made up) and the reference platoons of the scenes cached (copied from the record of the default
+    setting, the same scenes 200-219), its summary holds that run and every option "not run yet", and the figure."""
+    from platoon.cli_screens import main_safety
+    from platoon.runs import RunFileError
+
+    out = tmp_path / "screen"
+    out.mkdir()
+    shutil.copy(ROOT / "results" / "compare-default-before-screen" / "references.json", out / "references.json")
+    with pytest.raises(RunFileError, match="no finished runs"):
+        main_safety(["--report", "--out", str(out), "--figures", str(tmp_path / "f")])
+    assert not (out / "summary.md").exists() and not (tmp_path / "f").exists()
+    run = out / "high" / "madqn" / "teach" / "eps-0.1" / "seed2"
+    run.mkdir(parents=True)
+    (run / "final_eval.json").write_text(json.dumps({"mean_return": 100.0, "unshielded": {"collision_rate": 0.4}}))
+    assert main_safety(["--report", "--out", str(out), "--figures", str(tmp_path / "f")]) == 0
+    summary = (out / "summary.md").read_text()
+    assert "not run yet" in summary and "only chooses" in summary
+    assert "| high/madqn/teach/eps-0.1 | 1 | 0.400 |" in summary
+    assert "stage 1 chose nothing yet" in capsys.readouterr().out
+    assert (tmp_path / "f" / "safety_screen.png").stat().st_size > 10_000
+    with pytest.raises(SystemExit):
+        main_safety(["--report", "--episodes", "3", "--out", str(out)])
+    assert "the screen's grid is fixed" in capsys.readouterr().err
