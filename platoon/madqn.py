@@ -66,7 +66,8 @@ class TrainConfig:
     target_period: int = 500
     """N⁻: env steps between hard copies ζ⁻ <- ζ [ours]."""
     sigma0: float = 0.05
-    """σ0 of the factorised noisy layers, as step 6's exploration screen chose [ours]; 0.5 before [fortunato2018]."""
+    """σ0 of the factorised noisy layers, as step 6's exploration screen chose [ours]; 0.5 before [fortunato2018];
+    0: the noise-free control, σ held at 0 [ours]."""
     eps_start: float = 1.0
     """MADQN: ε at episode 0 [ours]."""
     eps_end: float = 0.1
@@ -154,8 +155,12 @@ class QNetwork(nn.Module):
 
 
 def q_network(config: TrainConfig) -> QNetwork:
-    """The Q-network of Fig. 3 for a run's settings (V from its env_config), freshly initialised."""
-    return QNetwork(config.env_config.get("vehicles_count", 5), noisy=config.algo == "noisynet", sigma0=config.sigma0)
+    """The Q-network of Fig. 3 for a run's settings (V from its env_config), freshly initialised. With σ0 = 0, the
+    noise-free control, σ stays 0: a learned σ would grow back, its gradient ε ⊙ ∂L/∂w is not 0 (Eq. 6-7)."""
+    net = QNetwork(config.env_config.get("vehicles_count", 5), noisy=config.algo == "noisynet", sigma0=config.sigma0)
+    for name, parameter in net.named_parameters():
+        parameter.requires_grad_(not (name.endswith("_sigma") and config.sigma0 == 0))
+    return net
 
 
 def untrained_network(config: TrainConfig) -> QNetwork:

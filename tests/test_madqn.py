@@ -916,3 +916,19 @@ def test_the_replay_stores_the_actions_the_env_executed(tmp_path):
         next_obs, *_ = env.step(stored)
         np.testing.assert_array_equal(next_obs, replay["next_obs"][4 * t: 4 * t + 4])
     assert steps > 5
+
+
+def test_sigma0_zero_is_the_noise_free_control():
+    """σ0 = 0: every σ is 0 at the start and still exactly 0 after training (a learned σ would move: its gradient
+    is ε ⊙ ∂L/∂w), so the training-mode network is its mean network; with σ0 = 0.05 the same run moves σ."""
+    config = TrainConfig(**{**TINY, "demo_episodes": 0, "eval_every": 0, "sigma0": 0.0})
+    net = train(config, progress=False)["q_net"]
+    sigmas = [p for name, p in net.named_parameters() if name.endswith("_sigma")]
+    assert len(sigmas) == 10 and all(float(p.abs().max()) == 0.0 for p in sigmas)
+    obs = torch.rand(6, 5, 5)
+    reset_noise(net, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        assert torch.equal(net.train()(obs), net.eval()(obs))
+    noisy = train(dataclasses.replace(config, sigma0=0.05), progress=False)["q_net"]
+    start = madqn.untrained_network(dataclasses.replace(config, sigma0=0.05))
+    assert not torch.equal(noisy.hidden.weight_sigma, start.hidden.weight_sigma)
