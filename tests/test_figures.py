@@ -80,3 +80,18 @@ def test_the_exploration_figure_was_drawn_from_every_finished_screen_run(monkeyp
     finished = sorted(f"{'/'.join(cell)}/seed{k}" for cell, per_seed in diffs.items() for k in per_seed)
     read = sorted(json.loads((ROOT / "results" / "exploration" / "summary.runs.json").read_text())["finished_runs"])
     assert read == finished, "run python -m platoon explore --report to redraw figures/exploration.png"
+
+
+def test_the_safety_screen_figure_was_drawn_from_every_finished_screen_run():
+    """`results/safety-screen/summary.runs.json` lists the runs `safety-screen --report` read for its summary and
+    figures/safety_screen.png: every run of the screen with its unshielded evaluation on disk (none before the
+    first has finished: then neither file is committed)."""
+    from platoon import safety_screen
+
+    out = ROOT / safety_screen.OUT
+    finished = sorted(f.parent.relative_to(out).as_posix() for f in out.glob("*/*/*/*/seed*/final_eval.json")
+                      if "unshielded" in json.loads(f.read_text()))
+    stamp = out / "summary.runs.json"
+    read = sorted(json.loads(stamp.read_text())["finished_runs"]) if stamp.exists() else []
+    assert read == finished, "run python -m platoon safety-screen --report to redraw figures/safety_screen.png"
+    assert (FIGURES / "safety_screen.png").exists() == bool(finished)
