@@ -119,3 +119,42 @@ def test_the_report_reads_what_has_finished_and_refuses_an_empty_screen(tmp_path
     with pytest.raises(SystemExit):
         main_safety(["--report", "--episodes", "3", "--out", str(out)])
     assert "the screen's grid is fixed" in capsys.readouterr().err
+
+
+def test_the_whole_screen_on_made_up_runs_chooses_then_asks_for_stage_2(tmp_path):
+    """Made-up final_eval.json files for every run (the reference platoons cached from the default setting's record
+    of the same scenes): stage 1 is chosen from them, stage 2's 12 cells are asked for on the choice, and once those
+    are on disk too each algorithm's exploration is chosen and the noise control computed; the summary and the
+    figure are drawn at each point. The safest shield here is teach-curriculum (collision 0.1 against 0.5 and 0.3)."""
+    from platoon import figures
+
+    shutil.copy(ROOT / "results" / "compare-default-before-screen" / "references.json", tmp_path / "references.json")
+    collision = {"layers": 0.5, "teach": 0.3, "teach-curriculum": 0.1}
+    gain = {"sigma0-0.05": 0.0, "sigma0-0.02": 4.0, "sigma0-0": 1.0, "eps-0.1": 0.0, "eps-0.05": -3.0, "eps-0": -6.0}
+
+    def write(names):
+        for name in names:
+            _, _, shield, value = name.split("/")
+            for seed in screen.SEEDS:
+                folder = tmp_path / name / f"seed{seed}"
+                folder.mkdir(parents=True)
+                final = {"mean_return": 150.0 + gain[value] + seed, "unshielded": {"collision_rate": collision[shield]}}
+                (folder / "final_eval.json").write_text(json.dumps(final))
+
+    write(screen.cells())
+    result = screen.screen(tmp_path, progress=False)
+    assert result["shield"]["chosen"] == "teach-curriculum" and result["shield"]["eligible"] == ["teach-curriculum"]
+    assert sorted(result["to_train"]) == sorted(f"{d}/{a}/teach-curriculum/{v}" for d in DENSITIES
+                                                for a in screen.ALGOS for v in list(screen.EXPLORATION[a])[1:])
+    assert all(c["chosen"] is None for c in result["exploration"].values()) and result["noise"] is None
+    assert "not run yet" in screen.format_screen(result)
+    write(result["to_train"])
+    result = screen.screen(tmp_path, progress=False)
+    assert {a: c["chosen"] for a, c in result["exploration"].items()} == {"noisynet": "sigma0-0.02", "madqn": "eps-0.1"}
+    noise = result["noise"]
+    assert noise["against"] == "sigma0-0.02" and noise["per_seed"] == pytest.approx([-3.0] * len(screen.SEEDS))
+    assert not noise["third_learner"]  # -3 on every seed: the interval is a point, it excludes 0
+    text = screen.format_screen(result)
+    assert "excludes 0" in text and "| high/madqn/teach-curriculum/eps-0 | 5 | 0.100 |" in text
+    figures.plot_safety_screen(result, tmp_path / "screen.png")
+    assert (tmp_path / "screen.png").stat().st_size > 10_000
