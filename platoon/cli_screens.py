@@ -79,14 +79,13 @@ def main_safety(argv: list[str] | None = None) -> int:
         runs = sweep.plan(safety_screen.cells(), seeds, out, scenes=safety_screen.SCENES)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))
-    if not args.report:
+    if not args.report:  # each run evaluates itself unshielded too; `complete` catches up runs trained before that
+        sweep.complete(runs, args.workers, progress=False, shields=True)
         sweep.sweep(runs, args.workers, args.backend, args.address)
-        sweep.complete(runs, args.workers, progress=False, shields=True)  # every run unshielded too
     result = safety_screen.screen(out, seeds, args.workers)
     if result["to_train"] and not args.report:  # stage 1 has chosen: stage 2 on its choice
-        second = sweep.plan(result["to_train"], seeds, out, scenes=safety_screen.SCENES)
-        sweep.sweep(second, args.workers, args.backend, args.address)
-        sweep.complete(second, args.workers, progress=False, shields=True)
+        sweep.sweep(sweep.plan(result["to_train"], seeds, out, scenes=safety_screen.SCENES), args.workers,
+                    args.backend, args.address)
         result = safety_screen.screen(out, seeds, args.workers)
     finished = [f"{name}/seed{k}" for name, per_seed in result["metrics"].items() for k in per_seed]
     stamp = Path(out) / "summary.runs.json"

@@ -141,7 +141,8 @@ def pretrained_eval(run: Run) -> dict | None:
 
 def run_one(run: Run) -> dict:
     """Train (or resume) one run, evaluate it, its untrained network and (with demonstrations) its pre-trained one
-    on `run.scenes`, write its files (the only writer of its folder: `RunLock`); -> its final_eval dict."""
+    on `run.scenes`, each also unshielded (both safety layers off, key "unshielded") where the scene has a layer on,
+    write its files (the only writer of its folder: `RunLock`); -> its final_eval dict."""
     with RunLock(run.folder):
         return _train_and_evaluate(run)
 
@@ -150,8 +151,13 @@ def _train_and_evaluate(run: Run) -> dict:
     torch.set_num_threads(run.config.torch_threads)
     start = time.perf_counter()
     result = train(run.config, run.folder, progress=False, demo_cache=run.demo_cache)
-    held_out = lambda q_net: evaluate(greedy_policy(q_net), run.config.density, run.scenes,  # noqa: E731
-                                      run.config.env_config) | {"eval_seeds": list(run.scenes)}
+    twin = unshielded(run.config.env_config)
+
+    def held_out(q_net) -> dict:  # the run's scenes, and (where a layer is on) the same with both layers off
+        metrics = evaluate(greedy_policy(q_net), run.config.density, run.scenes, run.config.env_config)
+        off = {} if twin is None else {"unshielded": evaluate(greedy_policy(q_net), run.config.density, run.scenes,
+                                                              twin)}
+        return metrics | {"eval_seeds": list(run.scenes)} | off
     metrics = held_out(result["q_net"]) | {
         "cell": run.cell, "seed": run.seed, "training_crashes": sum(row["crashed"] for row in result["episodes"]),
         "train_wall_s": result["episodes"][-1]["wall_s"], "this_call_s": round(time.perf_counter() - start, 1)}

@@ -26,6 +26,18 @@ TINY_ARGS = ["--episodes", str(TINY["episodes"]), "--set",  # TINY, spelled as t
              *(f"{key}={json.dumps(value)}" for key, value in TINY.items() if key != "episodes")]
 
 
+def without_twin(metrics: dict) -> dict:
+    """An evaluation file's content as sweeps wrote it before each run evaluated itself unshielded too."""
+    return {k: v for k, v in metrics.items() if k != "unshielded"}
+
+
+def strip_twins(run) -> None:
+    """A finished run's evaluation files as sweeps left them before each run evaluated itself unshielded too."""
+    for name in ("final_eval.json", "untrained_eval.json", "pretrained_eval.json"):
+        if (run.folder / name).exists():
+            (run.folder / name).write_text(json.dumps(without_twin(json.loads((run.folder / name).read_text()))))
+
+
 def same(a, b) -> bool:
     """Equality in which nan equals nan (an own-lane overtake rate with no own-lane HDV is nan)."""
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
@@ -478,13 +490,13 @@ def test_references_evaluate_each_scene_once(tmp_path, monkeypatch):
 
 def test_complete_adds_the_untrained_evaluation_and_refreshes_old_final_evals(tmp_path):
     """A finished run as older sweeps left it (no untrained_eval.json, no own-lane metrics, no per-episode records,
-    no pre-trained evaluation) is brought to what a sweep writes now; one whose network no longer gives its
-    final_eval.json is refused."""
+    no pre-trained evaluation, no unshielded twin) is brought to what a sweep writes now, the twins aside (they are
+    `shields`'); one whose network no longer gives its final_eval.json is refused."""
     runs = sweep.plan({"a": {}}, [0], tmp_path, TINY)
     sweep.sweep(runs, workers=1, progress=False)
     folder = runs[0].folder
     names = ("final_eval.json", "untrained_eval.json", "pretrained_eval.json")
-    now = {name: json.loads((folder / name).read_text()) for name in names}
+    now = {name: without_twin(json.loads((folder / name).read_text())) for name in names}
     per_episode = ("seeds", "returns", "collisions", "vetoes", "gap_keeping", "mean_vetoes", "mean_gap_keeping")
     old = {k: v for k, v in now["final_eval.json"].items()
            if not k.startswith(("own_lane", "mean_own_lane")) and k not in per_episode}
@@ -536,8 +548,7 @@ def test_evaluations_are_saved_as_they_finish_and_a_crash_loses_none_of_them(tmp
     monkeypatch.undo()  # the sweep trains for real
     runs = sweep.plan({"b": {}}, [0], tmp_path / "runs", TINY)
     sweep.sweep(runs, workers=1, progress=False)
-    for name in ("final_eval.json", "untrained_eval.json", "pretrained_eval.json"):
-        assert "unshielded" not in json.loads((runs[0].folder / name).read_text())
+    strip_twins(runs[0])  # a run trained before runs evaluated themselves unshielded
     played = _crash_after(monkeypatch, 2)  # three jobs: the unshielded twin of each file
     with pytest.raises(Crash):
         sweep.complete(runs, workers=1, progress=False, shields=True)
@@ -555,8 +566,13 @@ def test_complete_with_shields_adds_the_unshielded_twin_of_every_evaluation(tmp_
     runs = sweep.plan({"a": {}, "paper": {"env_config": {}}}, [0], tmp_path, TINY)  # each + duration 4
     assert runs[0].config.env_config["safety_supervisor"] and runs[1].config.env_config == {"duration": 4}
     sweep.sweep(runs, workers=1, progress=False)
+    trained = {name: json.loads((runs[0].folder / name).read_text())["unshielded"]  # each run evaluates its own
+               for name in ("final_eval.json", "untrained_eval.json", "pretrained_eval.json")}
+    strip_twins(runs[0])  # as a run trained before that
     assert sweep.complete(runs, workers=1, progress=False, shields=True) == 1
     final = sweep.final_eval(runs[0])
+    assert all(same(json.loads((runs[0].folder / name).read_text())["unshielded"], twin)
+               for name, twin in trained.items())  # a run's own twins are complete's
     off = {**runs[0].config.env_config, "safety_supervisor": False, "av_gap_keeping": False}
     expect = evaluate(greedy_policy(load_network(runs[0].folder / "network.pt")[0]), "low", final["eval_seeds"], off)
     assert same(final["unshielded"], expect) and final["unshielded"]["mean_gap_keeping"] == 0
