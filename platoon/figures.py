@@ -282,9 +282,10 @@ def plot_safety_screen(result: dict, path: str | os.PathLike) -> None:
         ax.axhline(0, color="grey", lw=0.8)
         ax.set(title=f"{density} density", xlabel="unshielded collision rate", xlim=(-0.03, 1.03))
     axes[0][0].set_ylabel("learner - best constant platoon (layers on)")
-    handles, labels = axes[0][-1].get_legend_handles_labels()
+    legend = {label: h for ax in axes[0] for h, label in zip(*ax.get_legend_handles_labels())}  # every cell once
+    handles = list(legend.values())
     if handles:
-        fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=7, frameon=False)
+        fig.legend(handles, list(legend), loc="lower center", ncol=3, fontsize=7, frameon=False)
     fig.suptitle("The safety screen (means over training seeds, Student-t 95% intervals; the safest cell circled); "
                  "it only chooses", fontsize=10)
     fig.tight_layout(rect=(0, 0.16 if handles else 0, 1, 1))
