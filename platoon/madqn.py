@@ -258,10 +258,9 @@ def episode_row(q_net, config: TrainConfig, episode: int, seen: np.ndarray, prob
 # ----- the training loop (Alg. 1) ----------------------------------------------------------------------------
 def train(config: TrainConfig | None = None, out_dir: str | os.PathLike | None = None, progress: bool = True,
           demo_cache: str | os.PathLike | None = None) -> dict:
-    """Run Alg. 1 for ``config.episodes`` episodes, resuming from ``out_dir/checkpoint.pt`` if there is one (with
-    ``out_dir`` None nothing is written; else one process at a time writes it, `runs.RunLock`) -> {"config",
-    "episodes" (rows), "evals" (rows), "q_net", "out_dir"}. With DQfD, the demonstrations are read from (or saved
-    to) the folder `demo_cache` (`dqfd.cached_episodes`; None: computed)."""
+    """Run Alg. 1 for ``config.episodes`` episodes, resuming from ``out_dir/checkpoint.pt`` if there is one (``out_dir``
+    None: nothing is written; one writer at a time, `runs.RunLock`) -> {"config", "episodes" (rows), "evals" (rows),
+    "q_net", "out_dir"}. DQfD's demonstrations are read from (or saved to) the folder `demo_cache` (None: computed)."""
     config = config or TrainConfig()
     torch.set_num_threads(config.torch_threads)
     out = runs.writable_folder(out_dir) if out_dir is not None else None

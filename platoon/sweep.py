@@ -154,10 +154,9 @@ def _train_and_evaluate(run: Run) -> dict:
     twin = unshielded(run.config.env_config)
 
     def held_out(q_net) -> dict:  # the run's scenes, and (where a layer is on) the same with both layers off
-        metrics = evaluate(greedy_policy(q_net), run.config.density, run.scenes, run.config.env_config)
-        off = {} if twin is None else {"unshielded": evaluate(greedy_policy(q_net), run.config.density, run.scenes,
-                                                              twin)}
-        return metrics | {"eval_seeds": list(run.scenes)} | off
+        policy, density = greedy_policy(q_net), run.config.density
+        metrics = evaluate(policy, density, run.scenes, run.config.env_config) | {"eval_seeds": list(run.scenes)}
+        return metrics if twin is None else metrics | {"unshielded": evaluate(policy, density, run.scenes, twin)}
     metrics = held_out(result["q_net"]) | {
         "cell": run.cell, "seed": run.seed, "training_crashes": sum(row["crashed"] for row in result["episodes"]),
         "train_wall_s": result["episodes"][-1]["wall_s"], "this_call_s": round(time.perf_counter() - start, 1)}
