@@ -44,9 +44,9 @@ from platoon.scenes import DENSITIES, unshielded
 from platoon.settings import PRESETS, merge
 from platoon.stats import format_interval
 from platoon.sweep import Run, complete, is_done, plan
-from platoon.tables import (ALGO_NAMES, final_evals, finished, format_learned_tests, format_metrics, format_shields,
-                            format_table2, format_target, format_verdicts, learned_tests, scene_range,
-                            training_references, verdicts)
+from platoon.tables import (ALGO_NAMES, contributions, final_evals, finished, format_contributions,
+                            format_learned_tests, format_metrics, format_shields, format_table2, format_target,
+                            format_verdicts, learned_tests, scene_range, training_references, verdicts)
 
 # The confirmation: training seeds and held-out scenes that no screen and no choice has used (the exploration
 # screen and the earlier comparisons trained seeds 0-4 and were read on scenes 200-219). A setting's comparison is
@@ -134,6 +134,7 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
                                                   target=format_target(runs, refs), ceiling=ceiling_table,
                                                   check=format_budget_check(budget_check(cache))),
                 "verdict.md": progress + VERDICT_TEXT.format(learned=format_learned_tests(tests),
+                                                             contributions=format_contributions(contributions(runs)),
                                                              verdicts=format_verdicts(rows), ceiling=ceiling_table)}
     figures.mkdir(parents=True, exist_ok=True)
     for name, text in sections.items():
@@ -197,7 +198,13 @@ VERDICT_TEXT = (
     "start, the better of its own training seeds' untrained and pre-trained networks: per seed the mean over scenes "
     "of the scene-paired difference, then the mean over seeds with its Student-t 95% interval (learned: both "
     "intervals above 0). Did: learned; imitated (below its teacher, the scripted platoon, and not above its own "
-    "pre-trained network); or not learned\n\n{learned}\n\nNoisyNet-MADQN vs MADQN per density: the difference of "
+    "pre-trained network); or not learned\n\n{learned}\n\nWhat each part did, held out, per seed the mean over "
+    "scenes of the scene-paired difference, then the mean over seeds with its Student-t 95% interval: the "
+    "demonstrations (the network after DQfD pre-training - the untrained one: imitation alone), RL (the learner - "
+    "the network RL started from: the pre-trained one, or the untrained one without demonstrations; the two add up "
+    "to learner - untrained) and the safety layers (the learner with them - the same network unshielded, both "
+    "layers off; and the collision rate without and with them). The layers are measured on a network trained with "
+    "them\n\n{contributions}\n\nNoisyNet-MADQN vs MADQN per density: the difference of "
     "the means over seeds with Welch's t 95% interval (the verdict: better only if it excludes 0); rliable's IQM and "
     "probability of improvement with their stratified-bootstrap 95% CIs; compares: what the learned test says the "
     "two are\n\n{verdicts}\n\n" + CEILING_TEXT)

@@ -1,5 +1,6 @@
 """Step 7, the comparison's tables and verdicts: Table 2, the held-out metrics, what the safety layers do, the
-learner target, the learned test per cell and NoisyNet-MADQN vs MADQN per density (paper §4, Table 2).
+learner target, the learned test per cell, what the demonstrations, RL and the safety layers each did, and
+NoisyNet-MADQN vs MADQN per density (paper §4, Table 2).
 
 Every function reads finished runs of the comparison (`platoon.sweep.Run`, grouped by `finished`) and returns
 markdown or the rows behind it; `platoon.compare.report` writes them. The training seed is the unit of
@@ -23,7 +24,7 @@ from platoon.learned import best_constant, format_learned, learned_row
 from platoon.madqn import ALGOS
 from platoon.runs import write_json
 from platoon.scenes import DENSITIES
-from platoon.stats import format_interval, t_interval, welch_interval
+from platoon.stats import format_interval, scene_paired, t_interval, welch_interval
 from platoon.study import format_target_check, target_check
 from platoon.sweep import Job, Run, final_eval, is_done, play_all, pretrained_eval, untrained_eval
 
@@ -273,6 +274,56 @@ def format_learned_tests(tests: dict[tuple[str, str], dict]) -> str:
     """The learned test per (density, algo) as `learned.format_learned`'s table, rows named "<density> / <algo>"."""
     return format_learned({f"{d} / {ALGO_NAMES[a]}": tests[(d, a)]
                            for d in DENSITIES for a in ALGOS if (d, a) in tests})
+
+
+def contributions(runs: list[Run]) -> dict[tuple[str, str], dict]:
+    """What each part did, per (density, algo) with finished runs, held out. Per training seed k, scene-paired
+    (`stats.scene_paired`), with U, P, L the untrained, pre-trained and trained networks and L' the trained one
+    unshielded:
+        demonstrations_k = R_k(P) - R_k(U),   RL_k = R_k(L) - R_k(P or U),   layers_k = R_k(L) - R_k(L'),
+    so demonstrations_k + RL_k = R_k(L) - R_k(U); each the mean with its Student-t interval over seeds
+    (`stats.t_interval`). A run without P (no demonstrations, or trained before P was saved: "demos" says which)
+    has demonstrations None and RL from U; a scene without safety layers has no L' (layers None)."""
+    rows = {}
+    for key, group in finished(runs).items():
+        learner, untrained = final_evals(group), [untrained_eval(r) for r in group]
+        pretrained = [pretrained_eval(r) for r in group]
+        pretrained = pretrained if all(pretrained) else None
+        off = [e.get("unshielded") for e in learner]
+        off = off if all(off) else None
+        mean = lambda evals, k="mean_return": float(np.mean([e[k] for e in evals]))  # noqa: E731
+        rows[key] = {
+            "seeds": len(group), "demos": group[0].config.demo_episodes > 0, "untrained": mean(untrained),
+            "pretrained": mean(pretrained) if pretrained else None, "learner": mean(learner),
+            "unshielded": mean(off) if off else None,
+            "demonstrations": t_interval([scene_paired(p, u) for p, u in zip(pretrained, untrained)])
+            if pretrained else None,
+            "rl": t_interval([scene_paired(e, s) for e, s in zip(learner, pretrained or untrained)]),
+            "layers": t_interval([scene_paired(e, o) for e, o in zip(learner, off)]) if off else None,
+            "collision_rate": mean(learner, "collision_rate"),
+            "collision_rate_unshielded": mean(off, "collision_rate") if off else None}
+    return rows
+
+
+def format_contributions(rows: dict[tuple[str, str], dict]) -> str:
+    """`contributions` as a table, one row per (density, algo) in the course's order."""
+    lines = ["| cell | seeds | untrained | after pre-training | learner | learner, unshielded | demonstrations: "
+             "pre-trained - untrained [95% t] | RL: learner - where RL started [95% t] | the layers: learner - "
+             "unshielded [95% t] | collision rate, unshielded -> with the layers |", "|" + "---|" * 10]
+    for d, a in ((d, a) for d in DENSITIES for a in ALGOS if (d, a) in rows):
+        r = rows[(d, a)]
+        saved = r["pretrained"] is not None
+        pretrained, demonstrations = ((f"{r['pretrained']:.1f}", format_interval(r["demonstrations"])) if saved else
+                                      ("not saved", "in RL's column") if r["demos"] else ("no demonstrations", "-"))
+        unshielded, layers, collisions = ((f"{r['unshielded']:.1f}", format_interval(r["layers"]),
+                                           f"{r['collision_rate_unshielded']:.2f} -> {r['collision_rate']:.2f}")
+                                          if r["layers"] is not None else ("no layers", "-",
+                                                                           f"{r['collision_rate']:.2f}"))
+        start = "pre-trained" if saved else "untrained, with the demonstrations" if r["demos"] else "untrained"
+        lines.append(f"| {d} / {ALGO_NAMES[a]} | {r['seeds']} | {r['untrained']:.1f} | {pretrained} | "
+                     f"{r['learner']:.1f} | {unshielded} | {demonstrations} | {format_interval(r['rl'])} ({start}) | "
+                     f"{layers} | {collisions} |")
+    return "\n".join(lines)
 
 
 def what_is_compared(tests: dict[tuple[str, str], dict], density: str) -> str:

@@ -255,6 +255,13 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
         assert f"| low / {tables.ALGO_NAMES[algo]} | 2 | " in verdict
         assert f"| {best} ({refs[best]['mean_return']:.1f}) | {untrained:.1f} |" in verdict
     assert verdict.count("two non-learners") + verdict.count("two learners") + verdict.count("and a non-learner") == 2
+    # what each part did: the learner with the layers - the same network unshielded, its mean over seeds by hand
+    for algo in ("noisynet", "madqn"):
+        evals = [json.loads((r.folder / "final_eval.json").read_text()) for r in runs if r.config.algo == algo]
+        layers = np.mean([e["mean_return"] - e["unshielded"]["mean_return"] for e in evals])
+        row = next(line for line in verdict.splitlines() if line.startswith(f"| low / {tables.ALGO_NAMES[algo]} | 2 | ")
+                   and " -> " in line)  # the row of what each part did
+        assert row.split(" | ")[8].startswith(f"{layers:+.1f} ["), row
     # Table 2's reference row: the best constant platoon on the runs' training env seeds (references_training.json)
     training = json.loads((out / "results" / "references_training.json").read_text())["low"]
     assert training["policy"] == best and sorted(training["returns"]) == ["0", "1"]
@@ -518,3 +525,48 @@ def test_committed_evaluations_keep_per_episode_records_that_a_re_evaluation_rep
     faster = refs["policies"]["constant:FASTER"]
     rows = play(reference_policy("constant:FASTER"), "low", faster["seeds"][:2], refs["scene"]["env_config"])
     assert [r["return"] for r in rows] == pytest.approx(faster["returns"][:2], rel=1e-9)
+
+
+def test_what_each_part_did_by_hand(tmp_path):
+    """Three seeds on scenes 200-201. Demonstrations, pre-trained - untrained: 35-15, 25-13, 45-15 = 20, 12, 30 ->
+    mean 20.67, s = 9.018, half-width t_{2, 0.975} s / sqrt(3) = 4.303 x 5.207 = 22.40. RL, learner - pre-trained:
+    20, 20, 20 -> [20, 20]. The layers, learner - unshielded: 50, 40, 50 -> 46.67, s = 5.774, half-width 14.34.
+    Collision rate unshielded 0.5, 1.0, 0.0 -> 0.50, with the layers 0. The paper scene (no demonstrations, no
+    layers): RL from the untrained network, learner - untrained = 40, 32, 50 (the same s), nothing for the rest."""
+    def ev(returns, collision_rate=0.0, **extra):
+        return {"mean_return": float(np.mean(returns)), "returns": returns, "seeds": [200, 201],
+                "collision_rate": collision_rate, **extra}
+
+    untrained = [[10.0, 20.0], [12.0, 14.0], [8.0, 22.0]]
+    pretrained = [[30.0, 40.0], [20.0, 30.0], [40.0, 50.0]]
+    learner = [[50.0, 60.0], [45.0, 45.0], [60.0, 70.0]]
+    off = [([0.0, 10.0], 0.5), ([5.0, 5.0], 1.0), ([20.0, 10.0], 0.0)]
+    runs = compare.comparison("default", ("low",), ("noisynet",), [0, 1, 2], tmp_path / "d", scenes=(200, 201))
+    paper = compare.comparison("paper", ("low",), ("noisynet",), [0, 1, 2], tmp_path / "p", scenes=(200, 201))
+    for k, (run, twin) in enumerate(zip(runs, paper)):
+        for folder, files in ((run.folder, {"untrained": ev(untrained[k]), "pretrained": ev(pretrained[k]),
+                                            "final": ev(learner[k], unshielded=ev(off[k][0], off[k][1]))}),
+                              (twin.folder, {"untrained": ev(untrained[k]), "final": ev(learner[k])})):
+            folder.mkdir(parents=True)
+            for name, content in files.items():
+                (folder / f"{name}_eval.json").write_text(json.dumps(content))
+    row = tables.contributions(runs)[("low", "noisynet")]
+    means = (row["untrained"], row["pretrained"], row["learner"], row["unshielded"])
+    assert means == pytest.approx((43 / 3, 35.0, 55.0, 25 / 3))
+    assert row["demonstrations"] == pytest.approx((20.667, 20.667 - 22.40, 20.667 + 22.40), abs=0.01)
+    assert row["rl"] == pytest.approx((20.0, 20.0, 20.0))
+    assert row["layers"] == pytest.approx((46.667, 46.667 - 14.34, 46.667 + 14.34), abs=0.01)
+    assert (row["collision_rate_unshielded"], row["collision_rate"]) == (0.5, 0.0)
+    assert tables.format_contributions({("low", "noisynet"): row}).splitlines()[2] == (
+        "| low / NoisyNet-MADQN | 3 | 14.3 | 35.0 | 55.0 | 8.3 | +20.7 [-1.7, +43.1] | +20.0 [+20.0, +20.0] "
+        "(pre-trained) | +46.7 [+32.3, +61.0] | 0.50 -> 0.00 |")
+    for run in runs:  # a run trained before its pre-trained network was saved: imitation and RL read together
+        (run.folder / "pretrained_eval.json").unlink()
+    assert tables.format_contributions(tables.contributions(runs)).splitlines()[2].startswith(
+        "| low / NoisyNet-MADQN | 3 | 14.3 | not saved | 55.0 | 8.3 | in RL's column | +40.7 [+18.3, +63.1] "
+        "(untrained, with the demonstrations) |")
+    bare = tables.contributions(paper)[("low", "noisynet")]
+    assert bare["demonstrations"] is None and bare["layers"] is None and bare["unshielded"] is None
+    assert bare["rl"] == pytest.approx((40.667, 40.667 - 22.40, 40.667 + 22.40), abs=0.01)
+    assert tables.format_contributions({("low", "noisynet"): bare}).splitlines()[2].endswith(
+        "| no demonstrations | 55.0 | no layers | - | +40.7 [+18.3, +63.1] (untrained) | - | 0.00 |")
