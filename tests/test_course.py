@@ -106,3 +106,18 @@ def test_quoted_quick_mode_times_match_the_readme():
         quoted = re.search(r"takes about (\d+) s on this project's 2-core CPU", markdown(step))
         row = re.search(rf"`notebooks/{path.name}`[^|]*\| [^|]*; (\d+) s \|", readme)
         assert quoted and row and quoted.group(1) == row.group(1), path.name
+
+
+INTERVAL = re.compile(r"[+-]?\d+(?:\.\d+)? \[[+-]?\d+(?:\.\d+)?, [+-]?\d+(?:\.\d+)?\]")  # "+9.2 [+0.4, +18.0]"
+
+
+@pytest.mark.parametrize("doc", ["README.md", "docs/results.md", "docs/benchmarks.md", "docs/usage.md"])
+def test_every_interval_the_docs_quote_is_in_a_committed_report(doc):
+    """The README and docs quote intervals from the reports and summaries the commands write (figures/**/*.md,
+    results/**/*.md); each must be there verbatim, so a result that changed, or a number typed by hand, fails here
+    with its line."""
+    reports = "\n".join(p.read_text(encoding="utf-8") for pattern in ("figures/**/*.md", "results/**/*.md")
+                        for p in sorted(ROOT.glob(pattern)))
+    lines = (ROOT / doc).read_text(encoding="utf-8").splitlines()
+    stale = [f"line {i}: {q}" for i, line in enumerate(lines, 1) for q in INTERVAL.findall(line) if q not in reports]
+    assert not stale, f"{doc} quotes intervals no committed report holds:\n" + "\n".join(stale)
