@@ -44,7 +44,7 @@ from platoon.scenes import DENSITIES, unshielded
 from platoon.settings import PRESETS, merge
 from platoon.stats import format_interval
 from platoon.sweep import Run, complete, is_done, plan
-from platoon.tables import (ALGO_NAMES, contributions, final_evals, finished, format_contributions,
+from platoon.tables import (ALGO_NAMES, contributions, final_evals, finished, format_contributions, format_cost,
                             format_learned_tests, format_metrics, format_shields, format_table2, format_target,
                             format_verdicts, learned_tests, scene_range, training_references, verdicts)
 
@@ -132,7 +132,8 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
                 "metrics.md": METRICS_TEXT.format(held_out=scene_range(runs), metrics=format_metrics(runs, refs),
                                                   shields=format_shields(runs, refs, unshielded_refs),
                                                   target=format_target(runs, refs), ceiling=ceiling_table,
-                                                  check=format_budget_check(budget_check(cache))),
+                                                  check=format_budget_check(budget_check(cache)),
+                                                  cost=format_cost(runs)),
                 "verdict.md": progress + VERDICT_TEXT.format(learned=format_learned_tests(tests),
                                                              contributions=format_contributions(contributions(runs)),
                                                              verdicts=format_verdicts(rows), ceiling=ceiling_table)}
@@ -192,7 +193,8 @@ METRICS_TEXT = (
     "layers on (the setting's scene) and unshielded (safety_supervisor and av_gap_keeping off); means over seeds"
     "\n\n{shields}\n\nThe learner target (`study.LearnerTarget`), medians over seeds, the collision clause judged "
     "unshielded; the scripted platoon and the two-phase plan (LANE_LEFT once, then FASTER) are in the first table"
-    "\n\n{target}\n\n" + CEILING_TEXT + "\n\n{check}")
+    "\n\n{target}\n\n" + CEILING_TEXT + "\n\n{check}\n\nWhat the runs cost, in wall-clock seconds of the "
+    "machine that ran them (several runs at a time share its cores, so these are not CPU seconds)\n\n{cost}")
 VERDICT_TEXT = (
     "Has each learner learned? Its held-out return against the best constant platoon of its scene and against its "
     "start, the better of its own training seeds' untrained and pre-trained networks: per seed the mean over scenes "

@@ -256,6 +256,27 @@ def format_shields(runs: list[Run], refs: dict[str, dict], unshielded_refs: dict
     return "\n".join(lines)
 
 
+def format_cost(runs: list[Run]) -> str:
+    """What the comparison cost, per cell with finished runs: the mean over its runs of the training wall time
+    (`train_wall_s`: Alg. 1's episodes, summed over resumes) and of the whole run (`this_call_s`: demonstrations,
+    pre-training, training and every held-out evaluation, in the call that finished it), and the sum of the latter
+    in hours; the last row sums every cell."""
+    groups = finished(runs)
+    lines = ["| cell | runs | training s per run | whole run s per run | whole runs, hours |", "|---|---|---|---|---|"]
+    every = []
+    for d, a in ((d, a) for d in DENSITIES for a in ALGOS if (d, a) in groups):
+        evals = final_evals(groups[(d, a)])
+        every += evals
+        lines.append(f"| {d} / {ALGO_NAMES[a]} | {len(evals)} | {np.mean([e['train_wall_s'] for e in evals]):.0f} | "
+                     f"{np.mean([e['this_call_s'] for e in evals]):.0f} | "
+                     f"{sum(e['this_call_s'] for e in evals) / 3600:.2f} |")
+    if every:
+        lines.append(f"| all | {len(every)} | {np.mean([e['train_wall_s'] for e in every]):.0f} | "
+                     f"{np.mean([e['this_call_s'] for e in every]):.0f} | "
+                     f"{sum(e['this_call_s'] for e in every) / 3600:.2f} |")
+    return "\n".join(lines)
+
+
 def format_target(runs: list[Run], refs: dict[str, dict]) -> str:
     """The learner target (`study.LearnerTarget`) per density and algorithm with finished runs: each clause's median
     over seeds of the held-out evaluation against the density's reference platoons, and whether it is met."""

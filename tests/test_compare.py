@@ -236,6 +236,7 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
     assert "| low | scripted |" in metrics and "(best constant) |" in metrics
     assert "| low | untrained NoisyNet-MADQN networks | 2 |" in metrics
     assert "| low | NoisyNet-MADQN after pre-training | 2 |" in metrics and "What the safety layers do" in metrics
+    assert "What the runs cost" in metrics and "| all | 4 | " in metrics
     # the unshielded rows: each learner's mean over seeds of its final_eval.json's unshielded twin, by hand
     for algo in ("noisynet", "madqn"):
         evals = [json.loads((r.folder / "final_eval.json").read_text()) for r in runs if r.config.algo == algo]
@@ -570,3 +571,16 @@ def test_what_each_part_did_by_hand(tmp_path):
     assert bare["rl"] == pytest.approx((40.667, 40.667 - 22.40, 40.667 + 22.40), abs=0.01)
     assert tables.format_contributions({("low", "noisynet"): bare}).splitlines()[2].endswith(
         "| no demonstrations | 55.0 | no layers | - | +40.7 [+18.3, +63.1] (untrained) | - | 0.00 |")
+
+
+def test_the_cost_table_by_hand(tmp_path):
+    """Two NoisyNet-MADQN runs (training 100 s and 300 s, whole runs 1800 s and 5400 s) and one MADQN run (50 s,
+    3600 s): means 200 / 3600 s and 2.00 hours, then 50 / 3600 s and 1.00 hour; all three: 150 / 3600 s, 3.00 hours."""
+    runs = compare.comparison("default", ("low",), ("noisynet", "madqn"), [0, 1], tmp_path)
+    for run, (train, whole) in zip(runs, ((100.0, 1800.0), (300.0, 5400.0), (50.0, 3600.0))):
+        run.folder.mkdir(parents=True)
+        (run.folder / "final_eval.json").write_text(json.dumps({"mean_return": 0.0, "train_wall_s": train,
+                                                                "this_call_s": whole}))
+    assert tables.format_cost(runs).splitlines()[2:] == ["| low / NoisyNet-MADQN | 2 | 200 | 3600 | 2.00 |",
+                                                          "| low / MADQN | 1 | 50 | 3600 | 1.00 |",
+                                                          "| all | 3 | 150 | 3600 | 3.00 |"]
