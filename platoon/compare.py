@@ -229,6 +229,6 @@ def summary(result: dict, figures: str | os.PathLike) -> str:
                      f"constant {format_interval(test['vs_constant'])})")
     for row in (r for r in result["verdicts"] if r["score"] == "held-out evaluation return"):
         lines.append(f"  {row['density']}, held out: {row['verdict']} (NoisyNet-MADQN - MADQN "
-                     f"{format_interval((row['diff'], *row['diff_ci']), 0)})")
+                     f"{format_interval((row['diff'], *row['diff_ci']))})")
     return "\n".join(["Has each learner learned, and which is better held out (figures' verdict.md):", *lines,
                       f"The full report (Table 2, metrics, verdict, Fig. 4, Fig. 5) is in {Path(figures)}/"])

@@ -388,7 +388,7 @@ def format_verdicts(rows: list[dict]) -> str:
             f"| {r['density']} | {r['score']} | {r['seeds'][0]}+{r['seeds'][1]} | {r['noisynet']:.0f} "
             f"({r['iqm_x']:.0f} [{r['iqm_x_ci'][0]:.0f}, {r['iqm_x_ci'][1]:.0f}]) | {r['madqn']:.0f} "
             f"({r['iqm_y']:.0f} [{r['iqm_y_ci'][0]:.0f}, {r['iqm_y_ci'][1]:.0f}]) | "
-            f"{format_interval((r['diff'], lo, hi), 0)} "
+            f"{format_interval((r['diff'], lo, hi))} "
             f"| {r['poi']:.2f} [{r['poi_ci'][0]:.2f}, {r['poi_ci'][1]:.2f}] | {r['verdict']} | "
             f"{r.get('compares', 'untested')} |")
     return "\n".join(lines)

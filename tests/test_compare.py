@@ -141,7 +141,7 @@ def test_verdict_table_formats_each_row():
            "iqm_x_ci": (9.0, 11.0), "iqm_y": 5.0, "iqm_y_ci": (4.0, 6.0), "poi": 0.9, "poi_ci": (0.7, 1.0)}
     lines = tables.format_verdicts([row | {"diff": 5.0, "diff_ci": (1.0, 9.0), "verdict": "v", "compares": "c"},
                                      row | {"diff": 5.0, "diff_ci": (1.0, 9.0), "verdict": "v"}]).splitlines()[2:]
-    assert "+5 [+1, +9]" in lines[0] and "0.90 [0.70, 1.00]" in lines[0] and lines[0].endswith("| v | c |")
+    assert "+5.0 [+1.0, +9.0]" in lines[0] and "0.90 [0.70, 1.00]" in lines[0] and lines[0].endswith("| v | c |")
     assert lines[1].endswith("| v | untested |")
 
 
@@ -173,7 +173,7 @@ def test_verdict_names_the_winner_only_when_the_ci_of_the_difference_excludes_ze
     write(one[1:], [0.0])
     rows = tables.verdicts(one, reps=200)  # one seed each: no interval, so no verdict however large the gap
     assert {r["verdict"] for r in rows} == {"undecided (1 seed)"}
-    assert "+10 [1 seed: no interval]" in tables.format_verdicts(rows)
+    assert "+10.0 [1 seed: no interval]" in tables.format_verdicts(rows)
 
 
 def test_metrics_table_shows_the_mean_alone_for_one_seed_and_the_t_interval_for_two(tmp_path):
