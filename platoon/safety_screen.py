@@ -91,19 +91,20 @@ def seed_metrics(out: str | os.PathLike, names, refs: dict) -> dict[str, dict[in
 
 def choose(options: dict[str, list[str]], metrics: dict, seeds=SEEDS) -> dict:
     """The rule of the module docstring. `options`: {option: the cells it pools}, in grid order, today's first.
-    -> {"scores": {option: {metric: mean} or None while a run is missing}, "eligible": [options] or None,
-    "chosen": option or None}."""
-    seeds, scores = list(seeds), {}
+    -> {"scores": {option: {metric: mean} or None while a run is missing}, "runs": {option: (finished, of)},
+    "eligible": [options] or None, "chosen": option or None}."""
+    seeds, scores, done = list(seeds), {}, {}
     for option, names in options.items():
         runs = [metrics.get(n, {}) for n in names]
+        done[option] = (sum(len(set(seeds) & set(r)) for r in runs), len(runs) * len(seeds))
         scores[option] = ({k: float(np.mean([r[s][k] for r in runs for s in seeds])) for k in METRICS}
                           if all(set(seeds) <= set(r) for r in runs) else None)
     if any(s is None for s in scores.values()):
-        return {"scores": scores, "eligible": None, "chosen": None}
+        return {"scores": scores, "runs": done, "eligible": None, "chosen": None}
     lowest = min(s["collision"] for s in scores.values())
     eligible = [o for o, s in scores.items() if s["collision"] <= lowest + COLLISION_TOLERANCE]
     best = max(scores[o]["vs_constant"] for o in eligible)
-    return {"scores": scores, "eligible": eligible,
+    return {"scores": scores, "runs": done, "eligible": eligible,
             "chosen": next(o for o in eligible if scores[o]["vs_constant"] >= best - 1e-9)}
 
 
@@ -173,8 +174,9 @@ def format_screen(result: dict, seeds=SEEDS) -> str:
         lines = [f"**{title}**", "", "| option | unshielded collision rate | learner - best constant | learner - "
                  "teacher | eligible | chosen |", "|---|---|---|---|---|---|"]
         for option, s in choice["scores"].items():
-            shown = ["not run yet"] * 3 if s is None else [f"{s['collision']:.3f}", f"{s['vs_constant']:+.1f}",
-                                                            f"{s['vs_teacher']:+.1f}"]
+            finished, of = choice["runs"][option]
+            shown = [f"not scored yet: {finished} of {of} runs"] * 3 if s is None else [
+                f"{s['collision']:.3f}", f"{s['vs_constant']:+.1f}", f"{s['vs_teacher']:+.1f}"]
             eligible = "" if choice["eligible"] is None else "yes" if option in choice["eligible"] else "no"
             mark = "**yes**" if option == choice["chosen"] else ""
             lines.append(f"| {option} | {' | '.join(shown)} | {eligible} | {mark} |")

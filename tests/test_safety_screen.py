@@ -97,7 +97,8 @@ def test_the_noise_control_is_a_t_interval_over_seeds_of_the_density_means():
 def test_the_report_reads_what_has_finished_and_refuses_an_empty_screen(tmp_path, capsys):
     """`--report` trains nothing. On an empty screen it is one line and writes nothing; with one finished run (its
     final_eval.json made up) and the reference platoons of the scenes cached (copied from the record of the default
-    setting, the same scenes 200-219), its summary holds that run and every option "not run yet", and the figure."""
+    setting, the same scenes 200-219), its summary holds that run and how many of each option's runs have finished,
+    and the figure."""
     from platoon.cli_screens import main_safety
     from platoon.runs import RunFileError
 
@@ -112,7 +113,8 @@ def test_the_report_reads_what_has_finished_and_refuses_an_empty_screen(tmp_path
     (run / "final_eval.json").write_text(json.dumps({"mean_return": 100.0, "unshielded": {"collision_rate": 0.4}}))
     assert main_safety(["--report", "--out", str(out), "--figures", str(tmp_path / "f")]) == 0
     summary = (out / "summary.md").read_text()
-    assert "not run yet" in summary and "only chooses" in summary
+    assert "| teach | not scored yet: 1 of 30 runs |" in summary and "only chooses" in summary
+    assert "| layers | not scored yet: 0 of 30 runs |" in summary  # 3 densities x 2 algorithms x 5 seeds
     assert "| high/madqn/teach/eps-0.1 | 1 | 0.400 |" in summary
     assert "stage 1 chose nothing yet" in capsys.readouterr().out
     assert (tmp_path / "f" / "safety_screen.png").stat().st_size > 10_000
@@ -147,7 +149,7 @@ def test_the_whole_screen_on_made_up_runs_chooses_then_asks_for_stage_2(tmp_path
     assert sorted(result["to_train"]) == sorted(f"{d}/{a}/teach-curriculum/{v}" for d in DENSITIES
                                                 for a in screen.ALGOS for v in list(screen.EXPLORATION[a])[1:])
     assert all(c["chosen"] is None for c in result["exploration"].values()) and result["noise"] is None
-    assert "not run yet" in screen.format_screen(result)
+    assert "| sigma0-0.02 | not scored yet: 0 of 15 runs |" in screen.format_screen(result)  # 3 densities x 5 seeds
     write(result["to_train"])
     result = screen.screen(tmp_path, progress=False)
     assert {a: c["chosen"] for a, c in result["exploration"].items()} == {"noisynet": "sigma0-0.02", "madqn": "eps-0.1"}
