@@ -352,7 +352,7 @@ def main_study(argv: list[str] | None = None) -> int:
 def main_compare(argv: list[str] | None = None) -> int:
     """``python -m platoon compare [--preset default|paper] [--seeds 0-4] [--scenes 200-219] [--report] [--out DIR]
     [--figures DIR]``"""
-    from platoon import compare, sweep
+    from platoon import compare, sweep, tables
 
     parser = sweep_parser("python -m platoon compare", "Step 7: NoisyNet-MADQN vs MADQN at three densities "
                           "(resumable: run it again to go on), then the report: Table 2, Fig. 4, the held-out "
@@ -377,7 +377,7 @@ def main_compare(argv: list[str] | None = None) -> int:
     overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes is not None else {})
     try:
         runs = compare.comparison(args.preset, parse_choices(parser, args.densities, DENSITIES, "density", DENSITIES),
-                                  parse_choices(parser, args.algos, ALGOS, "algo", ALGOS),
+                                  parse_choices(parser, args.algos, tables.LEARNERS, "algo", ALGOS),
                                   args.seeds, out, overrides, args.scenes)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))

@@ -44,9 +44,9 @@ from platoon.scenes import DENSITIES, unshielded
 from platoon.settings import PRESETS, merge
 from platoon.stats import format_interval
 from platoon.sweep import Run, complete, is_done, plan
-from platoon.tables import (ALGO_NAMES, contributions, final_evals, finished, format_contributions, format_cost,
-                            format_learned_tests, format_metrics, format_shields, format_table2, format_target,
-                            format_verdicts, learned_tests, scene_range, training_references, verdicts)
+from platoon.tables import (ALGO_NAMES, LEARNERS, contributions, final_evals, finished, format_contributions,
+                            format_cost, format_learned_tests, format_metrics, format_shields, format_table2,
+                            format_target, format_verdicts, learned_tests, scene_range, training_references, verdicts)
 
 # The confirmation: training seeds and held-out scenes that no screen and no choice has used (the exploration
 # screen and the earlier comparisons trained seeds 0-4 and were read on scenes 200-219). A setting's comparison is
@@ -63,6 +63,12 @@ PLANS = {  # preset -> (training seeds, held-out scenes) of its comparison
 }
 
 
+# A learner's fields on top of the preset: the paper's two algorithms, and NoisyNet-MADQN's network without noise
+# (σ0 = 0: σ held at 0, greedy on μ; `madqn.q_network`), the control that says whether the noise is what helps.
+LEARNER_FIELDS = {"noisynet": {"algo": "noisynet"}, "madqn": {"algo": "madqn"},
+                  "noisefree": {"algo": "noisynet", "sigma0": 0.0}}
+
+
 def default_out(preset: str) -> Path:
     """results/compare for the default setting, results/compare-<preset> for another preset."""
     return Path("results") / ("compare" if preset == "default" else f"compare-{preset}")
@@ -77,16 +83,17 @@ def default_figures(preset: str) -> Path:
 
 def comparison(preset: str = "default", densities=tuple(DENSITIES), algos=ALGOS, seeds=None,
                out: str | os.PathLike | None = None, overrides: dict | None = None, scenes=None) -> list[Run]:
-    """The comparison's runs, every input checked first (step 6's `plan`): cell `<density>/<algo>`, training
-    seeds `seeds`, held out on env seeds `scenes` (None: the preset's, `PLANS`)."""
+    """The comparison's runs, every input checked first (step 6's `plan`): cell `<density>/<learner>` (`algos`, of
+    `tables.LEARNERS`: an algorithm, or "noisefree", `LEARNER_FIELDS`), training seeds `seeds`, held out on env
+    seeds `scenes` (None: the preset's, `PLANS`)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
     seeds, scenes = PLANS[preset][0] if seeds is None else seeds, PLANS[preset][1] if scenes is None else scenes
-    for what, given, valid in (("density", densities, DENSITIES), ("algo", algos, ALGOS)):
+    for what, given, valid in (("density", densities, DENSITIES), ("algo", algos, LEARNERS)):
         bad = [g for g in given if g not in valid]
         if bad or not given:
             raise ValueError(f"unknown {what} {bad or list(given)}; valid: {', '.join(valid)}")
-    cells = {f"{d}/{a}": merge(PRESETS[preset], {"density": d, "algo": a}) for d in densities for a in algos}
+    cells = {f"{d}/{a}": merge(PRESETS[preset], {"density": d, **LEARNER_FIELDS[a]}) for d in densities for a in algos}
     return plan(cells, seeds, default_out(preset) if out is None else out, overrides, scenes=scenes)
 
 
@@ -125,6 +132,7 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
     training_refs = training_references(runs, refs, out, workers, progress)  # <out>/references_training.json
     tests = learned_tests(runs, refs)
     rows, progress = verdicts(runs, reps, tests), progress_line(runs)
+    noise = verdicts(runs, reps, tests, ("noisynet", "noisefree"))  # only where the noise-free learner ran
     cache = read_ceiling(ceiling)
     ceiling_table = the_ceiling(runs, refs, scenes, unshielded_scenes, cache)
     sections = {"table2.md": TABLE2_TEXT.format(training=format_table2(runs, "training", training_refs),
@@ -136,7 +144,9 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
                                                   cost=format_cost(runs)),
                 "verdict.md": progress + VERDICT_TEXT.format(learned=format_learned_tests(tests),
                                                              contributions=format_contributions(contributions(runs)),
-                                                             verdicts=format_verdicts(rows), ceiling=ceiling_table)}
+                                                             verdicts=format_verdicts(rows), ceiling=ceiling_table,
+                                                             noise=NOISE_TEXT.format(noise=format_verdicts(noise))
+                                                             if noise else "")}
     figures.mkdir(parents=True, exist_ok=True)
     for name, text in sections.items():
         (figures / name).write_text(text + "\n")
@@ -145,7 +155,7 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
     for density in DENSITIES:
         if (density, "noisynet") in groups:
             draw_overtaking(best_run(groups[(density, "noisynet")]), figures, density, gifs)
-    return {"sections": sections, "tests": tests, "verdicts": rows, "progress": progress}
+    return {"sections": sections, "tests": tests, "verdicts": rows + noise, "progress": progress}
 
 
 def the_ceiling(runs: list[Run], refs: dict, scenes: dict, unshielded_scenes: dict, cache: dict) -> str:
@@ -209,7 +219,12 @@ VERDICT_TEXT = (
     "them\n\n{contributions}\n\nNoisyNet-MADQN vs MADQN per density: the difference of "
     "the means over seeds with Welch's t 95% interval (the verdict: better only if it excludes 0); rliable's IQM and "
     "probability of improvement with their stratified-bootstrap 95% CIs; compares: what the learned test says the "
-    "two are\n\n{verdicts}\n\n" + CEILING_TEXT)
+    "two are\n\n{verdicts}{noise}\n\n" + CEILING_TEXT)
+
+
+NOISE_TEXT = (
+    "\n\nIs it the noise? NoisyNet-MADQN against the same network without its noise (σ0 = 0: σ held at 0, greedy "
+    "on μ), trained alike; read as the verdict above\n\n{noise}")
 
 
 def progress_line(runs: list[Run]) -> str:
@@ -228,7 +243,8 @@ def summary(result: dict, figures: str | os.PathLike) -> str:
         lines.append(f"  {density} / {ALGO_NAMES[algo]}: {test['did']} (return {test['learner']:.1f}, - best "
                      f"constant {format_interval(test['vs_constant'])})")
     for row in (r for r in result["verdicts"] if r["score"] == "held-out evaluation return"):
-        lines.append(f"  {row['density']}, held out: {row['verdict']} (NoisyNet-MADQN - MADQN "
+        pair = " - ".join(ALGO_NAMES[a] for a in row["pair"])
+        lines.append(f"  {row['density']}, held out: {row['verdict']} ({pair} "
                      f"{format_interval((row['diff'], *row['diff_ci']))})")
     return "\n".join(["Has each learner learned, and which is better held out (figures' verdict.md):", *lines,
                       f"The full report (Table 2, metrics, verdict, Fig. 4, Fig. 5) is in {Path(figures)}/"])

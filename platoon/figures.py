@@ -25,7 +25,7 @@ from platoon.scenes import DENSITIES
 from platoon.stats import t_interval
 from platoon.study import CLAUSES, LearnerTarget, pareto
 from platoon.sweep import Run, pretrained_eval, untrained_eval
-from platoon.tables import ALGO_NAMES, final_evals, finished, read_csv, scene_range
+from platoon.tables import ALGO_NAMES, LEARNERS, final_evals, finished, read_csv, scene_range
 
 
 def plot_eval_curves(runs: list[Run], path: Path) -> None:
@@ -33,7 +33,7 @@ def plot_eval_curves(runs: list[Run], path: Path) -> None:
     groups = finished(runs)
     fig, axes = plt.subplots(1, len(DENSITIES), figsize=(4.2 * len(DENSITIES), 3.4), sharey=True)
     for ax, density in zip(axes, DENSITIES):
-        for algo, colour in zip(ALGOS, ("tab:green", "tab:grey")):
+        for algo, colour in zip(LEARNERS, ("tab:green", "tab:grey", "tab:purple")):
             group = groups.get((density, algo), [])
             if not group:
                 continue
@@ -62,7 +62,7 @@ def plot_metrics(runs: list[Run], refs: dict[str, dict], path: Path) -> None:
     fig, axes = plt.subplots(-(-len(EVAL_METRICS) // 3), 3, figsize=(13, 3.2 * -(-len(EVAL_METRICS) // 3)))
     x = np.arange(len(DENSITIES))
     for ax, metric in zip(axes.flat, EVAL_METRICS):
-        for k, (algo, colour) in enumerate(zip(ALGOS, ("tab:green", "tab:grey"))):
+        for k, (algo, colour) in enumerate(zip(LEARNERS, ("tab:green", "tab:grey", "tab:purple"))):
             for i, density in enumerate(DENSITIES):
                 group = groups.get((density, algo), [])
                 values = [e.get(metric, np.nan) for e in final_evals(group)]

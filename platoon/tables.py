@@ -28,7 +28,11 @@ from platoon.stats import format_interval, scene_paired, t_interval, welch_inter
 from platoon.study import format_target_check, target_check
 from platoon.sweep import Job, Run, final_eval, is_done, play_all, pretrained_eval, untrained_eval
 
-ALGO_NAMES = {"noisynet": "NoisyNet-MADQN", "madqn": "MADQN"}
+# A comparison's learners: the paper's two algorithms and, where a confirmation asks whether the noise is what helps,
+# NoisyNet-MADQN's network without its noise (σ0 = 0, `madqn.q_network`); a run's learner is its cell's last part.
+LEARNERS = (*ALGOS, "noisefree")
+ALGO_NAMES = {"noisynet": "NoisyNet-MADQN", "madqn": "MADQN", "noisefree": "noise-free (σ0 = 0)"}
+SHORT_NAMES = {"noisynet": "NoisyNet", "madqn": "MADQN", "noisefree": "noise-free"}
 # The paper's Table 2 (training reward per 40-episode interval; 2 seeds; its own reward scale).
 PAPER_TABLE2 = {
     ("low", "noisynet"): (-14.31, 28.11, 36.03, 44.32, 52.51), ("low", "madqn"): (-5.02, 23.47, 28.02, 27.95, 33.48),
@@ -89,12 +93,18 @@ def rliable_scores(x, y, reps: int = 2000, seed: int = 0) -> dict:
             "poi": float(poi["x,y"]), "poi_ci": tuple(float(v) for v in np.ravel(poi_ci["x,y"]))}
 
 
+def learner(run: Run) -> str:
+    """A run's learner (`LEARNERS`): its cell's last part ("<density>/<learner>"), else its algorithm."""
+    name = run.cell.rsplit("/", 1)[-1]
+    return name if name in LEARNERS else run.config.algo
+
+
 def finished(runs: list[Run]) -> dict[tuple[str, str], list[Run]]:
-    """The finished runs per (density, algo), in the runs' order."""
+    """The finished runs per (density, learner), in the runs' order."""
     groups: dict[tuple[str, str], list[Run]] = {}
     for run in runs:
         if is_done(run):
-            groups.setdefault((run.config.density, run.config.algo), []).append(run)
+            groups.setdefault((run.config.density, learner(run)), []).append(run)
     return groups
 
 
@@ -154,7 +164,7 @@ def format_table2(runs: list[Run], source: str = "training", training_refs: dict
     lines = [head, "|" + "---|" * (len(edges) + 4)]
     for density in DENSITIES:
         seeds = []
-        for algo in ALGOS:
+        for algo in LEARNERS:
             group = groups.get((density, algo), [])
             if not group:
                 continue
@@ -164,9 +174,9 @@ def format_table2(runs: list[Run], source: str = "training", training_refs: dict
             for column in per_seed.T:
                 m, lo, hi = t_interval(column)
                 cells.append(f"{m:.0f} [{lo:.0f}, {hi:.0f}]")
-            paper = PAPER_TABLE2[(density, algo)][-1]
+            paper = PAPER_TABLE2.get((density, algo), ("",))[-1]  # the paper has no noise-free learner
             lines.append(f"| {density} | {ALGO_NAMES[algo]} | {len(group)} | " + " | ".join(cells)
-                         + f" | {paper:.2f} |")
+                         + (f" | {paper:.2f} |" if paper != "" else " | |"))
         ref = (training_refs or {}).get(density) if seeds else None  # no reference row before a run is done
         if ref and source == "training" and all(str(k) in ref["returns"] for k in seeds):
             returns = np.array([ref["returns"][str(k)] for k in seeds])  # (seeds, episodes)
@@ -211,7 +221,7 @@ def format_metrics(runs: list[Run], refs: dict[str, dict]) -> str:
         return f"| {density} | {name} | {len(evals)} | " + " | ".join(cells) + " |"
 
     for density in DENSITIES:
-        present = [a for a in ALGOS if (density, a) in groups]
+        present = [a for a in LEARNERS if (density, a) in groups]
         lines += [row(density, ALGO_NAMES[a], final_evals(groups[(density, a)])) for a in present]
         lines += [row(density, f"untrained {ALGO_NAMES[a]} networks", [untrained_eval(r) for r in groups[(density, a)]])
                   for a in present]
@@ -244,7 +254,7 @@ def format_shields(runs: list[Run], refs: dict[str, dict], unshielded_refs: dict
                 f"{off[0]:.0f} | {off[1]:.2f} |")
 
     for density in DENSITIES:
-        for a in (a for a in ALGOS if (density, a) in groups):
+        for a in (a for a in LEARNERS if (density, a) in groups):
             group = groups[(density, a)]
             lines.append(row(density, ALGO_NAMES[a], final_evals(group)))
             lines.append(row(density, f"untrained {ALGO_NAMES[a]} networks", [untrained_eval(r) for r in group]))
@@ -264,7 +274,7 @@ def format_cost(runs: list[Run]) -> str:
     groups = finished(runs)
     lines = ["| cell | runs | training s per run | whole run s per run | whole runs, hours |", "|---|---|---|---|---|"]
     every = []
-    for d, a in ((d, a) for d in DENSITIES for a in ALGOS if (d, a) in groups):
+    for d, a in ((d, a) for d in DENSITIES for a in LEARNERS if (d, a) in groups):
         evals = final_evals(groups[(d, a)])
         every += evals
         lines.append(f"| {d} / {ALGO_NAMES[a]} | {len(evals)} | {np.mean([e['train_wall_s'] for e in evals]):.0f} | "
@@ -282,7 +292,8 @@ def format_target(runs: list[Run], refs: dict[str, dict]) -> str:
     over seeds of the held-out evaluation against the density's reference platoons, and whether it is met."""
     groups = finished(runs)
     return format_target_check({f"{d} / {ALGO_NAMES[a]}": (len(groups[(d, a)]), target_check(
-        final_evals(groups[(d, a)]), refs[d], d)) for d in DENSITIES for a in ALGOS if (d, a) in groups and d in refs})
+        final_evals(groups[(d, a)]), refs[d], d)) for d in DENSITIES for a in LEARNERS
+        if (d, a) in groups and d in refs})
 
 
 def learned_tests(runs: list[Run], refs: dict[str, dict]) -> dict[tuple[str, str], dict]:
@@ -294,7 +305,7 @@ def learned_tests(runs: list[Run], refs: dict[str, dict]) -> dict[tuple[str, str
 def format_learned_tests(tests: dict[tuple[str, str], dict]) -> str:
     """The learned test per (density, algo) as `learned.format_learned`'s table, rows named "<density> / <algo>"."""
     return format_learned({f"{d} / {ALGO_NAMES[a]}": tests[(d, a)]
-                           for d in DENSITIES for a in ALGOS if (d, a) in tests})
+                           for d in DENSITIES for a in LEARNERS if (d, a) in tests})
 
 
 def contributions(runs: list[Run]) -> dict[tuple[str, str], dict]:
@@ -331,7 +342,7 @@ def format_contributions(rows: dict[tuple[str, str], dict]) -> str:
     lines = ["| cell | seeds | untrained | after pre-training | learner | learner, unshielded | demonstrations: "
              "pre-trained - untrained [95% t] | RL: learner - where RL started [95% t] | the layers: learner - "
              "unshielded [95% t] | collision rate, unshielded -> with the layers |", "|" + "---|" * 10]
-    for d, a in ((d, a) for d in DENSITIES for a in ALGOS if (d, a) in rows):
+    for d, a in ((d, a) for d in DENSITIES for a in LEARNERS if (d, a) in rows):
         r = rows[(d, a)]
         saved = r["pretrained"] is not None
         pretrained, demonstrations = ((f"{r['pretrained']:.1f}", format_interval(r["demonstrations"])) if saved else
@@ -347,46 +358,51 @@ def format_contributions(rows: dict[tuple[str, str], dict]) -> str:
     return "\n".join(lines)
 
 
-def what_is_compared(tests: dict[tuple[str, str], dict], density: str) -> str:
-    """What the NoisyNet-MADQN vs MADQN verdict at a density compares: two learners, a learner and a
+def what_is_compared(tests: dict[tuple[str, str], dict], density: str, pair: tuple[str, str] = ALGOS) -> str:
+    """What the verdict of `pair` (NoisyNet-MADQN vs MADQN) at a density compares: two learners, a learner and a
     non-learner, or two non-learners (by the learned test; "untested" without it)."""
-    if not all((density, a) in tests for a in ALGOS):
+    if not all((density, a) in tests for a in pair):
         return "untested"
-    winners = [ALGO_NAMES[a] for a in ALGOS if tests[(density, a)]["learned"]]
+    winners = [ALGO_NAMES[a] for a in pair if tests[(density, a)]["learned"]]
     if len(winners) == 1:
         return f"a learner ({winners[0]}) and a non-learner"
     return "two learners" if winners else "two non-learners"
 
 
-def verdicts(runs: list[Run], reps: int = 2000, tests: dict | None = None) -> list[dict]:
-    """Per density with both algorithms finished: NoisyNet-MADQN vs MADQN on the last-interval training return
-    and on the held-out evaluation return; with `tests` (`learned`), what the comparison compares."""
+def verdicts(runs: list[Run], reps: int = 2000, tests: dict | None = None, pair: tuple[str, str] = ALGOS
+             ) -> list[dict]:
+    """Per density with both learners of `pair` finished (NoisyNet-MADQN vs MADQN, or vs its noise-free network):
+    the first against the second on the last-interval training return and on the held-out evaluation return; with
+    `tests` (`learned`), what the comparison compares."""
     groups, rows = finished(runs), []
     for density in DENSITIES:
-        x, y = groups.get((density, "noisynet")), groups.get((density, "madqn"))
+        x, y = groups.get((density, pair[0])), groups.get((density, pair[1]))
         if not (x and y):
             continue
         for score, get in (("last-interval training return", lambda g: [interval_returns(r)[-1] for r in g]),
                            ("held-out evaluation return", lambda g: [e["mean_return"] for e in final_evals(g)])):
             sx, sy = get(x), get(y)
             diff, lo, hi = welch_interval(sx, sy)
-            verdict = ("undecided (1 seed)" if np.isnan(lo) else "NoisyNet-MADQN better" if lo > 0 else
-                       "MADQN better" if hi < 0 else "no clear difference")
-            rows.append({"density": density, "score": score, "seeds": (len(sx), len(sy)),
-                         "noisynet": float(np.mean(sx)), "madqn": float(np.mean(sy)), "diff": diff,
-                         "diff_ci": (lo, hi), "verdict": verdict,
-                         "compares": what_is_compared(tests or {}, density)} | rliable_scores(sx, sy, reps))
+            verdict = ("undecided (1 seed)" if np.isnan(lo) else f"{ALGO_NAMES[pair[0]]} better" if lo > 0 else
+                       f"{ALGO_NAMES[pair[1]]} better" if hi < 0 else "no clear difference")
+            rows.append({"density": density, "score": score, "pair": tuple(pair), "seeds": (len(sx), len(sy)),
+                         "x": float(np.mean(sx)), "y": float(np.mean(sy)), "diff": diff, "diff_ci": (lo, hi),
+                         "verdict": verdict, "compares": what_is_compared(tests or {}, density, pair)}
+                        | rliable_scores(sx, sy, reps))
     return rows
 
 
 def format_verdicts(rows: list[dict]) -> str:
-    lines = ["| density | score | seeds | NoisyNet-MADQN mean (IQM [CI]) | MADQN mean (IQM [CI]) | difference [95% CI] "
-             "| P(NoisyNet > MADQN) [CI] | verdict | compares |", "|" + "---|" * 9]
+    """`verdicts`' rows (one pair) as a table."""
+    x, y = rows[0]["pair"] if rows else ALGOS
+    lines = [f"| density | score | seeds | {ALGO_NAMES[x]} mean (IQM [CI]) | {ALGO_NAMES[y]} mean (IQM [CI]) | "
+             f"difference [95% CI] | P({SHORT_NAMES[x]} > {SHORT_NAMES[y]}) [CI] | verdict | compares |",
+             "|" + "---|" * 9]
     for r in rows:
         lo, hi = r["diff_ci"]
         lines.append(
-            f"| {r['density']} | {r['score']} | {r['seeds'][0]}+{r['seeds'][1]} | {r['noisynet']:.0f} "
-            f"({r['iqm_x']:.0f} [{r['iqm_x_ci'][0]:.0f}, {r['iqm_x_ci'][1]:.0f}]) | {r['madqn']:.0f} "
+            f"| {r['density']} | {r['score']} | {r['seeds'][0]}+{r['seeds'][1]} | {r['x']:.0f} "
+            f"({r['iqm_x']:.0f} [{r['iqm_x_ci'][0]:.0f}, {r['iqm_x_ci'][1]:.0f}]) | {r['y']:.0f} "
             f"({r['iqm_y']:.0f} [{r['iqm_y_ci'][0]:.0f}, {r['iqm_y_ci'][1]:.0f}]) | "
             f"{format_interval((r['diff'], lo, hi))} "
             f"| {r['poi']:.2f} [{r['poi_ci'][0]:.2f}, {r['poi_ci'][1]:.2f}] | {r['verdict']} | "

@@ -137,8 +137,9 @@ def test_best_run_prefers_own_lane_overtakes_then_full_passes_then_no_collisions
 
 
 def test_verdict_table_formats_each_row():
-    row = {"density": "low", "score": "s", "seeds": (5, 5), "noisynet": 10.0, "madqn": 5.0, "iqm_x": 10.0,
-           "iqm_x_ci": (9.0, 11.0), "iqm_y": 5.0, "iqm_y_ci": (4.0, 6.0), "poi": 0.9, "poi_ci": (0.7, 1.0)}
+    row = {"density": "low", "score": "s", "pair": ("noisynet", "madqn"), "seeds": (5, 5), "x": 10.0, "y": 5.0,
+           "iqm_x": 10.0, "iqm_x_ci": (9.0, 11.0), "iqm_y": 5.0, "iqm_y_ci": (4.0, 6.0), "poi": 0.9,
+           "poi_ci": (0.7, 1.0)}
     lines = tables.format_verdicts([row | {"diff": 5.0, "diff_ci": (1.0, 9.0), "verdict": "v", "compares": "c"},
                                      row | {"diff": 5.0, "diff_ci": (1.0, 9.0), "verdict": "v"}]).splitlines()[2:]
     assert "+5.0 [+1.0, +9.0]" in lines[0] and "0.90 [0.70, 1.00]" in lines[0] and lines[0].endswith("| v | c |")
@@ -584,3 +585,35 @@ def test_the_cost_table_by_hand(tmp_path):
     assert tables.format_cost(runs).splitlines()[2:] == ["| low / NoisyNet-MADQN | 2 | 200 | 3600 | 2.00 |",
                                                           "| low / MADQN | 1 | 50 | 3600 | 1.00 |",
                                                           "| all | 3 | 150 | 3600 | 3.00 |"]
+
+
+def test_the_noise_free_learner_is_a_cell_of_its_own_with_its_own_verdict(tmp_path):
+    """A comparison with the noise-free learner: its cell `low/noisefree` is NoisyNet-MADQN with σ0 = 0, grouped as
+    its own learner. Made-up returns: NoisyNet-MADQN 10, 11, 12 against the noise-free 0, 1, 2 -> +10 with a Welch
+    interval above 0 (a difference of 10 with s = 1 in both: half-width t_{4, 0.975} sqrt(2/3) = 2.776 x 0.816 =
+    2.27), so NoisyNet-MADQN is better; the paper has no Table 2 value for it."""
+    runs = compare.comparison("default", ("low",), ("noisynet", "noisefree"), [0, 1, 2], tmp_path, {"episodes": 5})
+    free = [r for r in runs if r.cell == "low/noisefree"]
+    assert len(free) == 3 and all(r.config.algo == "noisynet" and r.config.sigma0 == 0.0 for r in free)
+    assert all(r.folder == tmp_path / "low" / "noisefree" / f"seed{r.seed}" for r in free)
+    for run in runs:
+        value = 10.0 + run.seed if run not in free else float(run.seed)
+        run.folder.mkdir(parents=True)
+        (run.folder / "final_eval.json").write_text(json.dumps({"mean_return": value}))
+        with open(run.folder / "episodes.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, ["episode", "return"])
+            w.writeheader()
+            w.writerows({"episode": e, "return": value} for e in range(1, 6))
+    assert sorted(tables.finished(runs)) == [("low", "noisefree"), ("low", "noisynet")]
+    assert tables.verdicts(runs, reps=200) == []  # no MADQN: no paper verdict
+    rows = tables.verdicts(runs, reps=200, pair=("noisynet", "noisefree"))
+    held_out = rows[1]
+    assert held_out["diff"] == pytest.approx(10.0) and held_out["verdict"] == "NoisyNet-MADQN better"
+    assert held_out["diff_ci"] == pytest.approx((10.0 - 2.27, 10.0 + 2.27), abs=0.01)
+    text = tables.format_verdicts(rows)
+    assert "| NoisyNet-MADQN mean (IQM [CI]) | noise-free (σ0 = 0) mean (IQM [CI]) |" in text
+    assert "P(NoisyNet > noise-free)" in text and "+10.0 [+7.7, +12.3]" in text
+    table2 = tables.format_table2(runs)
+    assert "| low | noise-free (σ0 = 0) | 3 | 1 [" in table2 and table2.splitlines()[3].endswith("] | |")
+    with pytest.raises(ValueError, match="valid: noisynet, madqn, noisefree"):
+        compare.comparison("default", ("low",), ("noise",), [0], tmp_path / "x")
