@@ -271,20 +271,17 @@ def format_cost(runs: list[Run]) -> str:
     (`train_wall_s`: Alg. 1's episodes, summed over resumes) and of the whole run (`this_call_s`: demonstrations,
     pre-training, training and every held-out evaluation, in the call that finished it), and the sum of the latter
     in hours; the last row sums every cell."""
+    def row(name: str, evals: list[dict]) -> str:
+        train, whole = ([e[k] for e in evals] for k in ("train_wall_s", "this_call_s"))
+        return f"| {name} | {len(evals)} | {np.mean(train):.0f} | {np.mean(whole):.0f} | {sum(whole) / 3600:.2f} |"
+
     groups = finished(runs)
+    cells = {f"{d} / {ALGO_NAMES[a]}": final_evals(groups[(d, a)]) for d in DENSITIES for a in LEARNERS
+             if (d, a) in groups}
     lines = ["| cell | runs | training s per run | whole run s per run | whole runs, hours |", "|---|---|---|---|---|"]
-    every = []
-    for d, a in ((d, a) for d in DENSITIES for a in LEARNERS if (d, a) in groups):
-        evals = final_evals(groups[(d, a)])
-        every += evals
-        lines.append(f"| {d} / {ALGO_NAMES[a]} | {len(evals)} | {np.mean([e['train_wall_s'] for e in evals]):.0f} | "
-                     f"{np.mean([e['this_call_s'] for e in evals]):.0f} | "
-                     f"{sum(e['this_call_s'] for e in evals) / 3600:.2f} |")
-    if every:
-        lines.append(f"| all | {len(every)} | {np.mean([e['train_wall_s'] for e in every]):.0f} | "
-                     f"{np.mean([e['this_call_s'] for e in every]):.0f} | "
-                     f"{sum(e['this_call_s'] for e in every) / 3600:.2f} |")
-    return "\n".join(lines)
+    lines += [row(name, evals) for name, evals in cells.items()]
+    every = [e for evals in cells.values() for e in evals]
+    return "\n".join(lines + ([row("all", every)] if every else []))
 
 
 def format_target(runs: list[Run], refs: dict[str, dict]) -> str:
@@ -309,7 +306,7 @@ def format_learned_tests(tests: dict[tuple[str, str], dict]) -> str:
 
 
 def contributions(runs: list[Run]) -> dict[tuple[str, str], dict]:
-    """What each part did, per (density, algo) with finished runs, held out. Per training seed k, scene-paired
+    """What each part did, per (density, learner) with finished runs, held out. Per training seed k, scene-paired
     (`stats.scene_paired`), with U, P, L the untrained, pre-trained and trained networks and L' the trained one
     unshielded:
         demonstrations_k = R_k(P) - R_k(U),   RL_k = R_k(L) - R_k(P or U),   layers_k = R_k(L) - R_k(L'),
@@ -318,27 +315,27 @@ def contributions(runs: list[Run]) -> dict[tuple[str, str], dict]:
     has demonstrations None and RL from U; a scene without safety layers has no L' (layers None)."""
     rows = {}
     for key, group in finished(runs).items():
-        learner, untrained = final_evals(group), [untrained_eval(r) for r in group]
+        trained, untrained = final_evals(group), [untrained_eval(r) for r in group]
         pretrained = [pretrained_eval(r) for r in group]
         pretrained = pretrained if all(pretrained) else None
-        off = [e.get("unshielded") for e in learner]
+        off = [e.get("unshielded") for e in trained]
         off = off if all(off) else None
         mean = lambda evals, k="mean_return": float(np.mean([e[k] for e in evals]))  # noqa: E731
         rows[key] = {
             "seeds": len(group), "demos": group[0].config.demo_episodes > 0, "untrained": mean(untrained),
-            "pretrained": mean(pretrained) if pretrained else None, "learner": mean(learner),
+            "pretrained": mean(pretrained) if pretrained else None, "learner": mean(trained),
             "unshielded": mean(off) if off else None,
             "demonstrations": t_interval([scene_paired(p, u) for p, u in zip(pretrained, untrained)])
             if pretrained else None,
-            "rl": t_interval([scene_paired(e, s) for e, s in zip(learner, pretrained or untrained)]),
-            "layers": t_interval([scene_paired(e, o) for e, o in zip(learner, off)]) if off else None,
-            "collision_rate": mean(learner, "collision_rate"),
+            "rl": t_interval([scene_paired(e, s) for e, s in zip(trained, pretrained or untrained)]),
+            "layers": t_interval([scene_paired(e, o) for e, o in zip(trained, off)]) if off else None,
+            "collision_rate": mean(trained, "collision_rate"),
             "collision_rate_unshielded": mean(off, "collision_rate") if off else None}
     return rows
 
 
 def format_contributions(rows: dict[tuple[str, str], dict]) -> str:
-    """`contributions` as a table, one row per (density, algo) in the course's order."""
+    """`contributions` as a table, one row per (density, learner) in the course's order."""
     lines = ["| cell | seeds | untrained | after pre-training | learner | learner, unshielded | demonstrations: "
              "pre-trained - untrained [95% t] | RL: learner - where RL started [95% t] | the layers: learner - "
              "unshielded [95% t] | collision rate, unshielded -> with the layers |", "|" + "---|" * 10]
