@@ -303,6 +303,35 @@ def test_the_report_puts_the_planner_beside_every_learner(tiny):
     assert "| low | 0 of 20 |" in (out / "ceiling" / "metrics.md").read_text()  # the budget check: nothing yet
 
 
+def test_the_report_asks_whether_it_is_the_noise_only_where_the_noise_free_learner_ran(tiny):
+    """The tiny comparison plus 2 real tiny runs of the noise-free learner (σ0 = 0): verdict.md gains the section "Is
+    it the noise?", whose held-out row is NoisyNet-MADQN - noise-free, the difference of the means over seeds of
+    final_eval.json's return, with Welch's t interval (2 + 2 seeds: ν from Welch-Satterthwaite), all by hand; the
+    table2 and metrics rows name it; without those runs the section is absent."""
+    from scipy import stats as scipy_stats
+
+    runs, out = tiny
+    free = compare.comparison("default", ("low",), ("noisefree",), [0, 1], out / "results", TINY, scenes=runs[0].scenes)
+    sweep.sweep(free, workers=2, progress=False)
+    assert all(json.loads((r.folder / "config.json").read_text())["sigma0"] == 0.0 for r in free)
+    compare.report(runs + free, out / "noise", gifs=False, reps=50, progress=False)
+    verdict = (out / "noise" / "verdict.md").read_text()
+    section = verdict[verdict.index("Is it the noise?"):verdict.index("The ceiling")]
+    x, y = ([json.loads((r.folder / "final_eval.json").read_text())["mean_return"] for r in group]
+            for group in ([r for r in runs if r.config.algo == "noisynet"], free))
+    vx, vy = np.var(x, ddof=1) / 2, np.var(y, ddof=1) / 2
+    nu = (vx + vy) ** 2 / (vx ** 2 + vy ** 2)  # Welch-Satterthwaite, 1 degree of freedom per group
+    half = scipy_stats.t.ppf(0.975, nu) * np.sqrt(vx + vy)
+    diff = np.mean(x) - np.mean(y)
+    row = next(line for line in section.splitlines() if line.startswith("| low | held-out evaluation return | 2+2 |"))
+    assert f" | {stats.format_interval((diff, diff - half, diff + half))} | " in row, row
+    assert "| NoisyNet-MADQN mean (IQM [CI]) | noise-free (σ0 = 0) mean (IQM [CI]) |" in section
+    assert "| low | noise-free (σ0 = 0) | 2 |" in (out / "noise" / "table2.md").read_text()
+    assert "| low | noise-free (σ0 = 0) | 2 |" in (out / "noise" / "metrics.md").read_text()
+    compare.report(runs, out / "no-noise", gifs=False, reps=50, progress=False)
+    assert "Is it the noise?" not in (out / "no-noise" / "verdict.md").read_text()
+
+
 def test_the_metrics_figure_marks_each_learners_untrained_and_pre_trained_networks(tiny, tmp_path, monkeypatch):
     """Oracle: the means over seeds of each run's untrained_eval.json and pretrained_eval.json, read here."""
     import matplotlib.pyplot as plt
