@@ -216,14 +216,15 @@ def main_diagnose(argv: list[str] | None = None) -> int:
     return 0
 
 
-def sweep_parser(prog: str, description: str, seeds: str, out: str) -> Parser:
+def sweep_parser(prog: str, description: str, seeds: str, out: str, algos: str = ", ".join(ALGOS)) -> Parser:
     """The options that `study`, `explore` and `compare` share: which seeds, how long, where, and on what. `seeds`:
-    the default training seeds ("0-4"), or the words that say what they are where they depend on other options."""
+    the default training seeds ("0-4"), or the words that say what they are where they depend on other options;
+    `algos`: the learners `--algos` takes, and its default."""
     from platoon.sweep import BACKENDS
 
     parser = Parser(prog=prog, description=description)
     parser.add_argument("--densities", default=None, help="comma-separated, of " + ", ".join(DENSITIES))
-    parser.add_argument("--algos", default=None, help="comma-separated, of " + ", ".join(ALGOS))
+    parser.add_argument("--algos", default=None, help="comma-separated, of " + algos)
     parser.add_argument("--seeds", type=parse_seeds, default=None, help=f"training seeds (default {seeds}; study "
                         "--report: every seed on disk)")
     parser.set_defaults(default_seeds=parse_seeds(seeds) if seeds[:1].isdigit() else None)
@@ -357,8 +358,9 @@ def main_compare(argv: list[str] | None = None) -> int:
     parser = sweep_parser("python -m platoon compare", "Step 7: NoisyNet-MADQN vs MADQN at three densities "
                           "(resumable: run it again to go on), then the report: Table 2, Fig. 4, the held-out "
                           "metrics, the verdict, Fig. 5.", "the preset's: " + "; ".join(
-                              f"{p} {s[0]}-{s[-1]}" for p, (s, _) in compare.PLANS.items()),
-                          "results/compare[-<preset>]")
+                              f"{p} {plan.seeds[0]}-{plan.seeds[-1]}" for p, plan in compare.PLANS.items()),
+                          "results/compare[-<preset>]", ", ".join(tables.LEARNERS) + " (default: the preset's, " +
+                          "; ".join(f"{p} {','.join(plan.learners)}" for p, plan in compare.PLANS.items()) + ")")
     parser.add_argument("--scenes", type=parse_seeds, default=None,
                         help="env seeds of the held-out evaluation (default: the preset's, 200-219 for a record, "
                              "300-349 for a confirmation)")
@@ -377,7 +379,8 @@ def main_compare(argv: list[str] | None = None) -> int:
     overrides = parse_set(parser, args.set) | ({"episodes": args.episodes} if args.episodes is not None else {})
     try:
         runs = compare.comparison(args.preset, parse_choices(parser, args.densities, DENSITIES, "density", DENSITIES),
-                                  parse_choices(parser, args.algos, tables.LEARNERS, "algo", ALGOS),
+                                  parse_choices(parser, args.algos, tables.LEARNERS, "algo",
+                                                compare.PLANS[args.preset].learners),
                                   args.seeds, out, overrides, args.scenes)
     except (KeyError, ValueError, TypeError) as err:
         parser.error(str(err.args[0] if isinstance(err, KeyError) else err))

@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import NamedTuple
 
 from platoon.ceiling import CACHE, budget_check, format_budget_check, format_ceiling, planner_summary, read_ceiling
 from platoon.evaluation import HELD_OUT_SEEDS
@@ -54,12 +55,21 @@ from platoon.tables import (ALGO_NAMES, LEARNERS, contributions, final_evals, fi
 CONFIRMATION_SEEDS = range(5, 13)
 CONFIRMATION_SCENES = tuple(range(300, 350))
 RECORD_SEEDS = range(5)
-PLANS = {  # preset -> (training seeds, held-out scenes) of its comparison
-    "default": (CONFIRMATION_SEEDS, CONFIRMATION_SCENES),
-    "paper": (CONFIRMATION_SEEDS, CONFIRMATION_SCENES),
-    "paper-before-screen": (RECORD_SEEDS, HELD_OUT_SEEDS),
-    "default-before-screen": (RECORD_SEEDS, HELD_OUT_SEEDS),
-    "dqfd-20": (RECORD_SEEDS, HELD_OUT_SEEDS),
+
+
+class Plan(NamedTuple):
+    """What a preset's comparison trains and reads: its training seeds, held-out scenes and learners."""
+    seeds: range
+    scenes: tuple
+    learners: tuple = ALGOS
+
+
+PLANS = {
+    "default": Plan(CONFIRMATION_SEEDS, CONFIRMATION_SCENES),
+    "paper": Plan(CONFIRMATION_SEEDS, CONFIRMATION_SCENES),
+    "paper-before-screen": Plan(RECORD_SEEDS, HELD_OUT_SEEDS),
+    "default-before-screen": Plan(RECORD_SEEDS, HELD_OUT_SEEDS),
+    "dqfd-20": Plan(RECORD_SEEDS, HELD_OUT_SEEDS),
 }
 
 
@@ -81,14 +91,17 @@ def default_figures(preset: str) -> Path:
 
 
 
-def comparison(preset: str = "default", densities=tuple(DENSITIES), algos=ALGOS, seeds=None,
+def comparison(preset: str = "default", densities=tuple(DENSITIES), algos=None, seeds=None,
                out: str | os.PathLike | None = None, overrides: dict | None = None, scenes=None) -> list[Run]:
     """The comparison's runs, every input checked first (step 6's `plan`): cell `<density>/<learner>` (`algos`, of
     `tables.LEARNERS`: an algorithm, or "noisefree", `LEARNER_FIELDS`), training seeds `seeds`, held out on env
-    seeds `scenes` (None: the preset's, `PLANS`)."""
+    seeds `scenes` (None: the preset's `Plan`, `PLANS`)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
-    seeds, scenes = PLANS[preset][0] if seeds is None else seeds, PLANS[preset][1] if scenes is None else scenes
+    plan_of = PLANS[preset]
+    seeds = plan_of.seeds if seeds is None else seeds
+    scenes = plan_of.scenes if scenes is None else scenes
+    algos = plan_of.learners if algos is None else algos
     for what, given, valid in (("density", densities, DENSITIES), ("algo", algos, LEARNERS)):
         bad = [g for g in given if g not in valid]
         if bad or not given:

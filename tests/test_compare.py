@@ -616,6 +616,33 @@ def test_the_cost_table_by_hand(tmp_path):
                                                           "| all | 3 | 150 | 3600 | 3.00 |"]
 
 
+def test_a_plan_names_the_learners_its_comparison_trains(tmp_path, monkeypatch):
+    """A preset's `Plan` says which learners its comparison trains when none are given, in the module and in
+    `python -m platoon compare`'s default; learners given replace them. Today every plan trains the paper's two."""
+    from platoon import cli
+
+    assert all(plan.learners == ("noisynet", "madqn") for plan in compare.PLANS.values())
+    monkeypatch.setitem(compare.PLANS, "paper", compare.Plan(range(2), (200, 201), ("noisynet", "noisefree")))
+    runs = compare.comparison("paper", ("low",), out=tmp_path)
+    assert [(r.cell, r.seed) for r in runs] == [("low/noisynet", 0), ("low/noisynet", 1), ("low/noisefree", 0),
+                                                ("low/noisefree", 1)]
+    assert [r.config.sigma0 for r in runs] == [PRESETS["paper"]["sigma0"]] * 2 + [0.0, 0.0]
+    assert runs[0].scenes == (200, 201)
+    assert {r.cell for r in compare.comparison("paper", ("low",), ("madqn",), out=tmp_path)} == {"low/madqn"}
+    asked = []
+
+    def planned(preset, densities, algos, *args):  # what the command asks for, then stop before training
+        asked.append(tuple(algos))
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(compare, "comparison", planned)
+    for argv, learners in ((["--preset", "paper"], ("noisynet", "noisefree")), (["--preset", "default"],
+                           ("noisynet", "madqn")), (["--preset", "paper", "--algos", "madqn"], ("madqn",))):
+        with pytest.raises(SystemExit):
+            cli.main_compare([*argv, "--out", str(tmp_path / "o"), "--figures", str(tmp_path / "f")])
+        assert asked.pop() == learners, argv
+
+
 def test_the_noise_free_learner_is_a_cell_of_its_own_with_its_own_verdict(tmp_path):
     """A comparison with the noise-free learner: its cell `low/noisefree` is NoisyNet-MADQN with σ0 = 0, grouped as
     its own learner. Made-up returns: NoisyNet-MADQN 10, 11, 12 against the noise-free 0, 1, 2 -> +10 with a Welch

@@ -150,7 +150,7 @@ def test_the_default_setting_is_the_second_choice_and_every_committed_run_keeps_
     assert len(cells) > 50
     sweep.plan(cells, range(5), results / "study")  # raises "other settings" on a mismatch
     for preset in PRESETS:  # 3 densities x 2 algos x the preset's seeds (a confirmation's not all trained yet)
-        seeds = compare.PLANS[preset][0]
+        seeds = compare.PLANS[preset].seeds
         assert len(compare.comparison(preset, out=ROOT / compare.default_out(preset))) == 6 * len(seeds)
 
 
