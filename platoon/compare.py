@@ -38,6 +38,7 @@ from typing import NamedTuple
 
 from platoon.ceiling import CACHE, budget_check, format_budget_check, format_ceiling, planner_summary, read_ceiling
 from platoon.evaluation import HELD_OUT_SEEDS
+from platoon.goals import format_goals, goal_row
 from platoon.figures import best_run, plot_eval_curves, plot_metrics, render_key, render_overtaking
 from platoon.learned import references
 from platoon.madqn import ALGOS
@@ -146,16 +147,18 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
     tests = learned_tests(runs, refs)
     rows, progress = verdicts(runs, reps, tests), progress_line(runs)
     noise = verdicts(runs, reps, tests, ("noisynet", "noisefree"))  # only where the noise-free learner ran
-    cache = read_ceiling(ceiling)
-    ceiling_table = the_ceiling(runs, refs, scenes, unshielded_scenes, cache)
+    planners, planners_off = the_planner(runs, scenes, unshielded_scenes, read_ceiling(ceiling))
+    ceiling_table = the_ceiling(runs, refs, planners, planners_off)
+    goals = the_goals(runs, refs, tests, planners, planners_off)
     sections = {"table2.md": TABLE2_TEXT.format(training=format_table2(runs, "training", training_refs),
                                                 eval=format_table2(runs, "eval", training_refs)),
                 "metrics.md": METRICS_TEXT.format(held_out=scene_range(runs), metrics=format_metrics(runs, refs),
                                                   shields=format_shields(runs, refs, unshielded_refs),
                                                   target=format_target(runs, refs), ceiling=ceiling_table,
-                                                  check=format_budget_check(budget_check(cache)),
+                                                  check=format_budget_check(budget_check(read_ceiling(ceiling))),
                                                   cost=format_cost(runs)),
                 "verdict.md": progress + VERDICT_TEXT.format(learned=format_learned_tests(tests),
+                                                             goals=format_goals(goals, ALGO_NAMES),
                                                              contributions=format_contributions(contributions(runs)),
                                                              verdicts=format_verdicts(rows), ceiling=ceiling_table,
                                                              noise=NOISE_TEXT.format(noise=format_verdicts(noise))
@@ -171,16 +174,27 @@ def report(runs: list[Run], figures: str | os.PathLike, gifs: bool = True, reps:
     return {"sections": sections, "tests": tests, "verdicts": rows + noise, "progress": progress}
 
 
-def the_ceiling(runs: list[Run], refs: dict, scenes: dict, unshielded_scenes: dict, cache: dict) -> str:
-    """The ceiling's table (`ceiling.format_ceiling`) from the planner's episodes (`ceiling.read_ceiling`) on the
-    runs' held-out scenes."""
+def the_planner(runs: list[Run], scenes: dict, unshielded_scenes: dict, cache: dict) -> tuple[dict, dict]:
+    """The planner's summaries (`ceiling.planner_summary`, None where it has played none) per density on the runs'
+    held-out scenes, with the safety layers on and unshielded, from its episodes (`ceiling.read_ceiling`)."""
     seeds = runs[0].scenes
     planners = {d: planner_summary(cache, d, v["env_config"], seeds) for d, v in scenes.items()}
     # a scene without safety layers is its own unshielded twin
     off = {d: planner_summary(cache, d, unshielded_scenes[d]["env_config"], seeds) if d in unshielded_scenes
            else planners[d] for d in scenes}
+    return planners, off
+
+
+def the_goals(runs: list[Run], refs: dict, tests: dict, planners: dict, planners_off: dict) -> dict:
+    """The confirmation's goals (`goals.goal_row`) per (density, learner) with a learned test."""
+    return {key: goal_row(final_evals(group), refs[key[0]], tests[key], key[0], planners[key[0]],
+                          planners_off[key[0]]) for key, group in finished(runs).items() if key in tests}
+
+
+def the_ceiling(runs: list[Run], refs: dict, planners: dict, planners_off: dict) -> str:
+    """The ceiling's table (`ceiling.format_ceiling`) from the planner's summaries (`the_planner`)."""
     learners = {f"{d} / {ALGO_NAMES[a]}": final_evals(g) for (d, a), g in finished(runs).items()}
-    return format_ceiling(learners, refs, planners, off, len(seeds))
+    return format_ceiling(learners, refs, planners, planners_off, len(runs[0].scenes))
 
 
 def draw_overtaking(run: Run, figures: Path, density: str, gifs: bool) -> None:
@@ -223,7 +237,10 @@ VERDICT_TEXT = (
     "start, the better of its own training seeds' untrained and pre-trained networks: per seed the mean over scenes "
     "of the scene-paired difference, then the mean over seeds with its Student-t 95% interval (learned: both "
     "intervals above 0). Did: learned; imitated (below its teacher, the scripted platoon, and not above its own "
-    "pre-trained network); or not learned\n\n{learned}\n\nWhat each part did, held out, per seed the mean over "
+    "pre-trained network); or not learned\n\n{learned}\n\nThe goals (`platoon.goals`): with the safety layers "
+    "off, a collision rate of at most the bound; with them on, learned, and at least the teacher where the goal says "
+    "so. A goal missed says by how much, and whether the planner, on the scenes it has played, reaches it (it reads "
+    "the simulator: yes says the scene allows it)\n\n{goals}\n\nWhat each part did, held out, per seed the mean over "
     "scenes of the scene-paired difference, then the mean over seeds with its Student-t 95% interval: the "
     "demonstrations (the network after DQfD pre-training - the untrained one: imitation alone), RL (the learner - "
     "the network RL started from: the pre-trained one, or the untrained one without demonstrations; the two add up "

@@ -264,6 +264,13 @@ def test_report_writes_every_table_and_figure_from_the_runs(tiny):
         row = next(line for line in verdict.splitlines() if line.startswith(f"| low / {tables.ALGO_NAMES[algo]} | 2 | ")
                    and " -> " in line)  # the row of what each part did
         assert row.split(" | ")[8].startswith(f"{layers:+.1f} ["), row
+    # the goals: each learner's unshielded collision rate, the mean over seeds of final_eval.json's twin, by hand
+    goal_lines = verdict[verdict.index("The goals"):verdict.index("What each part did")].splitlines()
+    for algo in ("noisynet", "madqn"):
+        evals = [json.loads((r.folder / "final_eval.json").read_text()) for r in runs if r.config.algo == algo]
+        row = next(line for line in goal_lines if line.startswith(f"| low / {tables.ALGO_NAMES[algo]} | 2 | "))
+        assert row.split(" | ")[2].startswith(f"{np.mean([e['unshielded']['collision_rate'] for e in evals]):.2f}: ")
+        assert row.endswith("| the planner has not played these scenes |") or "every goal met" in row, row
     # Table 2's reference row: the best constant platoon on the runs' training env seeds (references_training.json)
     training = json.loads((out / "results" / "references_training.json").read_text())["low"]
     assert training["policy"] == best and sorted(training["returns"]) == ["0", "1"]

@@ -121,3 +121,16 @@ def test_every_interval_the_docs_quote_is_in_a_committed_report(doc):
     lines = (ROOT / doc).read_text(encoding="utf-8").splitlines()
     stale = [f"line {i}: {q}" for i, line in enumerate(lines, 1) for q in INTERVAL.findall(line) if q not in reports]
     assert not stale, f"{doc} quotes intervals no committed report holds:\n" + "\n".join(stale)
+
+
+def test_what_the_results_page_says_of_the_goals_is_the_committed_report():
+    """docs/results.md: on today's default confirmation no cell meets the collision goal and none returns at least
+    its teacher at low density (figures/verdict.md, "The goals"). When the report changes, fix that sentence."""
+    assert "no cell meets the collision goal, and no cell\n  returns at least its teacher at low density" in (
+        ROOT / "docs" / "results.md").read_text(encoding="utf-8")
+    verdict = (ROOT / "figures" / "verdict.md").read_text(encoding="utf-8")
+    section = verdict[verdict.index("The goals"):verdict.index("What each part did")]
+    rows = [line.split(" | ") for line in section.splitlines() if re.match(r"\| (low|middle|high) / ", line)]
+    assert len(rows) == 6, "the goals table has one row per density and learner"
+    assert all(": short by " in row[2] for row in rows)
+    assert all(": short by " in row[4] for row in rows if row[0].startswith("| low / "))

@@ -33,7 +33,7 @@ LATER = {
 ORDER = ["provenance", "noisy", "bench_noise", "rewards", "observation", "vehicles", "scenes", "env", "scripted",
          "planner", "bench_env", "pettingzoo_env", "replay", "evaluation", "dqfd", "shield", "settings", "runs",
          "madqn", "diagnostics", "sb3_learner", "stats", "sweep", "learned", "study_cells", "study", "exploration",
-         "safety_screen", "tables", "figures", "ceiling", "compare", "cli", "cli_screens", "bench", "__main__"]
+         "safety_screen", "tables", "figures", "ceiling", "goals", "compare", "cli", "cli_screens", "bench", "__main__"]
 
 
 def platoon_imports(path: Path) -> set[str]:
