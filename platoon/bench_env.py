@@ -1,5 +1,6 @@
-"""Benchmark of step 3: the environment's speed, with the numpy and with highway-env's observation, and where a
-step's time goes (cProfile). `python -m platoon bench env` prints both; notebook 03 imports this module.
+"""Benchmark of step 3: the environment's speed with the numpy and with highway-env's observation, then with
+`PlatoonRoad`'s and with highway-env's neighbour search, and where a step's time goes (cProfile). `python -m platoon
+bench env` prints them; notebook 03 imports this module.
 """
 from __future__ import annotations
 
@@ -14,11 +15,15 @@ from highway_env.vehicle.objects import RoadObject
 
 from platoon.env import ACTIONS, PlatoonOvertakingEnv, make_env
 from platoon.observation import FastKinematicObservation
+from platoon.scenes import DEFAULT_ENV_CONFIG
+from platoon.vehicles import PlatoonRoad
 
 
-def bench_steps(fast_observation: bool, density: str = "high", steps: int = 300, seed: int = 0) -> tuple[int, float]:
-    """(env steps, seconds) of ``steps`` steps with seeded random actions; a crash starts the next seeded episode."""
-    env = make_env(density, fast_observation=fast_observation)
+def bench_steps(fast_observation: bool, density: str = "high", steps: int = 300, seed: int = 0,
+                env_config: dict | None = None) -> tuple[int, float]:
+    """(env steps, seconds) of ``steps`` steps with seeded random actions; a crash starts the next seeded episode.
+    `env_config`: on top of the paper's scene (None: the paper's)."""
+    env = make_env(density, **{**(env_config or {}), "fast_observation": fast_observation})
     rng = np.random.default_rng(seed)
     actions = rng.integers(0, len(ACTIONS), size=(steps, env.config["controlled_vehicles"]))
     episode, start = seed, time.perf_counter()
@@ -29,6 +34,20 @@ def bench_steps(fast_observation: bool, density: str = "high", steps: int = 300,
             episode += 1
             env.reset(seed=episode)
     return steps, time.perf_counter() - start
+
+
+def bench_neighbour_search(ours: bool, density: str = "high", steps: int = 300, seed: int = 0) -> tuple[int, float]:
+    """`bench_steps` (numpy observation) in the default scene, whose gap keeping asks for each AV's leader at every
+    simulation step, with `PlatoonRoad`'s neighbour search, or with highway-env's (`Road.neighbour_vehicles`) put
+    back for the measurement."""
+    if ours:
+        return bench_steps(True, density, steps, seed, DEFAULT_ENV_CONFIG)
+    mine = PlatoonRoad.neighbour_vehicles
+    PlatoonRoad.neighbour_vehicles = Road.neighbour_vehicles
+    try:
+        return bench_steps(True, density, steps, seed, DEFAULT_ENV_CONFIG)
+    finally:
+        PlatoonRoad.neighbour_vehicles = mine
 
 
 def profile_step(density: str = "high", steps: int = 300, seed: int = 0) -> dict[str, float]:

@@ -1,4 +1,5 @@
-"""Step 3, the vehicles and the road: the AVs' two safety layers and a collision check that skips far pairs.
+"""Step 3, the vehicles and the road: the AVs' two safety layers, and a road whose collision check skips far pairs
+and whose neighbour search runs on plain floats (both give highway-env's results, faster).
 
 Both layers are named deviations (docs/deviations.md), each an env key that is off in the paper's scene and on in
 the default one: ``av_gap_keeping`` (longitudinal: `GapKeepingMDPVehicle` brakes, as IDM's interaction term
@@ -10,10 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 from highway_env.envs.common.action import DiscreteMetaAction
+from highway_env.road.lane import StraightLane
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Landmark
 
 from platoon.rewards import RewardConfig
 
@@ -90,14 +93,44 @@ def supervise(env, action: np.ndarray) -> np.ndarray:
 
 
 class PlatoonRoad(Road):
-    """highway-env's ``Road`` with its all-pairs collision check narrowed to pairs that can touch.
+    """highway-env's ``Road`` with its all-pairs collision check narrowed to pairs that can touch, and its
+    neighbour search on plain floats on a straight road along x.
 
     ``Road.step`` calls ``handle_collisions`` for every pair of vehicles; for a pair farther apart than the
     spherical pre-check of ``RoadObject._is_colliding`` (half diagonals plus the distance the first one covers in
     dt) that call does nothing. One numpy distance matrix finds the pairs within that reach (plus a 1 cm margin
     for rounding), and only those are handed to highway-env, in the same order, so the result is the same
     (tested against ``Road.step``).
+
+    ``Road.neighbour_vehicles`` (every vehicle's leader and follower, many times a step) projects each vehicle on
+    the lane through numpy calls on 2-vectors (a dot product, ``on_lane``). On a lane along x (direction exactly
+    (1, 0), as ``straight_road_network`` builds them) that projection is exact subtraction, s = x - x_0 and
+    lateral = y - y_0, so the same loop on plain floats gives the same floats and the same neighbours, ties
+    included; any other lane goes to highway-env (tested against ``Road.neighbour_vehicles``).
     """
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        lane_index = lane_index or vehicle.lane_index
+        lane = self.network.get_lane(lane_index) if lane_index else None
+        if (lane is None or self.neighbour_vehicles_connected_lanes or not isinstance(lane, StraightLane)
+                or lane.direction[0] != 1.0 or lane.direction[1] != 0.0):
+            return super().neighbour_vehicles(vehicle, lane_index)
+        (x0, y0), half, length = lane.start.tolist(), lane.width / 2 + 1, lane.length
+        s = vehicle.position[0].item() - x0
+        s_front = s_rear = v_front = v_rear = None
+        for v in self.vehicles + self.objects:
+            if v is vehicle or isinstance(v, Landmark):
+                continue
+            x, y = v.position.tolist()
+            s_v = x - x0
+            # AbstractLane.on_lane with margin 1: |lateral| <= width / 2 + 1, -L <= s < length + L
+            if not (abs(y - y0) <= half and -lane.VEHICLE_LENGTH <= s_v < length + lane.VEHICLE_LENGTH):
+                continue
+            if s <= s_v and (s_front is None or s_v <= s_front):
+                s_front, v_front = s_v, v
+            if s_v < s and (s_rear is None or s_v > s_rear):
+                s_rear, v_rear = s_v, v
+        return v_front, v_rear
 
     def step(self, dt: float) -> None:
         vehicles = self.vehicles

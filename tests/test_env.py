@@ -166,6 +166,49 @@ def test_narrowed_collision_check_equals_highway_env_road_step(monkeypatch):
     assert crashes > 0  # random actions do crash, so the narrowed check was exercised
 
 
+@pytest.mark.parametrize("density", DENSITIES)
+def test_the_neighbour_search_on_plain_floats_equals_highway_envs(density):
+    """highway-env's Road.neighbour_vehicles is the oracle: for every vehicle, on its own lane and on both lanes of
+    the road, at every step of random-action episodes in the default scene (gap keeping asks at every simulation
+    step), the same leader and follower."""
+    env = make_env(density, **scenes.DEFAULT_ENV_CONFIG)
+    rng, asked = np.random.default_rng(3), 0
+    for seed in range(2):
+        env.reset(seed=seed)
+        for _ in range(40):
+            road = env.road
+            for v in road.vehicles:
+                for lane_index in (None, ("0", "1", 0), ("0", "1", 1)):
+                    ours, theirs = road.neighbour_vehicles(v, lane_index), Road.neighbour_vehicles(road, v, lane_index)
+                    assert ours[0] is theirs[0] and ours[1] is theirs[1], (seed, lane_index)
+                    asked += ours != (None, None)
+            if any(env.step(rng.integers(0, 5, 4))[2:4]):
+                break
+    assert asked > 100  # most searches find someone
+
+
+def test_the_neighbour_search_breaks_ties_and_leaves_other_lanes_as_highway_env_does():
+    """Built by hand: two vehicles at exactly the same x ahead (and two behind) of one in lane 0; highway-env keeps
+    the later one ahead and the earlier one behind. A vehicle beside the lane's edge (lateral 3.0 m from its centre:
+    width 4 / 2 + margin 1) counts, one 3.01 m off does not. On a rotated road (not along x) highway-env's search
+    runs as it is."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    for angle in (0.0, 0.3):
+        road = vehicles.PlatoonRoad(network=penv.RoadNetwork.straight_road_network(2, angle=angle))
+        lane = road.network.get_lane(("0", "1", 0))
+        at = lambda s, lateral=0.0: Vehicle(road, lane.position(s, lateral))  # noqa: E731
+        ego, a1, a2, b1, b2, edge, off = at(50), at(60), at(60), at(40), at(40), at(55, 3.0), at(45, 3.01)
+        road.vehicles = [ego, a1, a2, b1, b2, edge, off]
+        expected = Road.neighbour_vehicles(road, ego, ("0", "1", 0))
+        assert road.neighbour_vehicles(ego, ("0", "1", 0)) == expected
+        if angle == 0.0:
+            assert expected == (edge, b1)  # the edge vehicle at 55 m is nearest ahead; off (45 m) is not seen
+            road.vehicles = [ego, a1, a2, b1, b2, off]
+            assert road.neighbour_vehicles(ego, ("0", "1", 0)) == (a2, b1) == Road.neighbour_vehicles(
+                road, ego, ("0", "1", 0))
+
+
 def test_reward_terms_match_hand_computation():
     env = make_env("low")
     env.reset(seed=5)
