@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from platoon.cli import Parser, check_sweep_args, parse_choices, sweep_parser, workers_count
+from platoon.cli import Parser, check_sweep_args, parse_choices, parse_seeds, sweep_parser, workers_count
 from platoon.planner import PlannerBudget
 from platoon.runs import check_not_fewer, writable_folder, write_stamp
 
@@ -101,8 +101,9 @@ def main_safety(argv: list[str] | None = None) -> int:
 
 
 def main_ceiling(argv: list[str] | None = None) -> int:
-    """``python -m platoon ceiling [--presets default,paper] [--only check|rows] [--workers N]``: the look-ahead
-    planner's episodes (resumable) for the budget check and for the presets' reports, then the check's table."""
+    """``python -m platoon ceiling [--presets default,paper] [--only check|rows] [--scenes 400-449] [--workers N]``:
+    the look-ahead planner's episodes (resumable) for the budget check and for the presets' reports (or the presets'
+    scenes on other env seeds, `--scenes`: a confirmation's before its runs exist), then the check's table."""
     from platoon import ceiling, compare
 
     parser = Parser(prog="python -m platoon ceiling", description="The ceiling: the look-ahead planner on the "
@@ -113,10 +114,15 @@ def main_ceiling(argv: list[str] | None = None) -> int:
                         + ": whose reports' scenes the planner rows are on (default: the two confirmations)")
     parser.add_argument("--only", choices=("check", "rows"), default=None, help="play only the budget check, or "
                         "only the reports' rows (default: both, scene by scene)")
+    parser.add_argument("--scenes", type=parse_seeds, default=None, help="env seeds of the rows (default: each "
+                        "preset's held-out scenes, compare.PLANS)")
     parser.add_argument("--workers", type=workers_count, default=None, help="parallel episodes (default: one per "
                         "core)")
     args = parser.parse_args(argv)
     presets = parse_choices(parser, args.presets, list(compare.PLANS), "preset", ())
+    if args.scenes is not None and args.only == "check":
+        parser.error("--scenes picks the rows' env seeds, and --only check plays no rows (the check's scenes are "
+                     "the screen's)")
     try:
         writable_folder(ceiling.CACHE.parent, "results/")
     except ValueError as err:
@@ -125,7 +131,8 @@ def main_ceiling(argv: list[str] | None = None) -> int:
     if args.only != "rows":
         groups += ceiling.check_groups(budget)
     for preset in presets if args.only != "check" else ():
-        groups += [g for g in ceiling.row_groups(compare.comparison(preset), budget) if g not in groups]
+        groups += [g for g in ceiling.row_groups(compare.comparison(preset, scenes=args.scenes), budget)
+                   if g not in groups]
     played = ceiling.play_ceiling(groups, ceiling.CACHE, workers=args.workers)
     print(f"The planner ({budget}) played {played} episodes; all of them are in {ceiling.CACHE}")
     print(ceiling.format_budget_check(ceiling.budget_check(ceiling.read_ceiling(ceiling.CACHE), budget), budget))

@@ -158,6 +158,12 @@ def test_the_command_plays_the_check_and_a_presets_rows(monkeypatch, tmp_path, c
     assert main(["ceiling", "--only", "rows", "--presets", "paper"]) == 0 and len(seen[2]) == 3
     assert json.dumps(seen[2][0][1], sort_keys=True) != json.dumps(rows[0][1], sort_keys=True)
     assert main(["ceiling"]) == 0 and len(seen[3]) == 6 + 6 + 3  # the two confirmations' reports
+    # a confirmation's scenes before its runs exist: the preset's scene, other env seeds
+    assert main(["ceiling", "--only", "rows", "--presets", "default", "--scenes", "400-402"]) == 0
+    assert [g[:3] for g in seen[4]] == [g[:3] for g in rows] and all(s == (400, 401, 402) for *_, s in seen[4])
     with pytest.raises(SystemExit):
         main(["ceiling", "--presets", "default,nope"])
     assert "unknown preset ['nope']; valid: default, paper" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["ceiling", "--only", "check", "--scenes", "400-402"])
+    assert "--only check plays no rows" in capsys.readouterr().err and len(seen) == 5
