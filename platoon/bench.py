@@ -365,6 +365,15 @@ def bench_planner(argv: list[str] | None = None) -> int:
     print(f"  at this density's rate, on one core: a report's planner rows ({rows} episodes) "
           f"{rows * episode / 3600:.1f} h, its budget check {check * episode / 3600:.1f} h; its "
           f"{len(REFERENCE_POLICIES)} reference platoons ({refs} episodes) {refs * reference / 60:.1f} min")
+    # the same first decisions planned afresh, every rollout anew (an empty `kept` each decision)
+    first = min(decisions, 10)
+    timed = {}
+    for name, policy in (("reused", planner.planner_policy(budget)), ("afresh", lambda e, o: planner.plan(e, budget))):
+        start = time.perf_counter()
+        list(rollout(env, policy, args.seed, max_steps=first))
+        timed[name] = (time.perf_counter() - start) / first
+    print(f"  the first {first} decisions with the chosen action's rollouts reused: {timed['reused']:.3f} s each; "
+          f"planned afresh: {timed['afresh']:.3f} s each ({timed['afresh'] / timed['reused']:.2f}x)")
     return 0
 
 

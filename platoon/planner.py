@@ -20,6 +20,12 @@ two-lane road with two bases. The copies start from the env's own random state a
 deterministic, so a rollout predicts the env exactly, the planner is deterministic for a given scene, and the env
 it plans for is never advanced.
 
+Because a rollout predicts the env exactly, the chosen joint action's rollouts say what the next decision's would
+be: once that action is played, the rollout of a base continued by one decision is that base's rollout of its own
+start from the new state. `planner_policy` keeps them and reuses them when the env is where their first step left
+their copies (`fingerprint`: the time, every vehicle's kinematics, lanes and set speed, the RNG), so a decision
+rolls out 2 of its up to 10 fewer, with the same values bit for bit (tested against planning afresh).
+
 Why these defaults (a pilot of one episode per choice, an anecdote; the budget check in `platoon.ceiling` tests the
 horizon on the screen's scenes): with the scripted platoon as the only base, a horizon of 10 scored below its own
 base at low density (a short look-ahead trades the passes that pay later for speed now) and longer horizons only
@@ -32,6 +38,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -75,30 +82,88 @@ class PlannerBudget:
         return PlannerBudget(horizon=2 * self.horizon, avs=self.avs, bases=self.bases)
 
 
+class Rollout(NamedTuple):
+    """One rollout on a deep copy of the env: per decision its joint action, reward and the state after it
+    (`fingerprint`); the copy after the last step and the base policy's next action (None: the episode ended)."""
+
+    actions: list[tuple[int, ...]]
+    rewards: list[float]
+    states: list[tuple]
+    sim: PlatoonOvertakingEnv
+    next_action: np.ndarray | None
+
+
+def simulate(env: PlatoonOvertakingEnv, first: np.ndarray, horizon: int, base=scripted_policy) -> Rollout:
+    """Joint action `first` (n_agents,), then the base policy, for `horizon` decisions of a deep copy of `env` (a
+    crash or the time limit ends it early)."""
+    return extend(Rollout([], [], [], copy.deepcopy(env), first), horizon, base)
+
+
+def extend(rollout: Rollout, decisions: int, base) -> Rollout:
+    """The rollout `decisions` decisions further on its copy (fewer if the episode ends)."""
+    actions, rewards, states, sim, action = rollout
+    for _ in range(decisions):
+        if action is None:
+            break
+        _, reward, terminated, truncated, _ = sim.step(action)
+        actions.append(tuple(int(a) for a in action))
+        rewards.append(reward)
+        states.append(fingerprint(sim))
+        action = None if terminated or truncated else base(sim, None)
+    return Rollout(actions, rewards, states, sim, action)
+
+
+def one_decision_on(rollout: Rollout, base) -> Rollout:
+    """The same base's rollout from the state after the first decision, over the same horizon: the rollout's
+    decisions from the second on and one more. Its first action is the one the base took there, and the copies
+    and the HDVs' driver models are deterministic, so it is what `simulate` from that state would play."""
+    later = Rollout(rollout.actions[1:], rollout.rewards[1:], rollout.states[1:], rollout.sim, rollout.next_action)
+    return extend(later, 1, base)
+
+
+def total(rewards: list[float]) -> float:
+    """A rollout's return, summed in order from 0.0 (a continued rollout's is a fresh one's, bit for bit)."""
+    out = 0.0
+    for reward in rewards:
+        out += reward
+    return out
+
+
+def fingerprint(env: PlatoonOvertakingEnv) -> tuple:
+    """The state a decision sees: the time, every vehicle's kinematics, lanes, set speed and crash, the RNG."""
+    return (env.time, env.steps, str(env.np_random.bit_generator.state),
+            tuple((*v.position.tolist(), v.heading, v.speed, v.lane_index, getattr(v, "target_lane_index", None),
+                   getattr(v, "target_speed", None), v.crashed) for v in env.road.vehicles))
+
+
 def rollout_return(env: PlatoonOvertakingEnv, first: np.ndarray, horizon: int, base=scripted_policy) -> float:
     """The return of joint action `first` (n_agents,), then the base policy, over `horizon` decisions of a deep copy
     of `env` (sum of the env's rewards; a crash or the time limit ends it early)."""
-    sim, action, total = copy.deepcopy(env), first, 0.0
-    for _ in range(horizon):
-        _, reward, terminated, truncated, _ = sim.step(action)
-        total += reward
-        if terminated or truncated:
-            break
-        action = base(sim, None)
-    return total
+    return total(simulate(env, first, horizon, base).rewards)
 
 
-def plan(env: PlatoonOvertakingEnv, budget: PlannerBudget = PlannerBudget()) -> np.ndarray:
-    """The planner's joint action (n_agents,) int64 for the env's current state, searched in the AVs' order."""
-    bases, values = [base_policy(b) for b in budget.bases], {}
+def plan(env: PlatoonOvertakingEnv, budget: PlannerBudget = PlannerBudget(), kept: dict | None = None
+         ) -> np.ndarray:
+    """The planner's joint action (n_agents,) int64 for the env's current state, searched in the AVs' order.
+    `kept` (a dict the caller keeps between decisions, `planner_policy`'s): the rollouts of the last decision's
+    chosen joint action, reused one decision on when the env is where their first step left their copies; it also
+    receives this decision's values, {joint action: value}."""
+    bases, values, rollouts = {b: base_policy(b) for b in budget.bases}, {}, {}
+    if kept and kept["state"] == fingerprint(env):  # the chosen action was played: its rollouts go on from here
+        for name, rollout in kept["rollouts"].items():
+            if len(rollout.actions) > 1:  # its second decision is this one's first
+                rollouts[(rollout.actions[1], name)] = one_decision_on(rollout, bases[name])
 
     def value(joint: np.ndarray) -> float:  # the best base's rollout return, each joint action rolled out once
         key = tuple(int(a) for a in joint)
         if key not in values:
-            values[key] = max(rollout_return(env, joint, budget.horizon, base) for base in bases)
+            for name, base in bases.items():
+                if (key, name) not in rollouts:
+                    rollouts[(key, name)] = simulate(env, joint, budget.horizon, base)
+            values[key] = max(total(rollouts[(key, name)].rewards) for name in bases)
         return values[key]
 
-    starts = [np.array(base(env, None), dtype=np.int64) for base in bases]
+    starts = [np.array(base(env, None), dtype=np.int64) for base in bases.values()]
     chosen = max(starts, key=value)  # the first of the best: ties go to the earlier base
     for k in range(min(budget.avs, len(chosen))):  # the leader first
         for a in candidates(env, k, chosen[k]):
@@ -106,6 +171,11 @@ def plan(env: PlatoonOvertakingEnv, budget: PlannerBudget = PlannerBudget()) -> 
             trial[k] = a
             if value(trial) > value(chosen) + 1e-9:  # strictly better: a tie keeps the action it has
                 chosen = trial
+    if kept is not None:
+        key = tuple(int(a) for a in chosen)
+        kept["rollouts"] = {name: rollouts[(key, name)] for name in bases}
+        kept["state"] = rollouts[(key, next(iter(bases)))].states[0]  # where playing `chosen` leaves the env
+        kept["values"] = values  # {joint action: its value}, every one this decision tried
     return chosen
 
 
@@ -118,5 +188,7 @@ def candidates(env: PlatoonOvertakingEnv, k: int, current: int) -> list[int]:
 
 
 def planner_policy(budget: PlannerBudget = PlannerBudget()):
-    """The planner as a policy ``policy(env, obs) -> actions`` (it reads the env, not the observation)."""
-    return lambda env, obs: plan(env, budget)
+    """The planner as a policy ``policy(env, obs) -> actions`` (it reads the env, not the observation), keeping the
+    chosen action's rollouts for the next decision (`plan`'s `kept`)."""
+    kept = {}
+    return lambda env, obs: plan(env, budget, kept)

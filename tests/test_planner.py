@@ -125,3 +125,53 @@ def test_bench_planner_prints_its_cost_per_decision(capsys):
     assert "env steps and" in out and "per decision" in out and "a whole episode" in out
     assert "the scripted platoon's on the same seed" in out
     assert "a report's planner rows (300 episodes)" in out and "its 8 reference platoons (2400 episodes)" in out
+    assert "the first 1 decisions with the chosen action's rollouts reused" in out and "planned afresh" in out
+
+
+@pytest.mark.parametrize("density", ["low", "high"])
+def test_the_policy_reuses_the_chosen_rollouts_and_plays_what_planning_afresh_plays(density, monkeypatch):
+    """`planner_policy` keeps the chosen joint action's rollouts and continues them one decision on; planning
+    afresh at every decision (an empty `kept` each time) is the oracle: every joint action's value, so the same
+    actions and rewards, over a 10-decision episode of the default scene; with 2 bases, each base's rollout of its
+    own start is the kept one continued, 2 rollouts fewer per decision after the first."""
+    from platoon import planner
+    from platoon.scenes import DEFAULT_ENV_CONFIG
+
+    made = []
+    simulate = planner.simulate
+    monkeypatch.setattr(planner, "simulate", lambda *args: made.append(1) or simulate(*args))
+
+    def play(reuse: bool) -> tuple[list, int]:  # (action, reward, every joint action's value) per decision; rollouts
+        env = make_env(density, **{**DEFAULT_ENV_CONFIG, "duration": 10})
+        env.reset(seed=201)
+        made.clear()
+        kept, steps = {}, []
+        for _ in range(10):
+            memo = kept if reuse else {}  # an empty one each decision: planned afresh
+            action = plan(env, BUDGET, memo)
+            _, reward, terminated, truncated, _ = env.step(action)
+            steps.append((tuple(action), reward, dict(memo["values"])))
+            if terminated or truncated:
+                break
+        return steps, len(made)
+
+    (kept, kept_rollouts), (afresh, afresh_rollouts) = play(True), play(False)
+    assert kept == afresh and len(kept) > 3  # the values bit for bit, so the same actions and rewards
+    assert kept_rollouts == afresh_rollouts - 2 * (len(kept) - 1)  # each base's own start, after the first decision
+
+
+def test_a_kept_rollout_is_not_reused_when_another_action_was_played():
+    """The caller played IDLE, not the planner's choice: the env is not where the kept rollouts left their copies,
+    so the next decision rolls everything out afresh and equals planning afresh."""
+    from platoon import planner
+
+    env = make_env("middle")
+    env.reset(seed=301)
+    kept = {}
+    chosen = plan(env, BUDGET, kept)
+    other = np.full(4, IDLE) if not np.array_equal(chosen, np.full(4, IDLE)) else np.full(4, SLOWER)
+    env.step(other)
+    assert kept["state"] != planner.fingerprint(env)
+    fresh = {}
+    assert np.array_equal(plan(env, BUDGET, kept), plan(env, BUDGET, fresh))
+    assert kept["values"] == fresh["values"]
