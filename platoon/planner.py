@@ -121,14 +121,6 @@ def one_decision_on(rollout: Rollout, base) -> Rollout:
     return extend(later, 1, base)
 
 
-def total(rewards: list[float]) -> float:
-    """A rollout's return, summed in order from 0.0 (a continued rollout's is a fresh one's, bit for bit)."""
-    out = 0.0
-    for reward in rewards:
-        out += reward
-    return out
-
-
 def fingerprint(env: PlatoonOvertakingEnv) -> tuple:
     """The state a decision sees: the time, every vehicle's kinematics, lanes, set speed and crash, the RNG."""
     return (env.time, env.steps, str(env.np_random.bit_generator.state),
@@ -139,7 +131,7 @@ def fingerprint(env: PlatoonOvertakingEnv) -> tuple:
 def rollout_return(env: PlatoonOvertakingEnv, first: np.ndarray, horizon: int, base=scripted_policy) -> float:
     """The return of joint action `first` (n_agents,), then the base policy, over `horizon` decisions of a deep copy
     of `env` (sum of the env's rewards; a crash or the time limit ends it early)."""
-    return total(simulate(env, first, horizon, base).rewards)
+    return sum(simulate(env, first, horizon, base).rewards)
 
 
 def plan(env: PlatoonOvertakingEnv, budget: PlannerBudget = PlannerBudget(), kept: dict | None = None
@@ -160,7 +152,7 @@ def plan(env: PlatoonOvertakingEnv, budget: PlannerBudget = PlannerBudget(), kep
             for name, base in bases.items():
                 if (key, name) not in rollouts:
                     rollouts[(key, name)] = simulate(env, joint, budget.horizon, base)
-            values[key] = max(total(rollouts[(key, name)].rewards) for name in bases)
+            values[key] = max(sum(rollouts[(key, name)].rewards) for name in bases)
         return values[key]
 
     starts = [np.array(base(env, None), dtype=np.int64) for base in bases.values()]
