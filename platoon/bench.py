@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from platoon import dqfd, madqn, planner
-from platoon.bench_env import bench_neighbour_search, bench_steps, profile_step
+from platoon.bench_env import bench_plain_floats, bench_steps, profile_step
 from platoon.bench_noise import best_of, format_table, time_noise
 from platoon.cli import Parser, at_least
 from platoon.env import ACTIONS, PlatoonOvertakingEnv, make_env, rollout
@@ -67,7 +67,8 @@ def bench_noise(argv: list[str]) -> int:
 # ----- step 3: the environment's speed ----------------------------------------------------------------------
 def bench_env(argv: list[str] | None = None) -> int:
     """``python -m platoon bench env``: steps/s with the numpy and with highway-env's observation, then with
-    PlatoonRoad's and with highway-env's neighbour search, each with its ratio."""
+    on plain floats (AlongXLane's projection, PlatoonRoad's neighbour search) and with highway-env's, each with its
+    ratio."""
     parser = Parser(prog="python -m platoon bench env", description=bench_env.__doc__)
     parser.add_argument("--density", default="high", choices=list(DENSITIES))
     parser.add_argument("--steps", type=at_least(1), default=500, help="env steps per measurement")
@@ -85,15 +86,15 @@ def bench_env(argv: list[str] | None = None) -> int:
     print(f"  numpy observation (fast_observation=True):        {best[True]:8.1f} steps/s")
     print(f"  highway-env KinematicObservation (False):          {best[False]:8.1f} steps/s")
     print(f"  speed-up: {best[True] / best[False]:.2f}x")
-    search = {True: 0.0, False: 0.0}
+    floats = {True: 0.0, False: 0.0}
     for _ in range(args.repeats):
         for ours in (True, False):
-            steps, seconds = bench_neighbour_search(ours, args.density, args.steps)
-            search[ours] = max(search[ours], steps / seconds)
+            steps, seconds = bench_plain_floats(ours, args.density, args.steps)
+            floats[ours] = max(floats[ours], steps / seconds)
     print("the default scene (its gap keeping asks for each AV's leader at every simulation step), numpy observation:")
-    print(f"  PlatoonRoad's neighbour search on plain floats:    {search[True]:8.1f} steps/s")
-    print(f"  highway-env's Road.neighbour_vehicles:             {search[False]:8.1f} steps/s")
-    print(f"  speed-up: {search[True] / search[False]:.2f}x")
+    print(f"  on plain floats (AlongXLane, PlatoonRoad's search):  {floats[True]:8.1f} steps/s")
+    print(f"  highway-env's StraightLane and neighbour search:     {floats[False]:8.1f} steps/s")
+    print(f"  speed-up: {floats[True] / floats[False]:.2f}x")
     if not args.no_profile:
         print("where the time of a fast step goes (cProfile, cumulative):")
         for part, share in profile_step(args.density, args.steps).items():

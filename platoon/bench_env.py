@@ -1,6 +1,6 @@
-"""Benchmark of step 3: the environment's speed with the numpy and with highway-env's observation, then with
-`PlatoonRoad`'s and with highway-env's neighbour search, and where a step's time goes (cProfile). `python -m platoon
-bench env` prints them; notebook 03 imports this module.
+"""Benchmark of step 3: the environment's speed with the numpy and with highway-env's observation, then on plain
+floats (`AlongXLane`'s projection, `PlatoonRoad`'s neighbour search) and with highway-env's, and where a step's time
+goes (cProfile). `python -m platoon bench env` prints them; notebook 03 imports this module.
 """
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import pstats
 import time
 
 import numpy as np
+from highway_env.road.lane import StraightLane
 from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
@@ -16,7 +17,7 @@ from highway_env.vehicle.objects import RoadObject
 from platoon.env import ACTIONS, PlatoonOvertakingEnv, make_env
 from platoon.observation import FastKinematicObservation
 from platoon.scenes import DEFAULT_ENV_CONFIG
-from platoon.vehicles import PlatoonRoad
+from platoon.vehicles import AlongXLane, PlatoonRoad
 
 
 def bench_steps(fast_observation: bool, density: str = "high", steps: int = 300, seed: int = 0,
@@ -36,18 +37,19 @@ def bench_steps(fast_observation: bool, density: str = "high", steps: int = 300,
     return steps, time.perf_counter() - start
 
 
-def bench_neighbour_search(ours: bool, density: str = "high", steps: int = 300, seed: int = 0) -> tuple[int, float]:
+def bench_plain_floats(ours: bool, density: str = "high", steps: int = 300, seed: int = 0) -> tuple[int, float]:
     """`bench_steps` (numpy observation) in the default scene, whose gap keeping asks for each AV's leader at every
-    simulation step, with `PlatoonRoad`'s neighbour search, or with highway-env's (`Road.neighbour_vehicles`) put
-    back for the measurement."""
+    simulation step, on plain floats (`AlongXLane.local_coordinates`, `PlatoonRoad.neighbour_vehicles`), or with
+    highway-env's (`StraightLane.local_coordinates`, `Road.neighbour_vehicles`) put back for the measurement."""
     if ours:
         return bench_steps(True, density, steps, seed, DEFAULT_ENV_CONFIG)
-    mine = PlatoonRoad.neighbour_vehicles
+    mine = AlongXLane.local_coordinates, PlatoonRoad.neighbour_vehicles
+    AlongXLane.local_coordinates = StraightLane.local_coordinates
     PlatoonRoad.neighbour_vehicles = Road.neighbour_vehicles
     try:
         return bench_steps(True, density, steps, seed, DEFAULT_ENV_CONFIG)
     finally:
-        PlatoonRoad.neighbour_vehicles = mine
+        AlongXLane.local_coordinates, PlatoonRoad.neighbour_vehicles = mine
 
 
 def profile_step(density: str = "high", steps: int = 300, seed: int = 0) -> dict[str, float]:

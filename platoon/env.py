@@ -43,7 +43,6 @@ import numpy as np
 from gymnasium import spaces
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.road.lane import AbstractLane
-from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -51,7 +50,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from platoon.observation import FastKinematicObservation, HighwayKinematicObservation, observation_space
 from platoon.rewards import RewardConfig, agent_rewards, local_reward
 from platoon.scenes import DENSITIES, check_config
-from platoon.vehicles import GapKeepingMDPVehicle, PlatoonRoad, supervise
+from platoon.vehicles import GapKeepingMDPVehicle, PlatoonRoad, straight_road, supervise
 
 ENV_ID = "platoon-overtaking-v0"
 ACTIONS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")  # §2.1.1, highway-env's DiscreteMetaAction order
@@ -159,7 +158,7 @@ class PlatoonOvertakingEnv(AbstractEnv):
     def _reset(self) -> None:
         cfg, rng = self.config, self.np_random
         self.road = PlatoonRoad(
-            network=RoadNetwork.straight_road_network(cfg["lanes_count"], speed_limit=30),
+            network=straight_road(cfg["lanes_count"], speed_limit=30),
             np_random=rng,
             record_history=cfg["show_trajectories"],
         )

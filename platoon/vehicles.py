@@ -1,5 +1,5 @@
 """Step 3, the vehicles and the road: the AVs' two safety layers, and a road whose collision check skips far pairs
-and whose neighbour search runs on plain floats (both give highway-env's results, faster).
+and whose lanes and neighbour search run on plain floats (all give highway-env's results, faster).
 
 Both layers are named deviations (docs/deviations.md), each an env key that is off in the paper's scene and on in
 the default one: ``av_gap_keeping`` (longitudinal: `GapKeepingMDPVehicle` brakes, as IDM's interaction term
@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from highway_env.envs.common.action import DiscreteMetaAction
 from highway_env.road.lane import StraightLane
-from highway_env.road.road import Road
+from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -92,9 +92,40 @@ def supervise(env, action: np.ndarray) -> np.ndarray:
     return executed
 
 
+class AlongXLane(StraightLane):
+    """highway-env's ``StraightLane`` for a lane along +x (direction exactly (1, 0), as ``straight_road_network``
+    builds them), projecting a position on plain floats.
+
+    highway-env projects every vehicle on its lanes many times a simulation step (its lane, its steering, its
+    neighbours), each time with two numpy dot products on 2-vectors: s = (p - p_0) · (1, 0), lateral =
+    (p - p_0) · (0, 1). Multiplying by exactly 1 or 0 and adding is exact, so s = x - x_0 and lateral = y - y_0 are the
+    same floats (tested against ``StraightLane.local_coordinates``) at a fraction of the cost.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.direction.tolist() != [1.0, 0.0]:
+            raise ValueError(f"AlongXLane runs along +x; this one's direction is {self.direction.tolist()}: use "
+                             "highway-env's StraightLane")
+        self.x0, self.y0 = self.start.tolist()
+
+    def local_coordinates(self, position) -> tuple[float, float]:
+        return float(position[0]) - self.x0, float(position[1]) - self.y0
+
+
+def straight_road(lanes: int, speed_limit: float) -> RoadNetwork:
+    """highway-env's ``RoadNetwork.straight_road_network(lanes, speed_limit=...)`` with `AlongXLane` lanes."""
+    network = RoadNetwork.straight_road_network(lanes, speed_limit=speed_limit)
+    for to_dict in network.graph.values():
+        for row in to_dict.values():
+            row[:] = [AlongXLane(lane.start, lane.end, lane.width, lane.line_types, lane.forbidden, lane.speed_limit,
+                                 lane.priority) for lane in row]
+    return network
+
+
 class PlatoonRoad(Road):
     """highway-env's ``Road`` with its all-pairs collision check narrowed to pairs that can touch, and its
-    neighbour search on plain floats on a straight road along x.
+    neighbour search on plain floats on `AlongXLane` lanes.
 
     ``Road.step`` calls ``handle_collisions`` for every pair of vehicles; for a pair farther apart than the
     spherical pre-check of ``RoadObject._is_colliding`` (half diagonals plus the distance the first one covers in
@@ -103,19 +134,18 @@ class PlatoonRoad(Road):
     (tested against ``Road.step``).
 
     ``Road.neighbour_vehicles`` (every vehicle's leader and follower, many times a step) projects each vehicle on
-    the lane through numpy calls on 2-vectors (a dot product, ``on_lane``). On a lane along x (direction exactly
-    (1, 0), as ``straight_road_network`` builds them) that projection is exact subtraction, s = x - x_0 and
-    lateral = y - y_0, so the same loop on plain floats gives the same floats and the same neighbours, ties
-    included; any other lane goes to highway-env (tested against ``Road.neighbour_vehicles``).
+    the lane through numpy calls on 2-vectors (a dot product, ``on_lane``). On an `AlongXLane` that projection is
+    exact subtraction, s = x - x_0 and lateral = y - y_0, so the same loop on plain floats gives the same floats and
+    the same neighbours, ties included; any other lane goes to highway-env (tested against
+    ``Road.neighbour_vehicles``).
     """
 
     def neighbour_vehicles(self, vehicle, lane_index=None):
         lane_index = lane_index or vehicle.lane_index
         lane = self.network.get_lane(lane_index) if lane_index else None
-        if (lane is None or self.neighbour_vehicles_connected_lanes or not isinstance(lane, StraightLane)
-                or lane.direction[0] != 1.0 or lane.direction[1] != 0.0):
+        if lane is None or self.neighbour_vehicles_connected_lanes or not isinstance(lane, AlongXLane):
             return super().neighbour_vehicles(vehicle, lane_index)
-        (x0, y0), half, length = lane.start.tolist(), lane.width / 2 + 1, lane.length
+        x0, y0, half, length = lane.x0, lane.y0, lane.width / 2 + 1, lane.length
         s = vehicle.position[0].item() - x0
         s_front = s_rear = v_front = v_rear = None
         for v in self.vehicles + self.objects:

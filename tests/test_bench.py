@@ -84,3 +84,31 @@ def test_identity_variant_computes_the_same_layer():
     for a, b in zip(plain.parameters(), ident.parameters()):
         torch.testing.assert_close(a.grad, b.grad)
     assert np.isfinite(y2.detach().numpy()).all()
+
+
+def test_bench_plain_floats_times_highway_envs_code_and_puts_ours_back(monkeypatch):
+    """The highway-env side of the A/B runs highway-env's projection and neighbour search (seen by spies on them),
+    the plain-float side runs none of it, and both leave the env's classes as they were."""
+    from highway_env.road.lane import StraightLane
+    from highway_env.road.road import Road
+
+    from platoon.bench_env import bench_plain_floats
+    from platoon.vehicles import AlongXLane, PlatoonRoad
+
+    calls = {"lane": 0, "search": 0}
+    lane, search = StraightLane.local_coordinates, Road.neighbour_vehicles
+
+    def spy_lane(self, position):
+        calls["lane"] += 1
+        return lane(self, position)
+
+    def spy_search(self, vehicle, lane_index=None):
+        calls["search"] += 1
+        return search(self, vehicle, lane_index)
+
+    monkeypatch.setattr(StraightLane, "local_coordinates", spy_lane)
+    monkeypatch.setattr(Road, "neighbour_vehicles", spy_search)
+    ours = AlongXLane.local_coordinates, PlatoonRoad.neighbour_vehicles
+    assert bench_plain_floats(True, "middle", steps=5)[0] == 5 and calls == {"lane": 0, "search": 0}
+    assert bench_plain_floats(False, "middle", steps=5)[0] == 5 and calls["lane"] > 100 and calls["search"] > 100
+    assert (AlongXLane.local_coordinates, PlatoonRoad.neighbour_vehicles) == ours

@@ -4,7 +4,8 @@ import math
 import gymnasium as gym
 import numpy as np
 import pytest
-from highway_env.road.road import Road
+from highway_env.road.lane import StraightLane
+from highway_env.road.road import Road, RoadNetwork
 
 import platoon  # noqa: F401  (registers platoon-overtaking-v0)
 from platoon import env as penv
@@ -195,7 +196,8 @@ def test_the_neighbour_search_breaks_ties_and_leaves_other_lanes_as_highway_env_
     from highway_env.vehicle.kinematics import Vehicle
 
     for angle in (0.0, 0.3):
-        road = vehicles.PlatoonRoad(network=penv.RoadNetwork.straight_road_network(2, angle=angle))
+        network = vehicles.straight_road(2, 30) if angle == 0.0 else RoadNetwork.straight_road_network(2, angle=angle)
+        road = vehicles.PlatoonRoad(network=network)
         lane = road.network.get_lane(("0", "1", 0))
         at = lambda s, lateral=0.0: Vehicle(road, lane.position(s, lateral))  # noqa: E731
         ego, a1, a2, b1, b2, edge, off = at(50), at(60), at(60), at(40), at(40), at(55, 3.0), at(45, 3.01)
@@ -207,6 +209,47 @@ def test_the_neighbour_search_breaks_ties_and_leaves_other_lanes_as_highway_env_
             road.vehicles = [ego, a1, a2, b1, b2, off]
             assert road.neighbour_vehicles(ego, ("0", "1", 0)) == (a2, b1) == Road.neighbour_vehicles(
                 road, ego, ("0", "1", 0))
+
+
+def test_along_x_lanes_project_as_highway_envs_straight_lanes():
+    """StraightLane.local_coordinates is the oracle: on both lanes of the env's road, for positions ahead of,
+    behind and beside each lane (lane 1's start is y = 4), the same floats, bit for bit."""
+    env = make_env("middle")
+    env.reset(seed=0)
+    rng = np.random.default_rng(4)
+    positions = np.column_stack([rng.uniform(-50, 10_050, 200), rng.uniform(-6, 10, 200)])
+    positions[:4] = [[0.0, 0.0], [0.0, 4.0], [-0.5, 2.0], [1e-9, 4 - 1e-12]]
+    for lane in env.road.network.graph["0"]["1"]:
+        assert isinstance(lane, vehicles.AlongXLane)
+        for p in positions:
+            ours, theirs = lane.local_coordinates(p), StraightLane.local_coordinates(lane, p)
+            assert ours == theirs and all(type(c) is float for c in ours), (p, ours, theirs)
+    with pytest.raises(ValueError, match="runs along \\+x; this one's direction is"):
+        vehicles.AlongXLane(np.array([0.0, 0.0]), np.array([100.0, 1.0]))
+
+
+@pytest.mark.parametrize("scene", ["default", "default unshielded", "paper"])
+def test_episodes_on_along_x_lanes_equal_those_on_highway_envs_lanes(monkeypatch, scene):
+    """The whole env as the oracle: random-action episodes at high density on AlongXLane and with highway-env's
+    StraightLane projection put back give the same positions, headings, speeds and rewards (crashes included,
+    without the safety layers)."""
+    config = scenes.scene_config(scene.split()[0], terminate_on_crash=False)
+    config = scenes.unshielded(config) if "unshielded" in scene else config
+    actions = np.random.default_rng(5).integers(0, 5, (60, 4))
+
+    def states():
+        env, out = make_env("high", **config), []
+        env.reset(seed=12)
+        for a in actions:
+            _, reward, *_ = env.step(a)
+            out.append([reward] + [[*v.position, v.heading, v.speed, v.crashed] for v in env.road.vehicles])
+        return out
+
+    ours = states()
+    monkeypatch.setattr(vehicles.AlongXLane, "local_coordinates", StraightLane.local_coordinates)
+    assert ours == states()
+    if not config.get("safety_supervisor"):  # random actions crash: the crashes were compared too
+        assert any(any(v[-1] for v in step[1:]) for step in ours)
 
 
 def test_reward_terms_match_hand_computation():
@@ -524,7 +567,7 @@ def test_swept_near_miss_is_still_checked_like_road_step():
 
     impacts = []
     for step in (vehicles.PlatoonRoad.step, Road.step):
-        road = vehicles.PlatoonRoad(network=penv.RoadNetwork.straight_road_network(2))
+        road = vehicles.PlatoonRoad(network=RoadNetwork.straight_road_network(2))
         rear = Vehicle(road, [0.0, 0.0], speed=30.0)
         front = Vehicle(road, [16.0, 0.0], speed=0.0)
         road.vehicles = [rear, front]
