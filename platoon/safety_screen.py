@@ -148,6 +148,16 @@ def screen(out: str | os.PathLike = OUT, seeds=SEEDS, workers: int | None = None
     return result
 
 
+def chosen_fields(result: dict) -> dict | None:
+    """The TrainConfig fields the finished screen chose, stage 1's shield and each algorithm's stage-2 exploration
+    (they set different fields), or today's ("layers" at `CURRENT`) while it has not chosen: training's defaults."""
+    picks = {a: result["exploration"].get(a, {}).get("chosen") for a in ALGOS}
+    shield = result["shield"]["chosen"]
+    if shield is None or None in picks.values():
+        shield, picks = "layers", CURRENT
+    return {**SHIELD[shield], **{k: v for a in ALGOS for k, v in EXPLORATION[a][picks[a]].items()}}
+
+
 def frontier(result: dict) -> dict[str, dict]:
     """Per density, over the screen's finished cells: the lowest unshielded collision rate reached (mean over seeds),
     its cell, and what it cost in return against today's cell of its algorithm ("layers" at today's exploration)."""
@@ -164,7 +174,6 @@ def frontier(result: dict) -> dict[str, dict]:
                    "today_collision": mean(today, "collision") if today in metrics else None,
                    "cost": mean(today, "vs_constant") - mean(safest, "vs_constant") if today in metrics else None}
     return rows
-
 
 
 def format_screen(result: dict, seeds=SEEDS) -> str:

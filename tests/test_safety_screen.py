@@ -160,3 +160,25 @@ def test_the_whole_screen_on_made_up_runs_chooses_then_asks_for_stage_2(tmp_path
     assert "excludes 0" in text and "| high/madqn/teach-curriculum/eps-0 | 5 | 0.100 |" in text
     figures.plot_safety_screen(result, tmp_path / "screen.png")
     assert (tmp_path / "screen.png").stat().st_size > 10_000
+
+
+def test_training_defaults_are_the_committed_screens_choice_or_todays_until_it_has_chosen():
+    """The winner becomes the default: TrainConfig's defaults carry the fields the committed screen chose, or today's
+    (no shield teaching, the last screen's exploration) while it has not chosen both stages."""
+    result = screen.screen(screen.OUT, progress=False)
+    fields = screen.chosen_fields(result)
+    defaults = TrainConfig()
+    wrong = {k: (getattr(defaults, k), v) for k, v in fields.items() if getattr(defaults, k) != v}
+    assert not wrong, f"set TrainConfig's defaults to the screen's choice, {{field: (default, chosen)}}: {wrong}"
+
+
+def test_the_chosen_fields_follow_both_stages():
+    made_up = {"shield": {"chosen": None}, "exploration": {}}
+    today = {**screen.SHIELD["layers"], "sigma0": 0.05, "eps_end": 0.1, "eps_decay_episodes": 100}
+    assert screen.chosen_fields(made_up) == today
+    made_up = {"shield": {"chosen": "teach"}, "exploration": {"noisynet": {"chosen": "sigma0-0"},
+                                                             "madqn": {"chosen": None}}}
+    assert screen.chosen_fields(made_up) == today  # stage 2 of one algorithm still open: today's
+    made_up["exploration"]["madqn"]["chosen"] = "eps-0"
+    assert screen.chosen_fields(made_up) == {**screen.SHIELD["teach"], "sigma0": 0.0, "eps_end": 0.0,
+                                             "eps_decay_episodes": 100}
