@@ -134,3 +134,16 @@ def test_what_the_results_page_says_of_the_goals_is_the_committed_report():
     assert len(rows) == 6, "the goals table has one row per density and learner"
     assert all(": short by " in row[2] for row in rows)
     assert all(": short by " in row[4] for row in rows if row[0].startswith("| low / "))
+
+
+def test_what_the_results_page_says_of_the_budget_check_is_the_committed_cache():
+    """docs/results.md quotes the planner's finished budget check (results/ceiling.json): every scene played, each
+    density's change in mean return at twice the horizon, and that it passes. When the cache or the budget changes,
+    fix that sentence."""
+    rows = ceiling.budget_check(ceiling.read_ceiling(ROOT / ceiling.CACHE))
+    text = " ".join((ROOT / "docs" / "results.md").read_text(encoding="utf-8").split())
+    assert f"on all {rows[0]['of']} of the screen's scenes at each density" in text
+    assert all(r["scenes"] == r["of"] and r["passes"] for r in rows), "the check is not complete and passing"
+    low, middle, high = (f"{r['change']:+.1%}" for r in rows)
+    assert (f"moved the mean return by {low} (low), {middle} (middle) and {high} (high), all below "
+            f"{ceiling.TOLERANCE:.0%}") in text
