@@ -148,7 +148,7 @@ def screen(out: str | os.PathLike = OUT, seeds=SEEDS, workers: int | None = None
     return result
 
 
-def chosen_fields(result: dict) -> dict | None:
+def chosen_fields(result: dict) -> dict:
     """The TrainConfig fields the finished screen chose, stage 1's shield and each algorithm's stage-2 exploration
     (they set different fields), or today's ("layers" at `CURRENT`) while it has not chosen: training's defaults."""
     picks = {a: result["exploration"].get(a, {}).get("chosen") for a in ALGOS}
