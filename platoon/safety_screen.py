@@ -66,10 +66,12 @@ def cell_name(density: str, algo: str, shield: str, value: str) -> str:
 
 def cells(shields=SHIELD, values: dict[str, list[str]] | None = None) -> dict[str, dict]:
     """The screen's cells, `<density>/<algo>/<shield>/<exploration value>` -> TrainConfig fields on the default
-    preset: every shield option at today's exploration (stage 1), or with `values` {algo: [values]} those."""
+    preset: every shield option at today's exploration (stage 1), or with `values` {algo: [values]} those. Every
+    field the screen chooses (`chosen_fields`) is spelled out, so its runs resume when training's defaults change."""
     values = values or {algo: [CURRENT[algo]] for algo in ALGOS}
+    today = {k: v for a in ALGOS for k, v in EXPLORATION[a][CURRENT[a]].items()}  # both algorithms' fields held
     return {cell_name(d, a, s, v): merge(PRESETS["default"], {"density": d, "algo": a, "episodes": EPISODES,
-                                                               **shields[s], **EXPLORATION[a][v]})
+                                                               **today, **shields[s], **EXPLORATION[a][v]})
             for d in DENSITIES for a in ALGOS for s in shields for v in values[a]}
 
 

@@ -39,6 +39,17 @@ def test_the_grid_is_equal_for_both_algorithms_and_spells_out_what_it_tries():
     assert curriculum.unshielded_episodes == 50 and curriculum.store_proposed and curriculum.veto_penalty == 10.0
 
 
+def test_the_cells_stay_what_they_were_when_the_defaults_take_the_screens_choice(monkeypatch):
+    """The winner becomes the default; the screen's runs must still resume and be read after that: a default preset
+    carrying another choice (σ0 0, ε floor 0, teaching on) leaves every cell's config unchanged."""
+    before = screen.cells(values={a: list(screen.EXPLORATION[a]) for a in screen.ALGOS})
+    chosen = {**screen.SHIELD["teach-curriculum"], "sigma0": 0.0, "eps_end": 0.0, "eps_decay_episodes": 50}
+    monkeypatch.setitem(screen.PRESETS, "default", chosen)
+    after = screen.cells(values={a: list(screen.EXPLORATION[a]) for a in screen.ALGOS})
+    assert after == before
+    assert TrainConfig.from_dict(after["low/madqn/layers/eps-0.05"]).sigma0 == 0.05  # madqn cells hold σ0 too
+
+
 def test_the_rule_takes_the_safe_options_first_then_the_return():
     """By hand: the lowest collision rate is B's 0.20; C (0.24) is within 0.05 of it, A (0.50) is not. Of B and C,
     C has the higher return against the best constant (5 > 3), so C, although A's return (9) is the highest."""
