@@ -363,12 +363,14 @@ def main_compare(argv: list[str] | None = None) -> int:
                           "; ".join(f"{p} {','.join(plan.learners)}" for p, plan in compare.PLANS.items()) + ")")
     parser.add_argument("--scenes", type=parse_seeds, default=None,
                         help="env seeds of the held-out evaluation (default: the preset's, 200-219 for a record, "
-                             "300-349 for a confirmation)")
+                             "300-349 for the paper's confirmation and default-before-shield, 400-449 for the "
+                             "default's)")
     parser.add_argument("--preset", choices=list(PRESETS), default="default",
                         help="the setting compared (paper: the paper-literal one; paper-before-screen: it with the "
                              "exploration before step 6's exploration screen, its record; default-before-screen: the "
                              "default with that exploration, its record; dqfd-20: the default before step 6's "
-                             "second choice)")
+                             "second choice; default-before-shield: the default before the safety screen chose, its "
+                             "first confirmation)")
     parser.add_argument("--figures", type=Path, default=None,
                         help="where the report goes (default figures/, or figures/<preset>/)")
     parser.add_argument("--no-gif", action="store_true", help="skip the animated Fig. 5 (faster report)")

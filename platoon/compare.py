@@ -50,11 +50,15 @@ from platoon.tables import (ALGO_NAMES, LEARNERS, contributions, final_evals, fi
                             format_cost, format_learned_tests, format_metrics, format_shields, format_table2,
                             format_target, format_verdicts, learned_tests, scene_range, training_references, verdicts)
 
-# The confirmation: training seeds and held-out scenes that no screen and no choice has used (the exploration
-# screen and the earlier comparisons trained seeds 0-4 and were read on scenes 200-219). A setting's comparison is
-# its confirmation once the exploration screen has chosen its values; the earlier comparisons are its record.
+# The confirmations: training seeds and held-out scenes that no screen and no choice has used (the screens and the
+# earlier comparisons trained seeds 0-4 and were read on scenes 200-219). A setting's comparison is its
+# confirmation once the screens have chosen its values; the earlier comparisons are its record. The first
+# confirmation (the paper setting's, and the default's before the safety screen chose) trained seeds 5-12 on
+# scenes 300-349; the default's after the safety screen, seeds 13-20 on scenes 400-449.
 CONFIRMATION_SEEDS = range(5, 13)
 CONFIRMATION_SCENES = tuple(range(300, 350))
+SAFETY_CONFIRMATION_SEEDS = range(13, 21)
+SAFETY_CONFIRMATION_SCENES = tuple(range(400, 450))
 RECORD_SEEDS = range(5)
 
 
@@ -66,11 +70,13 @@ class Plan(NamedTuple):
 
 
 PLANS = {
-    "default": Plan(CONFIRMATION_SEEDS, CONFIRMATION_SCENES),
+    # the noise-free network is a third learner where the safety screen could not tell σ0 = 0 from the chosen σ0
+    "default": Plan(SAFETY_CONFIRMATION_SEEDS, SAFETY_CONFIRMATION_SCENES, ALGOS + ("noisefree",)),
     "paper": Plan(CONFIRMATION_SEEDS, CONFIRMATION_SCENES),
     "paper-before-screen": Plan(RECORD_SEEDS, HELD_OUT_SEEDS),
     "default-before-screen": Plan(RECORD_SEEDS, HELD_OUT_SEEDS),
     "dqfd-20": Plan(RECORD_SEEDS, HELD_OUT_SEEDS),
+    "default-before-shield": Plan(CONFIRMATION_SEEDS, CONFIRMATION_SCENES),
 }
 
 

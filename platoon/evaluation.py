@@ -12,7 +12,10 @@ Env seeds, one definition for every step:
     10^6 + 10^4 s + 5000 + k   demonstration episode k of seed s (DQfD, step 5b; `demo_seeds`)
     100-104                    the periodic evaluation during training (Fig. 4; `PERIODIC_EVAL_SEEDS`)
     200-219                    held-out scenes of the screens and the records (`HELD_OUT_SEEDS`, a sweep's default)
-    300-349                    held-out scenes of the confirmations (`compare.CONFIRMATION_SCENES`), seen by no choice
+    300-349                    held-out scenes of the first confirmations (`compare.CONFIRMATION_SCENES`), seen by no
+                               choice
+    400-449                    held-out scenes of the default's confirmation after the safety screen
+                               (`compare.SAFETY_CONFIRMATION_SCENES`), seen by no choice
 Training never sees an evaluation seed; a run is evaluated once trained on its own held-out scenes (`sweep.Run`).
 """
 from __future__ import annotations

@@ -14,7 +14,8 @@ Deviations (docs/deviations.md; docs/paper.md §2, §6): hyperparameters the pap
 ours (each field says which); truncation is not terminal, a crash is terminal for all; rewards are scaled by
 `reward_scale` in the learner only (Q stays O(1)); ε decays per episode, drawn per agent. Beyond the paper and on
 by default (deviation 30): DQfD, step 5b (`platoon.dqfd`); `demo_episodes=0` (the paper preset) is Alg. 1 as
-written. Evaluation is `platoon.evaluation`'s; checkpoints, logs and resuming are `platoon.runs`'s.
+written. Also on by default (deviation 32): the shield teaches, step 5c (`platoon.shield`): line 9 stores the
+proposed action and a penalty where a safety layer overrode it. Evaluation is `platoon.evaluation`'s; checkpoints, logs and resuming are `platoon.runs`'s.
 """
 from __future__ import annotations
 
@@ -99,14 +100,18 @@ class TrainConfig:
     choice; DQfD: prioritised replay with a bonus for demonstrations]."""
     demo_teacher: str = "scripted"
     """DQfD: who drives the demonstrations, "scripted" (the scripted platoon) or "planner" (the ceiling) [ours]."""
-    store_proposed: bool = False
-    """Shield (step 5c): store the action the agent proposed, not the one a safety layer executed [alshiekh2018]."""
-    veto_penalty: float = 0.0
-    """Shield: subtracted from an AV's stored reward when the supervisor vetoes its lane change [krasowski2022]."""
-    gap_keeping_penalty: float = 0.0
-    """Shield: subtracted from an AV's stored reward on a decision gap keeping lowers its acceleration [ours]."""
+    store_proposed: bool = True
+    """Shield (step 5c): store the action the agent proposed, not the one a safety layer executed [alshiekh2018];
+    on as step 6's safety screen chose ("teach"), off before it."""
+    veto_penalty: float = 10.0
+    """Shield: subtracted from an AV's stored reward when the supervisor vetoes its lane change [krasowski2022];
+    the safety screen's choice, 0 before it."""
+    gap_keeping_penalty: float = 1.0
+    """Shield: subtracted from an AV's stored reward on a decision gap keeping lowers its acceleration [ours]; the
+    safety screen's choice, 0 before it."""
     unshielded_episodes: int = 0
-    """Shield curriculum: the last this many training episodes are played with both safety layers off [ours]."""
+    """Shield curriculum: the last this many training episodes are played with both safety layers off [ours]; 0,
+    as the safety screen chose (it tried 50)."""
 
     def __post_init__(self):
         settings.check_config(self, ALGOS)  # every field's type, finiteness and range; ValueError in one line

@@ -34,7 +34,7 @@ import numpy as np
 from platoon.evaluation import HELD_OUT_SEEDS
 from platoon.learned import best_constant, references
 from platoon.scenes import DENSITIES
-from platoon.settings import PRESETS, merge
+from platoon.settings import NO_TEACHING, PRESETS, merge
 from platoon.stats import format_interval, t_interval
 from platoon.sweep import read_eval
 
@@ -43,7 +43,7 @@ SEEDS = range(5)
 SCENES = HELD_OUT_SEEDS
 ALGOS = ("noisynet", "madqn")
 EPISODES = 200  # training episodes of every run (the curriculum's 50 unshielded ones are its last quarter)
-OFF = {"store_proposed": False, "veto_penalty": 0.0, "gap_keeping_penalty": 0.0, "unshielded_episodes": 0}
+OFF = NO_TEACHING  # the shield's fields, none teaching
 SHIELD = {  # stage 1: option -> TrainConfig fields, today's first
     "layers": OFF,
     "teach": {**OFF, "store_proposed": True, "veto_penalty": 10.0, "gap_keeping_penalty": 1.0},

@@ -75,10 +75,6 @@ def check_config(c, algos: tuple[str, ...]) -> None:
         (c.unshielded_episodes == 0 or unshielded(c.env_config) is not None,
          "unshielded_episodes takes the safety layers off, but env_config has none on (safety_supervisor, "
          "av_gap_keeping)"),
-        (not (c.store_proposed or c.veto_penalty) or c.env_config.get("safety_supervisor") is True,
-         "store_proposed and veto_penalty act on the supervisor's vetoes: they need env_config safety_supervisor true"),
-        (not c.gap_keeping_penalty or c.env_config.get("av_gap_keeping") is True,
-         "gap_keeping_penalty acts on gap keeping: it needs env_config av_gap_keeping true"),
         (len(c.eval_seeds) > 0, "eval_seeds must be a non-empty list of env seeds, e.g. [100, 101]"),
         (all(0 <= s < MAX_SEED for s in c.eval_seeds), f"eval_seeds must be env seeds in [0, {MAX_SEED})"),
         (not any(s in training_seeds(c.seed, c.episodes) for s in c.eval_seeds),
@@ -96,15 +92,21 @@ def check_config(c, algos: tuple[str, ...]) -> None:
 # ε 1 -> 0.05 over 100 episodes), the settings of the earlier comparison kept as its record. "paper" explores as
 # step 6's exploration screen chose for it (results/exploration/summary.md): σ0 0.05, ε 1 -> 0.1 over 100 episodes.
 # "dqfd-20" ran before that screen too, so it keeps BEFORE_SCREEN whatever TrainConfig's exploration is.
-BEFORE_SCREEN = {"sigma0": 0.5, "eps_end": 0.05, "eps_decay_episodes": 100}
-PAPER = {"episodes": 200, "demo_episodes": 0, "env_config": PAPER_ENV_CONFIG}
+# "default-before-shield": the default before step 6's safety screen chose (the layers correct, nothing teaches;
+# the exploration screen's σ0 and ε), its first confirmation's record. Every setting but the default spells out
+# the shield's fields (NO_TEACHING), which the safety screen chose for the default only.
+NO_TEACHING = {"store_proposed": False, "veto_penalty": 0.0, "gap_keeping_penalty": 0.0, "unshielded_episodes": 0}
+BEFORE_SCREEN = {"sigma0": 0.5, "eps_end": 0.05, "eps_decay_episodes": 100, **NO_TEACHING}
+PAPER = {"episodes": 200, "demo_episodes": 0, "env_config": PAPER_ENV_CONFIG, **NO_TEACHING}
 PAPER_EXPLORATION = {"sigma0": 0.05, "eps_end": 0.1, "eps_decay_episodes": 100}
+
 PRESETS = {
     "default": {},
     "paper": {**PAPER, **PAPER_EXPLORATION},
     "paper-before-screen": {**PAPER, **BEFORE_SCREEN},
     "default-before-screen": dict(BEFORE_SCREEN),
     "dqfd-20": {"demo_episodes": 20, "demo_fraction": 0.25, **BEFORE_SCREEN},
+    "default-before-shield": {**PAPER_EXPLORATION, **NO_TEACHING},
 }
 
 
@@ -122,8 +124,9 @@ def merge(values: dict, overrides: dict | None) -> dict:
 
 
 
-# Fields older configs lack, and what their absence meant: DQfD was off before it became the default.
-ABSENT_MEANS = {"demo_episodes": 0}
+# Fields older configs lack, and what their absence meant: DQfD was off before it became the default, and the
+# shield taught nothing before its fields existed.
+ABSENT_MEANS = {"demo_episodes": 0, **NO_TEACHING}
 # Fields older configs may hold that TrainConfig no longer has (step 6's screen showed none of these variants
 # helps), each with the value that is today's only behaviour. A run with another value is read, never trained.
 REMOVED = {"optimizer": "adam", "per_agent_noise": "batched", "noise_hold": 1, "double": False, "dueling": False,

@@ -3,8 +3,10 @@
 The default scene drives the AVs inside two safety layers (step 3, `platoon.vehicles`): the supervisor turns an
 unsafe lane change into IDLE (a veto), and gap keeping lowers an AV's acceleration when the vehicle ahead is too
 close. Alg. 1 line 9 stores the action the env executed and the env's reward, so nothing in the loss says that a
-layer saved the agent: with the layers off the same network crashes. Three `TrainConfig` options, all off by
-default, make the layers teach (each a part of the deviation):
+layer saved the agent: with the layers off the same network crashes. Three `TrainConfig` options make the layers
+teach (each a part of the deviation); step 6's safety screen chose the first two as the default ("teach": a
+penalty of 10 per veto and 1 per gap-keeping AV-step, the proposed action stored) and no curriculum. They act only
+where a layer is on: in a scene without the layers (the paper's) nothing is vetoed or braked, so nothing changes.
 
 1. A penalty in the AV's own stored reward whenever a layer overrides it ([alshiekh2018] punish the proposal the
    shield replaced; [krasowski2022] found a penalty each time the safety verification engages helps training):

@@ -40,13 +40,16 @@ def test_cells_are_density_and_algo_on_the_preset(tmp_path):
     paper = compare.comparison("paper", ("middle",), ("madqn",), [3], tmp_path / "p")
     assert paper[0].config.env_config == PRESETS["paper"]["env_config"] and paper[0].config.density == "middle"
     assert compare.default_out("default") == Path("results/compare")
+    assert compare.default_figures("default-before-shield") == Path("figures/default-before-shield")
     assert compare.default_out("paper") == Path("results/compare-paper")
 
 
 def test_a_confirmation_plans_fresh_seeds_and_scenes_and_its_record_keeps_the_earlier_ones(tmp_path):
     """By hand: the paper-literal comparison (confirmed) trains seeds 5-12 held out on scenes 300-349; its record
     (paper-before-screen) is seeds 0-4 on scenes 200-219, in the same scene with the exploration before the screen
-    (σ0 0.5; ε 1 -> 0.05 over 100 episodes); given seeds and scenes win."""
+    (σ0 0.5; ε 1 -> 0.05 over 100 episodes). The default, confirmed after the safety screen, trains seeds 13-20 on
+    scenes 400-449; its confirmation before that screen (default-before-shield) keeps seeds 5-12 on 300-349 with the
+    layers correcting and nothing teaching. Given seeds and scenes win."""
     assert set(compare.PLANS) == set(PRESETS)
     paper = compare.comparison("paper", ("low",), ("noisynet",), out=tmp_path / "p")
     assert [r.seed for r in paper] == list(range(5, 13)) and paper[0].scenes == tuple(range(300, 350))
@@ -60,10 +63,28 @@ def test_a_confirmation_plans_fresh_seeds_and_scenes_and_its_record_keeps_the_ea
     c = default_record[0].config
     assert (c.sigma0, c.eps_end, c.eps_decay_episodes, c.demo_episodes, c.env_config["safety_supervisor"]) == (
         0.5, 0.05, 100, 100, True)
+    default = compare.comparison("default", ("low",), ("madqn",), out=tmp_path / "n")
+    assert [r.seed for r in default] == list(range(13, 21)) and default[0].scenes == tuple(range(400, 450))
+    before = compare.comparison("default-before-shield", ("middle",), ("noisynet",), out=tmp_path / "b")
+    assert [r.seed for r in before] == list(range(5, 13)) and before[0].scenes == tuple(range(300, 350))
+    c = before[0].config
+    assert (c.store_proposed, c.veto_penalty, c.gap_keeping_penalty, c.unshielded_episodes) == (False, 0.0, 0.0, 0)
+    assert (c.sigma0, c.eps_end, c.eps_decay_episodes, c.demo_episodes, c.env_config) == (
+        0.05, 0.1, 100, 100, DEFAULT_ENV_CONFIG)
     given = compare.comparison("paper", ("low",), ("madqn",), [7], tmp_path / "g", scenes=[400, 401])
     assert [(r.seed, r.scenes) for r in given] == [(7, (400, 401))]
-    planned = (tmp_path / "p", tmp_path / "r", tmp_path / "d", tmp_path / "g")
+    planned = [tmp_path / p for p in "prdnbg"]
     assert not any(p.exists() for p in planned)  # planning writes nothing
+
+
+def test_every_setting_but_the_default_spells_out_what_the_screens_choose():
+    """A record stays what it ran when training's defaults take a screen's choice: every preset but the default
+    names the shield's fields and both algorithms' exploration, so its committed runs still plan and read."""
+    chosen = {"store_proposed", "veto_penalty", "gap_keeping_penalty", "unshielded_episodes", "sigma0", "eps_end",
+              "eps_decay_episodes"}
+    for preset, values in PRESETS.items():
+        if preset != "default":
+            assert chosen <= set(values), (preset, sorted(chosen - set(values)))
 
 
 @pytest.mark.parametrize("kwargs, match", [

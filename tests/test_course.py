@@ -60,17 +60,52 @@ FACTS = [  # (notebook, pattern with groups, today's value of the groups)
      lambda: (str(len(compare.CONFIRMATION_SCENES)), str(len(evaluation.HELD_OUT_SEEDS)))),
     ("07", r"\((\d+) in a confirmation, (\d+) in a\s+record;",
      lambda: (str(len(compare.CONFIRMATION_SEEDS)), str(len(compare.RECORD_SEEDS)))),
-    ("07", r"the\s+exploration its screen chose, σ0 ([\d.]+) and ε floor ([\d.]+)\) and",
+    ("07", r"the\s+exploration that screen chose, σ0 ([\d.]+) and ε floor ([\d.]+)\) and",
      lambda: (f"{D.sigma0:g}", f"{D.eps_end:g}")),
     ("07", r"demonstrations, and the exploration its screen chose, σ0 ([\d.]+) and ε floor ([\d.]+)\)",
      lambda: (f"{PAPER_EXPLORATION['sigma0']:g}", f"{PAPER_EXPLORATION['eps_end']:g}")),
-    ("07", r"compare --report` drew it from its (\d+) committed runs", lambda: str(finished_runs("default"))),
+    ("07", r"compare --report` drew it from\s+its (\d+) committed runs", lambda: str(finished_runs("default"))),
+    ("07", r"--preset default-before-shield\s+--report` drew it from its (\d+) committed runs",
+     lambda: str(finished_runs("default-before-shield"))),
+    ("07", r"\(the paper: 2\); the default's after the safety screen (\d+-\d+) \|",
+     lambda: span(compare.SAFETY_CONFIRMATION_SEEDS)),
+    ("07", r"in a record \(`compare.PLANS`\); the default's after the safety screen (\d+-\d+) \|",
+     lambda: span(compare.SAFETY_CONFIRMATION_SCENES)),
+    ("07", r"once more on (\d+) fresh seeds \((\d+-\d+)\) and (\d+) fresh scenes \((\d+-\d+)\)",
+     lambda: (str(len(compare.SAFETY_CONFIRMATION_SEEDS)), span(compare.SAFETY_CONFIRMATION_SEEDS),
+              str(len(compare.SAFETY_CONFIRMATION_SCENES)), span(compare.SAFETY_CONFIRMATION_SCENES))),
+    ("07", r"as `python -m platoon compare --report` drew it from\s+its \d+ committed runs \(seeds (\d+-\d+), "
+           r"scenes (\d+-\d+);", lambda: (span(compare.SAFETY_CONFIRMATION_SEEDS), span(compare.SAFETY_CONFIRMATION_SCENES))),
+    ("05", r"`compare.SAFETY_CONFIRMATION_SCENES`, (\d+-\d+)", lambda: span(compare.SAFETY_CONFIRMATION_SCENES)),
     ("07", r"if the mean\s+return moves by less than (\d+)%", lambda: f"{ceiling.TOLERANCE:.0%}".rstrip("%")),
     ("07", r"followed by a \*base policy\* \(the scripted platoon, or every AV on (\w+)\)",
      lambda: tuple(b for b in PlannerBudget().bases if b != "scripted")[0]),
     ("07", r"compare --preset paper --report` drew it from its\s+(\d+) committed runs",
      lambda: str(finished_runs("paper"))),
 ]
+
+
+def planned_runs(preset: str) -> int:
+    return len(compare.comparison(preset, out=ROOT / compare.default_out(preset)))
+
+
+DOC_FACTS = [  # (file, pattern with groups, today's value of the groups)
+    ("README.md", r"confirmation after the safety screen \((\d+) of (\d+) runs finished",
+     lambda: (str(finished_runs("default")), str(planned_runs("default")))),
+    ("docs/results.md", r"after the safety screen is under way\*\* \((\d+) of (\d+) runs finished: fresh\s+"
+     r"training seeds (\d+-\d+), fresh scenes (\d+-\d+)",
+     lambda: (str(finished_runs("default")), str(planned_runs("default")), span(compare.SAFETY_CONFIRMATION_SEEDS),
+              span(compare.SAFETY_CONFIRMATION_SCENES))),
+]
+
+
+@pytest.mark.parametrize("doc, pattern, today", DOC_FACTS, ids=[f"{d}:{p[:40]}" for d, p, _ in DOC_FACTS])
+def test_the_docs_quote_todays_facts(doc, pattern, today):
+    found = re.findall(pattern, (ROOT / doc).read_text(encoding="utf-8"))
+    assert found, f"{doc} no longer says {pattern!r}: check the new wording and update DOC_FACTS"
+    expected = today()
+    stale = [f for f in found if f != expected]
+    assert not stale, f"{doc} says {stale[0]} where today's code and results say {expected}"
 
 
 def markdown(step: str) -> str:
@@ -124,11 +159,12 @@ def test_every_interval_the_docs_quote_is_in_a_committed_report(doc):
 
 
 def test_what_the_results_page_says_of_the_goals_is_the_committed_report():
-    """docs/results.md: on today's default confirmation no cell meets the collision goal and none returns at least
-    its teacher at low density (figures/verdict.md, "The goals"). When the report changes, fix that sentence."""
-    assert "no cell meets the collision goal, and no cell\n  returns at least its teacher at low density" in (
-        ROOT / "docs" / "results.md").read_text(encoding="utf-8")
-    verdict = (ROOT / "figures" / "verdict.md").read_text(encoding="utf-8")
+    """docs/results.md: on the default's first confirmation no cell meets the collision goal and none returns at
+    least its teacher at low density (figures/default-before-shield/verdict.md, "The goals"). When the report
+    changes, fix that sentence."""
+    text = " ".join((ROOT / "docs" / "results.md").read_text(encoding="utf-8").split())
+    assert "no cell meets the collision goal, and no cell returns at least its teacher at low density" in text
+    verdict = (ROOT / "figures" / "default-before-shield" / "verdict.md").read_text(encoding="utf-8")
     section = verdict[verdict.index("The goals"):verdict.index("What each part did")]
     rows = [line.split(" | ") for line in section.splitlines() if re.match(r"\| (low|middle|high) / ", line)]
     assert len(rows) == 6, "the goals table has one row per density and learner"

@@ -482,7 +482,8 @@ def test_paper_preset_spells_out_the_paper_literal_setting(tmp_path, capsys):
 
     assert settings.PRESETS["paper"] == {"episodes": 200, "demo_episodes": 0, "env_config": {
         "hdv_target_speed": [20.0, 25.0], "av_gap_keeping": False, "reward": {"penalty_only": False}},
-        "sigma0": 0.05, "eps_end": 0.1, "eps_decay_episodes": 100}  # the exploration its screen chose
+        "sigma0": 0.05, "eps_end": 0.1, "eps_decay_episodes": 100,  # the exploration its screen chose
+        "store_proposed": False, "veto_penalty": 0.0, "gap_keeping_penalty": 0.0, "unshielded_episodes": 0}
     out = tmp_path / "run"
     assert main(["train", "--preset", "paper", "--episodes", "1", "--out", str(out), "--set", "eval_every=0",
                  'env_config={"duration": 3}']) == 0
@@ -700,6 +701,19 @@ def test_learn_returns_eq_8s_squared_td_error_by_hand():
     cfg = TrainConfig(algo="madqn", reward_scale=1.0)
     got = madqn.learn(q_net, zero_network(), torch.optim.SGD(q_net.parameters(), lr=0.0), terminal_batch(), cfg, None)
     assert got == pytest.approx(4.625)
+
+
+def test_a_config_written_before_the_shield_taught_reads_as_teaching_nothing():
+    """A config.json or checkpoint written before the shield's fields existed meant no teaching (they did not
+    exist), whatever training's defaults are now; demonstrations absent meant none (DQfD came later)."""
+    teaching = {"store_proposed": True, "veto_penalty": 10.0, "gap_keeping_penalty": 1.0, "unshielded_episodes": 5,
+                "demo_episodes": 100}  # defaults that teach, as the safety screen may choose
+    today = {**asdict(TrainConfig(**TINY)), **teaching}
+    old = {k: v for k, v in today.items() if k not in teaching}
+    read = TrainConfig.from_dict(settings.with_defaults(old, today))
+    assert (read.store_proposed, read.veto_penalty, read.gap_keeping_penalty, read.unshielded_episodes,
+            read.demo_episodes) == (False, 0.0, 0.0, 0, 0)
+    assert settings.with_defaults(today, today) == today  # a config that has the fields keeps them
 
 
 def test_configs_of_removed_variants_read_as_today_or_are_retired(tmp_path, capsys):

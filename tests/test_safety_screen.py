@@ -183,6 +183,16 @@ def test_training_defaults_are_the_committed_screens_choice_or_todays_until_it_h
     assert not wrong, f"set TrainConfig's defaults to the screen's choice, {{field: (default, chosen)}}: {wrong}"
 
 
+def test_the_confirmation_has_the_noise_free_learner_exactly_where_the_screen_could_not_tell():
+    """The default's confirmation (compare.PLANS) trains the noise-free network as a third learner if and only if the
+    committed screen's interval of σ0 = 0 - the chosen σ0 contains 0 (`noise_control`)."""
+    from platoon import compare
+
+    noise = screen.screen(screen.OUT, progress=False)["noise"]
+    assert noise is not None, "the committed screen has not finished stage 2: the confirmation cannot be planned"
+    assert ("noisefree" in compare.PLANS["default"].learners) == noise["third_learner"], noise["interval"]
+
+
 def test_the_chosen_fields_follow_both_stages():
     made_up = {"shield": {"chosen": None}, "exploration": {}}
     today = {**screen.SHIELD["layers"], "sigma0": 0.05, "eps_end": 0.1, "eps_decay_episodes": 100}

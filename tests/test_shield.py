@@ -2,6 +2,7 @@
 checked by hand on built scenes, and in Alg. 1's loop the stored action, the penalty and the curriculum's switch."""
 import numpy as np
 import pytest
+import torch
 
 from platoon import shield
 from platoon.env import IDLE, LANE_LEFT, SLOWER, PlatoonOvertakingEnv, make_env
@@ -14,6 +15,7 @@ AVS = [(250.0, 1, 25.0), (200.0, 1, 25.0), (150.0, 1, 25.0), (100.0, 1, 25.0)]  
 BESIDE = (252.0, 0, 25.0)  # 2 m ahead of the leader in the left lane: its LANE_LEFT is vetoed
 CLOSE_AHEAD = (265.0, 1, 20.0)  # 15 m ahead of the leader in its lane, slower: gap keeping brakes the leader
 SHIELD = dict(store_proposed=True, veto_penalty=10.0, gap_keeping_penalty=1.5)
+OFF = dict(store_proposed=False, veto_penalty=0.0, gap_keeping_penalty=0.0)  # the shield before it taught
 LOOP = dict(algo="madqn", density="high", episodes=3, demo_episodes=0, warmup_steps=10_000, eval_every=0,
             buffer_capacity=1_000, checkpoint_every=5, env_config={**DEFAULT_ENV_CONFIG, "duration": 15})
 
@@ -47,7 +49,7 @@ def test_the_env_says_which_avs_each_layer_overrode():
 def test_the_stored_reward_is_the_local_reward_minus_each_override_weighted_by_hand():
     """r'_0 = r_0 - 10 (veto) - 1.5 (gap keeping); r'_1..3 = r_1..3 (AV3's SLOWER brakes more than gap keeping
     would: its cap 3 (1 - (40/50)²) = 1.08 m/s² is above the controller's command). The stored action is the
-    proposed LANE_LEFT with store_proposed, the executed IDLE without; the penalties are 0 by default."""
+    proposed LANE_LEFT with store_proposed, the executed IDLE without; no penalty with the options off."""
     env = scene([BESIDE, CLOSE_AHEAD])
     proposed = np.array([LANE_LEFT, LANE_LEFT, IDLE, SLOWER])
     _, _, _, _, info = env.step(proposed)
@@ -55,9 +57,9 @@ def test_the_stored_reward_is_the_local_reward_minus_each_override_weighted_by_h
     action, reward = shield.stored(proposed, info, TrainConfig(**SHIELD))
     assert action.tolist() == [LANE_LEFT, LANE_LEFT, IDLE, SLOWER] and action.dtype == np.int64
     assert reward.tolist() == pytest.approx([r[0] - 11.5, r[1], r[2], r[3]])
-    action, reward = shield.stored(proposed, info, TrainConfig())
+    action, reward = shield.stored(proposed, info, TrainConfig(**OFF))
     assert action.tolist() == [IDLE, LANE_LEFT, IDLE, SLOWER] and reward.tolist() == pytest.approx(r.tolist())
-    action, _ = shield.stored(proposed, info, TrainConfig(veto_penalty=10.0))
+    action, _ = shield.stored(proposed, info, TrainConfig(**{**OFF, "veto_penalty": 10.0}))
     assert action.tolist() == [IDLE, LANE_LEFT, IDLE, SLOWER]  # a penalty alone keeps the executed action
 
 
@@ -91,7 +93,7 @@ def spied(monkeypatch):
 def test_alg_1_stores_the_proposed_action_and_the_penalty_only_when_the_options_are_on(spied, on):
     """MADQN at ε = 1 (random proposals) at high density: the supervisor vetoes some of them. Each replay row is
     the step's proposed action and r' with the options on, the executed action and the env's local reward off."""
-    train(TrainConfig(**LOOP, **(SHIELD if on else {})), progress=False)
+    train(TrainConfig(**LOOP, **(SHIELD if on else OFF)), progress=False)
     assert len(spied["pushes"]) == len(spied["steps"]) > 0
     assert sum(sum(info["agents_vetoed"]) for _, info in spied["steps"]) > 0, "no veto: the test would say nothing"
     for (proposed, info), (action, reward) in zip(spied["steps"], spied["pushes"]):
@@ -117,8 +119,6 @@ def test_the_curriculum_takes_the_layers_off_for_the_last_episodes(spied):
 
 @pytest.mark.parametrize("values, message", [
     ({"unshielded_episodes": 5, "env_config": {}}, "has none on"),
-    ({"store_proposed": True, "env_config": {"av_gap_keeping": True}}, "safety_supervisor true"),
-    ({"gap_keeping_penalty": 1.0, "env_config": {"safety_supervisor": True}}, "av_gap_keeping true"),
     ({"unshielded_episodes": 201}, "at most episodes"),
     ({"veto_penalty": -1.0}, ">= 0"),
     ({"store_proposed": "yes"}, "true or false"),
@@ -127,3 +127,17 @@ def test_a_shield_option_that_cannot_act_is_one_line(values, message):
     with pytest.raises(ValueError, match=message) as err:
         TrainConfig(**values)
     assert "\n" not in str(err.value)
+
+
+def test_the_shield_teaches_nothing_where_no_layer_acts():
+    """The teaching options are the default and act only through a layer: in the paper's scene (no layer) a run
+    with them on stores the same transitions and ends with the same network as one with them off."""
+    from platoon.scenes import PAPER_ENV_CONFIG
+
+    paper = {**LOOP, "warmup_steps": 20, "batch_size": 8, "env_config": {**PAPER_ENV_CONFIG, "duration": 15}}
+    on, off = (train(TrainConfig(**{**paper, **fields}), progress=False)
+               for fields in (SHIELD, OFF))
+    assert TrainConfig(**paper).store_proposed and on["config"].veto_penalty == 10.0  # the defaults teach
+    assert [r["return"] for r in on["episodes"]] == [r["return"] for r in off["episodes"]]
+    for name, weight in on["q_net"].state_dict().items():
+        assert torch.equal(weight, off["q_net"].state_dict()[name]), name

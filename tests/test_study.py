@@ -137,9 +137,10 @@ def test_the_default_setting_is_the_second_choice_and_every_committed_run_keeps_
     before_screen = TrainConfig.from_dict(settings.merge(PRESETS["default-before-screen"], {}))
     assert sweep._comparable(asdict(chosen)) == sweep._comparable(asdict(before_screen))
     assert (TrainConfig().demo_episodes, TrainConfig().demo_fraction) == (100, 0.5)
+    off = {"store_proposed": False, "veto_penalty": 0.0, "gap_keeping_penalty": 0.0, "unshielded_episodes": 0}
     assert PRESETS["dqfd-20"] == {"demo_episodes": 20, "demo_fraction": 0.25, "sigma0": 0.5, "eps_end": 0.05,
-                                  "eps_decay_episodes": 100}  # as trained, before the exploration screen
-    assert PRESETS["default-before-screen"] == {"sigma0": 0.5, "eps_end": 0.05, "eps_decay_episodes": 100}
+                                  "eps_decay_episodes": 100, **off}  # as trained, before the exploration screen
+    assert PRESETS["default-before-screen"] == {"sigma0": 0.5, "eps_end": 0.05, "eps_decay_episodes": 100, **off}
     assert all(study_cells.STUDY_CELLS[c]["sigma0"] == 0.5 for c in study_cells.STUDY_CELLS if "sigma0-" not in c)
     # frozen at the value it was trained with
     assert study_cells.STUDY_CELLS[study_cells.FINALIST]["demo_fraction"] == 0.25
@@ -149,9 +150,10 @@ def test_the_default_setting_is_the_second_choice_and_every_committed_run_keeps_
              if (results / "study" / name).is_dir()}
     assert len(cells) > 50
     sweep.plan(cells, range(5), results / "study")  # raises "other settings" on a mismatch
-    for preset in PRESETS:  # 3 densities x 2 algos x the preset's seeds (a confirmation's not all trained yet)
-        seeds = compare.PLANS[preset].seeds
-        assert len(compare.comparison(preset, out=ROOT / compare.default_out(preset))) == 6 * len(seeds)
+    for preset in PRESETS:  # 3 densities x the preset's learners and seeds (a confirmation's not all trained yet)
+        plan = compare.PLANS[preset]
+        assert len(compare.comparison(preset, out=ROOT / compare.default_out(preset))) == 3 * len(plan.learners) * \
+            len(plan.seeds)
 
 
 def run_study(out: Path, *extra: str) -> subprocess.Popen:
