@@ -384,9 +384,9 @@ def test_a_report_with_fewer_runs_than_the_one_there_writes_nothing_unless_force
     for seeds, message in (("0", "read 200 finished runs, these options find 8"), ("99", "no finished runs")):
         err = one_line(capsys, ["explore", "--report", "--seeds", seeds, "--out", str(out), "--figures", str(figures)])
         assert message in err and digest(tmp_path) == before, err
-    shutil.copy(ROOT / "figures" / "report.runs.json", figures / "report.runs.json")
+    shutil.copy(ROOT / "figures" / "paper" / "report.runs.json", figures / "report.runs.json")
     before = digest(tmp_path)
-    err = one_line(capsys, ["compare", "--report", "--seeds", "5", "--figures", str(figures)])
+    err = one_line(capsys, ["compare", "--preset", "paper", "--report", "--seeds", "5", "--figures", str(figures)])
     assert "read 48 finished runs, these options find 6" in err and digest(tmp_path) == before
     assert main(["explore", "--report", "--seeds", "0", "--force", "--out", str(out), "--figures", str(figures)]) == 0
     assert json.loads((out / "summary.runs.json").read_text())["finished_runs"][0].endswith("/seed0")

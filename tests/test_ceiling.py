@@ -150,7 +150,7 @@ def test_the_command_plays_the_check_and_a_presets_rows(monkeypatch, tmp_path, c
     h = PlannerBudget().horizon
     assert {(d, b.horizon) for d, _, b, _ in check} == {(d, k) for d in ("low", "middle", "high") for k in (h, 2 * h)}
     assert all(s == tuple(range(200, 220)) for *_, s in check)
-    assert all(s == tuple(range(300, 350)) for *_, s in rows)
+    assert all(s == tuple(range(400, 450)) for *_, s in rows)  # the default's confirmation after the safety screen
     assert sorted(c.get("safety_supervisor", False) for _, c, _, _ in rows) == [False] * 3 + [True] * 3
     assert "The planner's budget check" in capsys.readouterr().out
     assert main(["ceiling", "--only", "check"]) == 0 and len(seen[1]) == 6

@@ -646,10 +646,12 @@ def test_the_cost_table_by_hand(tmp_path):
 
 def test_a_plan_names_the_learners_its_comparison_trains(tmp_path, monkeypatch):
     """A preset's `Plan` says which learners its comparison trains when none are given, in the module and in
-    `python -m platoon compare`'s default; learners given replace them. Today every plan trains the paper's two."""
+    `python -m platoon compare`'s default; learners given replace them. Every plan trains the paper's two first (the
+    default's may add the noise-free network, as the safety screen decides: test_safety_screen)."""
     from platoon import cli
 
-    assert all(plan.learners == ("noisynet", "madqn") for plan in compare.PLANS.values())
+    assert all(plan.learners[:2] == ("noisynet", "madqn") for plan in compare.PLANS.values())
+    assert all(plan.learners == ("noisynet", "madqn") for p, plan in compare.PLANS.items() if p != "default")
     monkeypatch.setitem(compare.PLANS, "paper", compare.Plan(range(2), (200, 201), ("noisynet", "noisefree")))
     runs = compare.comparison("paper", ("low",), out=tmp_path)
     assert [(r.cell, r.seed) for r in runs] == [("low/noisynet", 0), ("low/noisynet", 1), ("low/noisefree", 0),
@@ -664,8 +666,9 @@ def test_a_plan_names_the_learners_its_comparison_trains(tmp_path, monkeypatch):
         raise ValueError("stop here")
 
     monkeypatch.setattr(compare, "comparison", planned)
-    for argv, learners in ((["--preset", "paper"], ("noisynet", "noisefree")), (["--preset", "default"],
-                           ("noisynet", "madqn")), (["--preset", "paper", "--algos", "madqn"], ("madqn",))):
+    for argv, learners in ((["--preset", "paper"], ("noisynet", "noisefree")), (["--preset", "dqfd-20"],
+                           ("noisynet", "madqn")), (["--preset", "default"], compare.PLANS["default"].learners),
+                           (["--preset", "paper", "--algos", "madqn"], ("madqn",))):
         with pytest.raises(SystemExit):
             cli.main_compare([*argv, "--out", str(tmp_path / "o"), "--figures", str(tmp_path / "f")])
         assert asked.pop() == learners, argv

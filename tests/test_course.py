@@ -143,6 +143,20 @@ def test_quoted_quick_mode_times_match_the_readme():
         assert quoted and row and quoted.group(1) == row.group(1), path.name
 
 
+IMAGE = re.compile(r"!\[[^\]]*\]\(([^)\s]+)\)")  # a markdown image: ![alt](path)
+
+
+def test_every_figure_the_course_and_the_docs_show_is_committed():
+    """Each image a notebook, the README or a docs page shows is a file of the repo: a report moved or not drawn
+    yet fails here with the page and the path, instead of a broken picture."""
+    pages = [(ROOT / "notebooks", markdown(step)) for step in NOTEBOOKS]
+    pages += [(path.parent, path.read_text(encoding="utf-8")) for path in [ROOT / "README.md",
+                                                                           *sorted((ROOT / "docs").glob("*.md"))]]
+    missing = [f"{folder.relative_to(ROOT)}: {link}" for folder, text in pages for link in IMAGE.findall(text)
+               if not link.startswith("http") and not (folder / link).is_file()]
+    assert not missing, "pages show figures that are not committed:\n" + "\n".join(missing)
+
+
 INTERVAL = re.compile(r"[+-]?\d+(?:\.\d+)? \[[+-]?\d+(?:\.\d+)?, [+-]?\d+(?:\.\d+)?\]")  # "+9.2 [+0.4, +18.0]"
 
 

@@ -914,10 +914,12 @@ def test_pretraining_on_demonstrations_makes_the_network_act_like_the_scripted_p
 
 
 def test_the_replay_stores_the_actions_the_env_executed(tmp_path):
-    """With the safety supervisor, random MADQN actions (ε = 1) include vetoed lane changes: replaying the stored
-    actions on the same seed reproduces every stored next observation, and each stored action passes the
-    supervisor unchanged (a vetoed LANE_LEFT stored as chosen would come back as IDLE)."""
+    """Alg. 1 line 9 as written (the shield's `store_proposed` off): with the safety supervisor, random MADQN actions
+    (ε = 1) include vetoed lane changes: replaying the stored actions on the same seed reproduces every stored next
+    observation, and each stored action passes the supervisor unchanged (a vetoed LANE_LEFT stored as chosen would
+    come back as IDLE)."""
     cfg = TrainConfig(**{**TINY, "episodes": 1, "algo": "madqn", "warmup_steps": 10_000, "eval_every": 0,
+                         "store_proposed": False,
                          "env_config": {**scenes.DEFAULT_ENV_CONFIG, "duration": 40, "safety_supervisor": True}})
     train(cfg, tmp_path, progress=False)
     replay = runs.load_checkpoint(tmp_path / "checkpoint.pt")["replay"]

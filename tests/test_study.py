@@ -755,7 +755,7 @@ def test_the_screen_runs_in_the_settings_before_it_whatever_the_presets_are_now(
     cells = exploration.exploration_cells()
     assert cells["paper/low/madqn/eps-0.01-100"] == {
         "episodes": 200, "demo_episodes": 0, "env_config": PAPER_ENV_CONFIG, "sigma0": 0.5, "eps_end": 0.01,
-        "eps_decay_episodes": 100, "density": "low", "algo": "madqn"}
+        "eps_decay_episodes": 100, "density": "low", "algo": "madqn", **settings.NO_TEACHING}
     assert cells["paper/high/noisynet/sigma0-0.1"]["sigma0"] == 0.1
     assert cells["paper/high/noisynet/sigma0-0.1"]["eps_end"] == 0.05
     assert len(cells) == 2 * 2 * 2 * 2  # settings x densities x algos x the values other than the current one
