@@ -15,7 +15,8 @@ ours (each field says which); truncation is not terminal, a crash is terminal fo
 `reward_scale` in the learner only (Q stays O(1)); ε decays per episode, drawn per agent. Beyond the paper and on
 by default (deviation 30): DQfD, step 5b (`platoon.dqfd`); `demo_episodes=0` (the paper preset) is Alg. 1 as
 written. Also on by default (deviation 32): the shield teaches, step 5c (`platoon.shield`): line 9 stores the
-proposed action and a penalty where a safety layer overrode it. Evaluation is `platoon.evaluation`'s; checkpoints, logs and resuming are `platoon.runs`'s.
+proposed action and a penalty where a safety layer overrode it. Evaluation is `platoon.evaluation`'s;
+checkpoints, logs and resuming are `platoon.runs`'s.
 """
 from __future__ import annotations
 

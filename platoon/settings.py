@@ -93,8 +93,9 @@ def check_config(c, algos: tuple[str, ...]) -> None:
 # step 6's exploration screen chose for it (results/exploration/summary.md): σ0 0.05, ε 1 -> 0.1 over 100 episodes.
 # "dqfd-20" ran before that screen too, so it keeps BEFORE_SCREEN whatever TrainConfig's exploration is.
 # "default-before-shield": the default before step 6's safety screen chose (the layers correct, nothing teaches;
-# the exploration screen's σ0 and ε), its first confirmation's record. Every setting but the default spells out
-# the shield's fields (NO_TEACHING), which the safety screen chose for the default only.
+# the exploration screen's σ0 and ε, the same values it chose for "paper"), its first confirmation's record.
+# Every setting but the default spells out the shield's fields (NO_TEACHING), which the safety screen chose for
+# the default only.
 NO_TEACHING = {"store_proposed": False, "veto_penalty": 0.0, "gap_keeping_penalty": 0.0, "unshielded_episodes": 0}
 BEFORE_SCREEN = {"sigma0": 0.5, "eps_end": 0.05, "eps_decay_episodes": 100, **NO_TEACHING}
 PAPER = {"episodes": 200, "demo_episodes": 0, "env_config": PAPER_ENV_CONFIG, **NO_TEACHING}

@@ -75,7 +75,8 @@ FACTS = [  # (notebook, pattern with groups, today's value of the groups)
      lambda: (str(len(compare.SAFETY_CONFIRMATION_SEEDS)), span(compare.SAFETY_CONFIRMATION_SEEDS),
               str(len(compare.SAFETY_CONFIRMATION_SCENES)), span(compare.SAFETY_CONFIRMATION_SCENES))),
     ("07", r"as `python -m platoon compare --report` drew it from\s+its \d+ committed runs \(seeds (\d+-\d+), "
-           r"scenes (\d+-\d+);", lambda: (span(compare.SAFETY_CONFIRMATION_SEEDS), span(compare.SAFETY_CONFIRMATION_SCENES))),
+           r"scenes (\d+-\d+);",
+     lambda: (span(compare.SAFETY_CONFIRMATION_SEEDS), span(compare.SAFETY_CONFIRMATION_SCENES))),
     ("05", r"`compare.SAFETY_CONFIRMATION_SCENES`, (\d+-\d+)", lambda: span(compare.SAFETY_CONFIRMATION_SCENES)),
     ("07", r"if the mean\s+return moves by less than (\d+)%", lambda: f"{ceiling.TOLERANCE:.0%}".rstrip("%")),
     ("07", r"followed by a \*base policy\* \(the scripted platoon, or every AV on (\w+)\)",
