@@ -67,15 +67,17 @@ class TrainConfig:
     """Env steps before the first gradient step (about 10 episodes) [chen2021: 10 episodes]."""
     target_period: int = 500
     """N⁻: env steps between hard copies ζ⁻ <- ζ [ours]."""
-    sigma0: float = 0.05
-    """σ0 of the factorised noisy layers, as step 6's exploration screen chose [ours]; 0.5 before [fortunato2018];
-    0: the noise-free control, σ held at 0 [ours]."""
+    sigma0: float = 0.02
+    """σ0 of the factorised noisy layers, as step 6's safety screen chose [ours]; 0.05 as its exploration screen
+    chose, 0.5 before both [fortunato2018]; 0: the noise-free control, σ held at 0 [ours]."""
     eps_start: float = 1.0
     """MADQN: ε at episode 0 [ours]."""
-    eps_end: float = 0.1
-    """MADQN: ε floor, chosen by step 6's exploration screen [ours]; 0.05 before it [chen2021]."""
+    eps_end: float = 0.0
+    """MADQN: ε floor, as step 6's safety screen chose (greedy once it has fallen) [ours]; 0.1 as its exploration
+    screen chose, 0.05 before both [chen2021]."""
     eps_decay_episodes: int = 100
-    """MADQN: episodes over which ε falls linearly to its floor (half the paper's 200) [ours]."""
+    """MADQN: episodes over which ε falls linearly to its floor (half the paper's 200), as both screens kept it
+    [ours]."""
     reward_scale: float = 0.01
     """Learner-side reward scale, so Q-values are O(1) [ours]."""
     grad_clip: float = 10.0
