@@ -2,7 +2,9 @@
 here against today's code and the committed results. A fact is (notebook, pattern, what today's code says); its
 pattern must be found in the notebook's markdown, so a fact that was rephrased away fails until it is checked
 again. Results the prose does not quote are printed by the notebooks' cells (each ends with "What we found")."""
+import functools
 import json
+import math
 import re
 from dataclasses import asdict
 from pathlib import Path
@@ -10,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from platoon import ceiling, compare, evaluation, tables
+from platoon import safety_screen
 from platoon.madqn import TrainConfig
 from platoon.planner import PlannerBudget
 from platoon.settings import PAPER_EXPLORATION, PRESETS
@@ -90,7 +93,44 @@ def planned_runs(preset: str) -> int:
     return len(compare.comparison(preset, out=ROOT / compare.default_out(preset)))
 
 
+@functools.lru_cache(maxsize=1)
+def safety() -> dict:
+    """The committed safety screen, read (`safety_screen.screen`)."""
+    return safety_screen.screen(safety_screen.OUT)
+
+
+def safety_collisions() -> tuple[str, str]:
+    """The lowest and highest unshielded collision rate over the safety screen's options, in per cent."""
+    rates = [v["collision"] for stage in (safety()["shield"], *safety()["exploration"].values())
+             for v in stage["scores"].values()]
+    return str(round(100 * min(rates))), str(round(100 * max(rates)))
+
+
+def safety_choice() -> tuple[str, str]:
+    fields = safety_screen.chosen_fields(safety())
+    return f"{fields['sigma0']:g}", f"{fields['eps_end']:g}"
+
+
+def safety_shield_margin() -> str:
+    """How far stage 1's choice led the next option in learner - best constant, rounded up to whole points."""
+    scores = {k: v["vs_constant"] for k, v in safety()["shield"]["scores"].items()}
+    chosen = safety()["shield"]["chosen"]
+    return str(math.ceil(scores[chosen] - max(v for k, v in scores.items() if k != chosen)))
+
+
+def safety_noise() -> tuple[str, str]:
+    noise = safety()["noise"]
+    return noise["against"].removeprefix("sigma0-"), f"{sum(noise['per_seed']) / len(noise['per_seed']):+.1f}"
+
+
+CHOICE = r"σ0 ([\d.]+) for NoisyNet-MADQN and an ε\s+floor of ([\d.]+) for MADQN"
 DOC_FACTS = [  # (file, pattern with groups, today's value of the groups)
+    ("README.md", CHOICE, safety_choice),
+    ("docs/results.md", CHOICE, safety_choice),
+    ("README.md", r"crashes in about (\d+)-(\d+)% of its\s+episodes", safety_collisions),
+    ("docs/results.md", r"crashes unshielded in about (\d+)-(\d+)% of its episodes", safety_collisions),
+    ("docs/results.md", r"led learner - best constant by under (\d+) points", safety_shield_margin),
+    ("docs/results.md", r"σ0 = 0 against σ0 ([\d.]+) is ([-+\d.]+) per seed on average", safety_noise),
     ("README.md", r"confirmation after the safety screen \((\d+) of (\d+) runs finished",
      lambda: (str(finished_runs("default")), str(planned_runs("default")))),
     ("docs/results.md", r"after the safety screen is under way\*\* \((\d+) of (\d+) runs finished: fresh\s+"
