@@ -91,8 +91,8 @@ def format_goals(rows: dict[tuple[str, str], dict], names: dict[str, str], goals
                 continue
             short = r["collision"] - goals.collision_unshielded
             collision = f"{r['collision']:.2f}: " + ("met" if r["met"]["collision"] else f"short by {short:.2f}")
-            learned = "yes" if r["learned"] else (f"no: an interval reaches {r['shortfall']:+.1f}"
-                                                  if r["shortfall"] is not None else "no")
+            learned = ("yes" if r["learned"] else "no: 1 seed, no interval" if r["seeds"] < 2
+                       else f"no: an interval reaches {r['shortfall']:+.1f}" if r["shortfall"] is not None else "no")
             teacher = format_interval(r["teacher"]) + {None: " (no goal here)", True: ": met"}.get(
                 r["met"]["teacher"], f": short by {-r['teacher'][0]:.1f}")
             goals_set = [ok for ok in r["met"].values() if ok is not None]

@@ -52,3 +52,13 @@ def test_the_teacher_is_a_goal_only_where_the_goals_say_and_a_bare_scene_is_its_
     worse = goals.goal_row(bare, {**POLICIES, "scripted": ev([60.0, 70.0])}, learned, "low", None, None)
     assert worse["met"]["teacher"] is False and goals.could(worse) == "the planner has not played these scenes"
     assert "-10.0 [-34.8, +14.8]: short by 10.0 |" in goals.format_goals({("low", "madqn"): worse}, {"madqn": "MADQN"})
+
+
+def test_one_seed_is_no_interval_not_a_shortfall():
+    """With one training seed the learned test has no interval (its ends are nan): the goal is not met, and the
+    table says why instead of printing "reaches +nan"."""
+    nan = float("nan")
+    one = {**TEST, "vs_constant": (5.0, nan, nan), "vs_start": (3.0, nan, nan)}
+    row = goals.goal_row(EVALS[:1], POLICIES, one, "low", None, None)
+    line = goals.format_goals({("low", "noisynet"): row}, {"noisynet": "NoisyNet-MADQN"}).splitlines()[2]
+    assert row["met"]["learned"] is False and "| no: 1 seed, no interval |" in line and "nan" not in line
