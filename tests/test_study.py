@@ -732,15 +732,17 @@ def test_explore_refuses_options_that_would_change_its_fixed_grid(tmp_path, caps
 def test_each_setting_explores_as_its_screen_chose(monkeypatch):
     """Oracle: the committed screen, read by the choice rule (`exploration.screen`). Where a setting's choice is made,
     the chosen values are that setting's defaults (`PRESETS["paper"]`; `TrainConfig` for the default setting); where
-    it is not made yet, the setting explores as it did before the screen."""
+    it is not made yet, the setting explores as it did before the screen. The default's choice was made again by
+    the safety screen (`test_safety_screen` checks `TrainConfig` against it): this screen's is its record's preset."""
     monkeypatch.chdir(ROOT)  # the screen's folders are named from the repo's root
+    chosen_again = {"default": "default-before-shield"}
     choice, _, _ = exploration.screen()
     grids = {a: {**algo_grid, **{n: f for side in exploration.EXTENSION.values() for b, (n, f) in side.items()
                                  if b == a}}
              for a, algo_grid in exploration.EXPLORATION.items()}
     assert set(choice) == {(s, a) for s in exploration.SCREEN_SETTINGS for a in grids}
     for (setting, algo), c in choice.items():
-        config = TrainConfig.from_dict(settings.merge(PRESETS[setting], {"algo": algo}))
+        config = TrainConfig.from_dict(settings.merge(PRESETS[chosen_again.get(setting, setting)], {"algo": algo}))
         want = grids[algo][c["chosen"] or exploration.CURRENT[algo]]
         assert {k: getattr(config, k) for k in want} == want, (setting, algo, c["chosen"])
 
