@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from platoon.ceiling import on_seeds
-from platoon.learned import best_constant
+from platoon.learned import anecdote, best_constant
 from platoon.scenes import DENSITIES
 from platoon.stats import format_interval, scene_paired, t_interval
 
@@ -91,7 +91,7 @@ def format_goals(rows: dict[tuple[str, str], dict], names: dict[str, str], goals
                 continue
             short = r["collision"] - goals.collision_unshielded
             collision = f"{r['collision']:.2f}: " + ("met" if r["met"]["collision"] else f"short by {short:.2f}")
-            learned = ("yes" if r["learned"] else "no: 1 seed, no interval" if r["seeds"] < 2
+            learned = ("yes" + anecdote(r["seeds"]) if r["learned"] else "no: 1 seed, no interval" if r["seeds"] < 2
                        else f"no: an interval reaches {r['shortfall']:+.1f}" if r["shortfall"] is not None else "no")
             teacher = format_interval(r["teacher"]) + {None: " (no goal here)", True: ": met"}.get(
                 r["met"]["teacher"], f": short by {-r['teacher'][0]:.1f}")

@@ -24,6 +24,8 @@ from platoon.scenes import DEFAULT_ENV_CONFIG
 from platoon.stats import format_interval, scene_paired, t_interval
 from platoon.sweep import Job, Run, final_eval, play_all, pretrained_eval, stale, untrained_eval
 
+CLAIM_SEEDS = 5  # the fewest training seeds a claim about learning rests on; fewer make an anecdote
+
 
 def references(cells: dict[str, dict], out: str | os.PathLike, seeds=HELD_OUT_SEEDS, workers: int | None = None,
                progress: bool = True) -> dict[str, dict]:
@@ -119,14 +121,21 @@ def learned_test(learner: list[dict], constant: dict, untrained: list[dict],
 def learned_or_imitated(test: dict, teacher: float) -> str:
     """"learned" (the learned test passed); "imitated": it has demonstrations, its return is below its teacher's
     (`teacher`, the scripted platoon's return on the same scenes) and not above its own pre-trained network (the
-    interval of learner - pre-trained reaches 0); else "not learned". One seed has no interval: "undecided"."""
+    interval of learner - pre-trained reaches 0); else "not learned". One seed has no interval: "undecided"; fewer
+    than CLAIM_SEEDS say so (`anecdote`)."""
     if test["seeds"] < 2:
         return "undecided (1 seed)"
     if test["learned"]:
-        return "learned"
+        return "learned" + anecdote(test["seeds"])
     if test["vs_pretrained"] is not None and test["learner"] < teacher and not test["vs_pretrained"][1] > 0:
-        return "imitated"
-    return "not learned"
+        return "imitated" + anecdote(test["seeds"])
+    return "not learned" + anecdote(test["seeds"])
+
+
+def anecdote(seeds: int) -> str:
+    """What a verdict on `seeds` training seeds adds to its label: nothing from CLAIM_SEEDS on, else that it is an
+    anecdote."""
+    return "" if seeds >= CLAIM_SEEDS else f" ({seeds} seeds: an anecdote, a claim needs {CLAIM_SEEDS})"
 
 
 def learned_row(group: list[Run], policies: dict[str, dict]) -> dict:

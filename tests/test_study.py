@@ -434,14 +434,25 @@ def test_learned_test_starts_from_the_better_of_untrained_and_pre_trained_and_na
     test = learned.learned_test(learner, ev(-5.0), untrained, pretrained)
     assert test["start"] == "pre-trained" and test["vs_start"] == test["vs_pretrained"]
     assert test["vs_untrained"][1] > 0 and test["vs_pretrained"][0] == pytest.approx(1 / 3) and not test["learned"]
-    assert learned.learned_or_imitated(test, teacher=25.0) == "imitated"
-    assert learned.learned_or_imitated(test, teacher=15.0) == "not learned"  # above its teacher: not imitation
+    three = " (3 seeds: an anecdote, a claim needs 5)"
+    assert learned.learned_or_imitated(test, teacher=25.0) == "imitated" + three
+    assert learned.learned_or_imitated(test, teacher=15.0) == "not learned" + three  # above its teacher
     better = learned.learned_test([ev(24.0), ev(25.0), ev(26.0)], ev(-5.0), untrained, pretrained)
     assert better["learned"] and better["vs_start"] == pytest.approx((5.0, 5.0, 5.0))
-    assert learned.learned_or_imitated(better, teacher=30.0) == "learned"
+    assert learned.learned_or_imitated(better, teacher=30.0) == "learned" + three
     none = learned.learned_test(learner, ev(-5.0), untrained)
     assert none["start"] == "untrained"
-    assert learned.learned_or_imitated(none | {"learned": False}, 25.0) == "not learned"
+    assert learned.learned_or_imitated(none | {"learned": False}, 25.0) == "not learned" + three
+
+
+def test_a_verdict_on_fewer_than_five_seeds_says_it_is_an_anecdote():
+    """A claim about learning rests on at least 5 training seeds: the same passed test (every seed 5 above its
+    start and the constant platoon) reads "learned" on 5 seeds and 8, and names itself an anecdote on 2 and 4."""
+    for seeds, label in ((2, "learned (2 seeds: an anecdote, a claim needs 5)"),
+                         (4, "learned (4 seeds: an anecdote, a claim needs 5)"), (5, "learned"), (8, "learned")):
+        test = learned.learned_test([ev(5.0 + k % 2, 6.0) for k in range(seeds)], ev(0.0, 0.0), [ev(0.0, 0.0)] * seeds)
+        assert test["learned"], seeds
+        assert learned.learned_or_imitated(test, teacher=100.0) == label
 
 
 def test_one_seed_is_undecided_and_prints_no_interval():
