@@ -15,6 +15,15 @@ constant platoon; 1: as good as the planner. The planner reads the simulator, th
 deployed platoon cannot: it is an upper reference, not a competitor, and only a lower bound on the best possible
 platoon (it searches one AV's action per decision over a finite horizon).
 
+With the safety layers off (a scene's unshielded twin) the planner's bases gain every AV on SLOWER
+(`unshielded_budget`): the AVs' slowest target speed is 20 m/s and the default scene's HDVs drive 15-20 m/s, so
+without gap keeping only SLOWER slows an AV behind a slower HDV, and a base that holds every AV on it is one the
+two others are not (FASTER never presses it, the scripted platoon only by its gap rules). On middle-density
+scene 402 the planner with the two bases rear-ends an HDV at step 7 (return -14.6); with SLOWER as a third it
+drives the 100 steps (+189.8). On scenes 403 and 404 it still crashes within 8 steps: HDVs slower than 20 m/s
+close ahead in both lanes leave an AV that cannot drive slower than 20 m/s nowhere to go, so there the collision
+goal of the unshielded platoon is out of reach of these meta-actions, not only of a learner.
+
 The budget check: `PlannerBudget()`'s defaults are the budget, kept only if doubling its horizon changes the mean
 return on the screen's scenes (`evaluation.HELD_OUT_SEEDS`, the default scene) by less than `TOLERANCE` at every
 density.
@@ -23,7 +32,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -100,15 +109,23 @@ def check_groups(budget: PlannerBudget = PlannerBudget(), seeds=HELD_OUT_SEEDS) 
     return [(d, DEFAULT_ENV_CONFIG, b, tuple(seeds)) for d in DENSITIES for b in (budget, budget.doubled())]
 
 
+def unshielded_budget(budget: PlannerBudget = PlannerBudget()) -> PlannerBudget:
+    """The planner's budget on a scene's unshielded twin: `budget` with every AV on SLOWER as one more base."""
+    return budget if "SLOWER" in budget.bases else replace(budget, bases=(*budget.bases, "SLOWER"))
+
+
 def row_groups(runs: list[Run], budget: PlannerBudget = PlannerBudget()) -> list[tuple]:
     """A comparison's planner rows as groups for `play_ceiling`: per density, its runs' scene with the safety
-    layers on and unshielded (one group where the scene has no layer), on the runs' held-out scenes."""
+    layers on (at `budget`) and unshielded (at `unshielded_budget`; one group where the scene has no layer), on
+    the runs' held-out scenes."""
     groups = []
     for density in DENSITIES:
         env_config = next((r.config.env_config for r in runs if r.config.density == density), None)
-        for config in (env_config, unshielded(env_config) if env_config is not None else None):
-            if config is not None:
-                groups.append((density, config, budget, tuple(runs[0].scenes)))
+        if env_config is None:
+            continue
+        groups.append((density, env_config, budget, tuple(runs[0].scenes)))
+        if unshielded(env_config) is not None:
+            groups.append((density, unshielded(env_config), unshielded_budget(budget), tuple(runs[0].scenes)))
     return groups
 
 

@@ -36,7 +36,8 @@ import os
 from pathlib import Path
 from typing import NamedTuple
 
-from platoon.ceiling import CACHE, budget_check, format_budget_check, format_ceiling, planner_summary, read_ceiling
+from platoon.ceiling import (CACHE, budget_check, format_budget_check, format_ceiling, planner_summary, read_ceiling,
+                             unshielded_budget)
 from platoon.evaluation import HELD_OUT_SEEDS
 from platoon.goals import format_goals, goal_row
 from platoon.figures import best_run, plot_eval_curves, plot_metrics, render_key, render_overtaking
@@ -186,7 +187,8 @@ def the_planner(runs: list[Run], scenes: dict, unshielded_scenes: dict, cache: d
     seeds = runs[0].scenes
     planners = {d: planner_summary(cache, d, v["env_config"], seeds) for d, v in scenes.items()}
     # a scene without safety layers is its own unshielded twin
-    off = {d: planner_summary(cache, d, unshielded_scenes[d]["env_config"], seeds) if d in unshielded_scenes
+    off = {d: planner_summary(cache, d, unshielded_scenes[d]["env_config"], seeds, unshielded_budget())
+           if d in unshielded_scenes
            else planners[d] for d in scenes}
     return planners, off
 
@@ -216,7 +218,7 @@ def draw_overtaking(run: Run, figures: Path, density: str, gifs: bool) -> None:
 
 CEILING_TEXT = (
     "The ceiling: the look-ahead planner (`platoon.planner`; it reads the simulator, so it is an upper reference, "
-    "not a competitor) with the safety layers on and unshielded, on the held-out scenes it has played (`python -m "
+    "not a competitor) with the safety layers on and unshielded (there with every AV on SLOWER as one more base), on the held-out scenes it has played (`python -m "
     "platoon ceiling` plays the rest); how far above the best constant platoon and the scripted platoon it gets, "
     "scene by scene; and each learner's share of that headroom, (learner - best constant) / (planner - best "
     "constant) per seed, with its Student-t 95% interval over seeds\n\n{ceiling}")

@@ -152,6 +152,9 @@ def test_the_command_plays_the_check_and_a_presets_rows(monkeypatch, tmp_path, c
     assert all(s == tuple(range(200, 220)) for *_, s in check)
     assert all(s == tuple(range(400, 450)) for *_, s in rows)  # the default's confirmation after the safety screen
     assert sorted(c.get("safety_supervisor", False) for _, c, _, _ in rows) == [False] * 3 + [True] * 3
+    # the layers on: the budget; off: every AV on SLOWER as one more base
+    assert {c.get("safety_supervisor"): b.bases for _, c, b, _ in rows} == {
+        True: ("scripted", "FASTER"), False: ("scripted", "FASTER", "SLOWER")}
     assert "The planner's budget check" in capsys.readouterr().out
     assert main(["ceiling", "--only", "check"]) == 0 and len(seen[1]) == 6
     # the paper's scene has no safety layer: it is its own unshielded twin, 3 groups
@@ -167,3 +170,28 @@ def test_the_command_plays_the_check_and_a_presets_rows(monkeypatch, tmp_path, c
     with pytest.raises(SystemExit):
         main(["ceiling", "--only", "check", "--scenes", "400-402"])
     assert "--only check plays no rows" in capsys.readouterr().err and len(seen) == 5
+
+
+def test_the_unshielded_row_is_read_at_the_budget_it_was_played_with():
+    """A cache with one unshielded episode at the two-base budget (a crash) and another at the three-base one: the
+    report's unshielded planner row reads the three-base episode (by hand: return 150, no crash), the shielded row
+    the budget's own."""
+    from platoon import compare
+    from platoon.scenes import unshielded
+
+    off = unshielded(DEFAULT_ENV_CONFIG)
+    row = lambda ret, crashed: {field: 0 for field in ceiling.ROW_FIELDS} | {  # noqa: E731
+        "seed": 400, "return": ret, "crashed": crashed, "steps": 100}
+    cache = {ceiling.scene_key("low", off, PlannerBudget()): {"400": row(-15.0, True)},
+             ceiling.scene_key("low", off, PlannerBudget(bases=("scripted", "FASTER", "SLOWER"))): {
+                 "400": row(150.0, False)},
+             ceiling.scene_key("low", DEFAULT_ENV_CONFIG, PlannerBudget()): {"400": row(200.0, False)}}
+
+    class Runs:
+        scenes = (400,)
+
+    planners, planners_off = compare.the_planner([Runs()], {"low": {"env_config": DEFAULT_ENV_CONFIG}},
+                                                 {"low": {"env_config": off}}, cache)
+    assert planners["low"]["mean_return"] == 200.0
+    assert planners_off["low"]["mean_return"] == 150.0 and planners_off["low"]["collision_rate"] == 0.0
+    assert ceiling.unshielded_budget(PlannerBudget(bases=("SLOWER",))).bases == ("SLOWER",)  # no base twice
