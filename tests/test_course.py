@@ -14,7 +14,9 @@ import pytest
 from platoon import ceiling, compare, evaluation, tables
 from platoon import safety_screen
 from platoon.madqn import TrainConfig
+from platoon.env import PlatoonOvertakingEnv
 from platoon.planner import PlannerBudget
+from platoon.scenes import DEFAULT_ENV_CONFIG
 from platoon.settings import PAPER_EXPLORATION, PRESETS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -86,6 +88,11 @@ FACTS = [  # (notebook, pattern with groups, today's value of the groups)
      lambda: tuple(b for b in PlannerBudget().bases if b != "scripted")[0]),
     ("07", r"compare --preset paper --report` drew it from its\s+(\d+) committed runs",
      lambda: str(finished_runs("paper"))),
+    ("07", r"the planner gets a third base: every AV on (\w+) \(`ceiling.unshielded_budget`\)",
+     lambda: ceiling.unshielded_budget().bases[2]),
+    ("07", r"An AV cannot drive slower than (\d+) m/s and the default scene's HDVs drive at (\d+)-(\d+) m/s",
+     lambda: (f"{PlatoonOvertakingEnv.default_config()['target_speeds'][0]:g}",
+              *(f"{v:g}" for v in DEFAULT_ENV_CONFIG["hdv_target_speed"]))),
 ]
 
 
