@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from platoon import ceiling, compare, evaluation, tables
-from platoon import safety_screen
+from platoon import safety_screen, scenes
 from platoon.madqn import TrainConfig
 from platoon.env import PlatoonOvertakingEnv
 from platoon.planner import PlannerBudget
@@ -131,7 +131,21 @@ def safety_noise() -> tuple[str, str]:
 
 
 CHOICE = r"σ0 ([\d.]+) for NoisyNet-MADQN and an ε\s+floor of ([\d.]+) for MADQN"
+def two_base_crashes() -> tuple[str, ...]:
+    """The unshielded planner at the two-base budget on the default scene's unshielded twin (results/ceiling.json):
+    crashes and scenes at middle and high density, scenes at low, the latest crash's step."""
+    cache, off = ceiling.read_ceiling(ROOT / ceiling.CACHE), scenes.unshielded(DEFAULT_ENV_CONFIG)
+    rows = {d: list(cache.get(ceiling.scene_key(d, off, PlannerBudget()), {}).values()) for d in scenes.DENSITIES}
+    crashed = lambda d: sum(r["crashed"] for r in rows[d])  # noqa: E731
+    assert crashed("low") == 0, "the docs say none at low density"
+    last = max(r["steps"] for d in rows for r in rows[d] if r["crashed"])
+    return tuple(str(n) for n in (crashed("middle"), len(rows["middle"]), crashed("high"), len(rows["high"]),
+                                  len(rows["low"]), last))
+
+
 DOC_FACTS = [  # (file, pattern with groups, today's value of the groups)
+    ("docs/results.md", r"unshielded planner crashed in (\d+) of (\d+) middle-density scenes and (\d+) of (\d+) "
+     r"high-density ones \(none of (\d+) at\s+low\), each within (\d+) steps", two_base_crashes),
     ("README.md", CHOICE, safety_choice),
     ("docs/results.md", CHOICE, safety_choice),
     ("README.md", r"crashes in about (\d+)-(\d+)% of its\s+episodes", safety_collisions),
