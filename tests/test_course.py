@@ -143,7 +143,21 @@ def two_base_crashes() -> tuple[str, ...]:
                                   len(rows["low"]), last))
 
 
+def scene_402() -> tuple[str, ...]:
+    """The unshielded planner on middle-density scenes 402-404 (results/ceiling.json): scene 402 at the two-base
+    budget (its crash's step and return) and at `unshielded_budget` (its steps and return), then 403 and 404 there
+    (both crash; the later crash's step)."""
+    cache, off = ceiling.read_ceiling(ROOT / ceiling.CACHE), scenes.unshielded(DEFAULT_ENV_CONFIG)
+    two, three = (cache[ceiling.scene_key("middle", off, b)] for b in (PlannerBudget(), ceiling.unshielded_budget()))
+    assert two["402"]["crashed"] and not three["402"]["crashed"] and three["403"]["crashed"] and three["404"]["crashed"]
+    return ("402", str(two["402"]["steps"]), f"{two['402']['return']:.1f}", str(three["402"]["steps"]),
+            f"{three['402']['return']:.1f}", "403", "404", str(max(three[s]["steps"] for s in ("403", "404"))))
+
+
 DOC_FACTS = [  # (file, pattern with groups, today's value of the groups)
+    ("platoon/ceiling.py", r"On middle-density\s+scene (\d+) the planner with the two bases rear-ends an HDV at step "
+     r"(\d+) \(return ([-\d.]+)\); with SLOWER as a third it\s+drives the (\d+) steps \(\+([\d.]+)\)\. On "
+     r"scenes (\d+) and (\d+) it still crashes within (\d+) steps", scene_402),
     ("docs/results.md", r"unshielded planner crashed in (\d+) of (\d+) middle-density scenes and (\d+) of (\d+) "
      r"high-density ones \(none of (\d+) at\s+low\), each within (\d+) steps", two_base_crashes),
     ("README.md", CHOICE, safety_choice),
