@@ -308,12 +308,13 @@ def test_the_report_puts_the_planner_beside_every_learner(tiny):
 
     runs, out = tiny
     env_config, path, seeds = runs[0].config.env_config, out / "ceiling.json", (200, 201)
-    ceiling.play_ceiling([("low", env_config, PlannerBudget(), seeds),
-                          ("low", scenes.unshielded(env_config), PlannerBudget(), seeds)], path, progress=False)
+    budgets = {"on": PlannerBudget(), "off": ceiling.unshielded_budget()}  # unshielded: SLOWER as a third base
+    configs = {"on": env_config, "off": scenes.unshielded(env_config)}
+    ceiling.play_ceiling([("low", configs[k], budgets[k], seeds) for k in ("on", "off")], path, progress=False)
     compare.report(runs, out / "ceiling", gifs=False, reps=50, progress=False, ceiling=path)
     saved = json.loads(path.read_text())
-    on, off = (np.mean([saved[ceiling.scene_key("low", c, PlannerBudget())][str(s)]["return"] for s in seeds])
-               for c in (env_config, scenes.unshielded(env_config)))
+    on, off = (np.mean([saved[ceiling.scene_key("low", configs[k], budgets[k])][str(s)]["return"] for s in seeds])
+               for k in ("on", "off"))
     refs = json.loads((out / "results" / "references.json").read_text())["low"]["policies"]
     best = max((p for p in refs if p.startswith("constant:")), key=lambda p: refs[p]["mean_return"])
     c = np.mean(refs[best]["returns"][:2])  # scenes 200 and 201 are the first two
