@@ -218,10 +218,11 @@ def draw_overtaking(run: Run, figures: Path, density: str, gifs: bool) -> None:
 
 CEILING_TEXT = (
     "The ceiling: the look-ahead planner (`platoon.planner`; it reads the simulator, so it is an upper reference, "
-    "not a competitor) with the safety layers on and unshielded (there with every AV on SLOWER as one more base), on the held-out scenes it has played (`python -m "
-    "platoon ceiling` plays the rest); how far above the best constant platoon and the scripted platoon it gets, "
-    "scene by scene; and each learner's share of that headroom, (learner - best constant) / (planner - best "
-    "constant) per seed, with its Student-t 95% interval over seeds\n\n{ceiling}")
+    "not a competitor) with the safety layers on and unshielded (there with every AV on SLOWER as one more base), "
+    "on the held-out scenes it has played (`python -m platoon ceiling` plays the rest); how far above the best "
+    "constant platoon and the scripted platoon it gets, scene by scene; and each learner's share of that headroom, "
+    "(learner - best constant) / (planner - best constant) per seed, with its Student-t 95% interval over seeds"
+    "\n\n{ceiling}")
 TABLE2_TEXT = (
     "Training return per interval (episodes.csv), mean [Student-t 95% interval] over seeds; below each density the "
     "best constant platoon (by held-out return) on the same training episodes' env seeds\n\n{training}\n\n"

@@ -48,7 +48,8 @@ def test_the_teacher_is_a_goal_only_where_the_goals_say_and_a_bare_scene_is_its_
     assert row["met"] == {"collision": True, "learned": True, "teacher": None} and row["shortfall"] is None
     assert row["planner"]["collision"] == 0.0 and goals.could(row) == "every goal met"
     assert goals.format_goals({("middle", "madqn"): row}, {"madqn": "MADQN"}).splitlines()[2] == (
-        "| middle / MADQN | 3 | 0.00: met | yes (3 seeds: an anecdote, a claim needs 5) | +10.0 [-14.8, +34.8] (no goal here) | 2 of 2 | every goal met |")
+        "| middle / MADQN | 3 | 0.00: met | yes (3 seeds: an anecdote, a claim needs 5) | +10.0 [-14.8, +34.8] "
+        "(no goal here) | 2 of 2 | every goal met |")
     worse = goals.goal_row(bare, {**POLICIES, "scripted": ev([60.0, 70.0])}, learned, "low", None, None)
     assert worse["met"]["teacher"] is False and goals.could(worse) == "the planner has not played these scenes"
     assert "-10.0 [-34.8, +14.8]: short by 10.0 |" in goals.format_goals({("low", "madqn"): worse}, {"madqn": "MADQN"})
