@@ -130,12 +130,16 @@ def safety_noise() -> tuple[str, str]:
     return noise["against"].removeprefix("sigma0-"), f"{sum(noise['per_seed']) / len(noise['per_seed']):+.1f}"
 
 
-CHOICE = r"σ0 ([\d.]+) for NoisyNet-MADQN and an ε\s+floor of ([\d.]+) for MADQN"
+def unshielded_planner(density: str, budget: PlannerBudget) -> dict[str, dict]:
+    """The planner's episodes on the default scene's unshielded twin at `budget` (results/ceiling.json), by scene."""
+    key = ceiling.scene_key(density, scenes.unshielded(DEFAULT_ENV_CONFIG), budget)
+    return ceiling.read_ceiling(ROOT / ceiling.CACHE).get(key, {})
+
+
 def two_base_crashes() -> tuple[str, ...]:
-    """The unshielded planner at the two-base budget on the default scene's unshielded twin (results/ceiling.json):
-    crashes and scenes at middle and high density, scenes at low, the latest crash's step."""
-    cache, off = ceiling.read_ceiling(ROOT / ceiling.CACHE), scenes.unshielded(DEFAULT_ENV_CONFIG)
-    rows = {d: list(cache.get(ceiling.scene_key(d, off, PlannerBudget()), {}).values()) for d in scenes.DENSITIES}
+    """The unshielded planner at the two-base budget: crashes and scenes at middle and high density, scenes at low,
+    the latest crash's step."""
+    rows = {d: list(unshielded_planner(d, PlannerBudget()).values()) for d in scenes.DENSITIES}
     crashed = lambda d: sum(r["crashed"] for r in rows[d])  # noqa: E731
     assert crashed("low") == 0, "the docs say none at low density"
     last = max(r["steps"] for d in rows for r in rows[d] if r["crashed"])
@@ -144,16 +148,16 @@ def two_base_crashes() -> tuple[str, ...]:
 
 
 def scene_402() -> tuple[str, ...]:
-    """The unshielded planner on middle-density scenes 402-404 (results/ceiling.json): scene 402 at the two-base
-    budget (its crash's step and return) and at `unshielded_budget` (its steps and return), then 403 and 404 there
-    (both crash; the later crash's step)."""
-    cache, off = ceiling.read_ceiling(ROOT / ceiling.CACHE), scenes.unshielded(DEFAULT_ENV_CONFIG)
-    two, three = (cache[ceiling.scene_key("middle", off, b)] for b in (PlannerBudget(), ceiling.unshielded_budget()))
+    """The unshielded planner on middle-density scenes 402-404: scene 402 at the two-base budget (its crash's step
+    and return) and at `unshielded_budget` (its steps and return), then 403 and 404 there (both crash; the later
+    crash's step)."""
+    two, three = (unshielded_planner("middle", b) for b in (PlannerBudget(), ceiling.unshielded_budget()))
     assert two["402"]["crashed"] and not three["402"]["crashed"] and three["403"]["crashed"] and three["404"]["crashed"]
     return ("402", str(two["402"]["steps"]), f"{two['402']['return']:.1f}", str(three["402"]["steps"]),
             f"{three['402']['return']:.1f}", "403", "404", str(max(three[s]["steps"] for s in ("403", "404"))))
 
 
+CHOICE = r"σ0 ([\d.]+) for NoisyNet-MADQN and an ε\s+floor of ([\d.]+) for MADQN"
 DOC_FACTS = [  # (file, pattern with groups, today's value of the groups)
     ("platoon/ceiling.py", r"On middle-density\s+scene (\d+) the planner with the two bases rear-ends an HDV at step "
      r"(\d+) \(return ([-\d.]+)\); with SLOWER as a third it\s+drives the (\d+) steps \(\+([\d.]+)\)\. On "
