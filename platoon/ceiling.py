@@ -26,7 +26,7 @@ goal of the unshielded platoon is out of reach of these meta-actions, not only o
 
 The budget check: `PlannerBudget()`'s defaults are the budget, kept only if doubling its horizon changes the mean
 return on the screen's scenes (`evaluation.HELD_OUT_SEEDS`, the default scene) by less than `TOLERANCE` at every
-density.
+density; the unshielded twin's budget gets the same check on the twins of those scenes.
 """
 from __future__ import annotations
 
@@ -105,8 +105,11 @@ def play_ceiling(groups: list[tuple[str, dict, PlannerBudget, tuple]], path: str
 
 
 def check_groups(budget: PlannerBudget = PlannerBudget(), seeds=HELD_OUT_SEEDS) -> list[tuple]:
-    """The budget check's groups for `play_ceiling`: the budget and its double on the screen's scenes."""
-    return [(d, DEFAULT_ENV_CONFIG, b, tuple(seeds)) for d in DENSITIES for b in (budget, budget.doubled())]
+    """The budget check's groups for `play_ceiling`: the budget and its double on the screen's scenes, and the
+    unshielded twin's budget (`unshielded_budget`) and its double on their unshielded twins."""
+    pairs = [(DEFAULT_ENV_CONFIG, budget), (unshielded(DEFAULT_ENV_CONFIG), unshielded_budget(budget))]
+    return [(d, env_config, b, tuple(seeds)) for env_config, one in pairs for d in DENSITIES
+            for b in (one, one.doubled())]
 
 
 def unshielded_budget(budget: PlannerBudget = PlannerBudget()) -> PlannerBudget:
@@ -130,33 +133,38 @@ def row_groups(runs: list[Run], budget: PlannerBudget = PlannerBudget()) -> list
 
 
 def budget_check(cache: dict, budget: PlannerBudget = PlannerBudget(), seeds=HELD_OUT_SEEDS) -> list[dict]:
-    """Per density, the planner's mean return at `budget` and at twice its horizon on the scenes both have played
-    -> rows {"density", "scenes", "of", "mean", "doubled", "change", "passes"} (None values before any scene)."""
+    """Per density, with the safety layers on (at `budget`) and then unshielded (at `unshielded_budget`), the
+    planner's mean return at that budget and at twice its horizon on the scenes both have played -> rows {"layers":
+    "on" or "off", "density", "scenes", "of", "mean", "doubled", "change", "passes"} (None values before any scene)."""
     rows = []
-    for density in DENSITIES:
-        one, two = (cache.get(scene_key(density, DEFAULT_ENV_CONFIG, b), {}) for b in (budget, budget.doubled()))
-        both = [str(s) for s in seeds if str(s) in one and str(s) in two]
-        mean = float(np.mean([one[s]["return"] for s in both])) if both else None
-        doubled = float(np.mean([two[s]["return"] for s in both])) if both else None
-        change = doubled / mean - 1 if both else None
-        rows.append({"density": density, "scenes": len(both), "of": len(seeds), "mean": mean, "doubled": doubled,
-                     "change": change, "passes": None if change is None else abs(change) < TOLERANCE})
+    pairs = {"on": (DEFAULT_ENV_CONFIG, budget), "off": (unshielded(DEFAULT_ENV_CONFIG), unshielded_budget(budget))}
+    for layers, (env_config, one) in pairs.items():
+        for density in DENSITIES:
+            at, twice = (cache.get(scene_key(density, env_config, b), {}) for b in (one, one.doubled()))
+            both = [str(s) for s in seeds if str(s) in at and str(s) in twice]
+            mean = float(np.mean([at[s]["return"] for s in both])) if both else None
+            doubled = float(np.mean([twice[s]["return"] for s in both])) if both else None
+            change = doubled / mean - 1 if both else None
+            rows.append({"layers": layers, "density": density, "scenes": len(both), "of": len(seeds), "mean": mean,
+                         "doubled": doubled, "change": change,
+                         "passes": None if change is None else abs(change) < TOLERANCE})
     return rows
 
 
 def format_budget_check(rows: list[dict], budget: PlannerBudget = PlannerBudget(), seeds=HELD_OUT_SEEDS) -> str:
     """The budget check's rows (`budget_check`) as a captioned table."""
-    lines = [f"The planner's budget check: its mean return at its budget ({budget}) and at twice its horizon on the "
-             f"screen's scenes (env seeds {seeds[0]}-{seeds[-1]}, the default scene), on the scenes both have "
-             f"played; the budget is kept where the change is below {TOLERANCE:.0%}", "",
-             f"| density | scenes | horizon {budget.horizon} | horizon {budget.doubled().horizon} | change | "
-             f"below {TOLERANCE:.0%} |", "|---|---|---|---|---|---|"]
+    lines = [f"The planner's budget check: its mean return at its budget and at twice its horizon on the screen's "
+             f"scenes (env seeds {seeds[0]}-{seeds[-1]}, the default scene), with the safety layers on (at {budget}) "
+             f"and unshielded (at {unshielded_budget(budget)}), on the scenes both have played; a budget is kept "
+             f"where the change is below {TOLERANCE:.0%}", "",
+             f"| safety layers | density | scenes | horizon {budget.horizon} | horizon {budget.doubled().horizon} | "
+             f"change | below {TOLERANCE:.0%} |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["scenes"]:
-            lines.append(f"| {r['density']} | {r['scenes']} of {r['of']} | {r['mean']:.1f} | {r['doubled']:.1f} | "
-                         f"{r['change']:+.1%} | {'yes' if r['passes'] else 'no'} |")
+            lines.append(f"| {r['layers']} | {r['density']} | {r['scenes']} of {r['of']} | {r['mean']:.1f} | "
+                         f"{r['doubled']:.1f} | {r['change']:+.1%} | {'yes' if r['passes'] else 'no'} |")
         else:
-            lines.append(f"| {r['density']} | 0 of {r['of']} | | | | not checked yet |")
+            lines.append(f"| {r['layers']} | {r['density']} | 0 of {r['of']} | | | | not checked yet |")
     return "\n".join(lines)
 
 

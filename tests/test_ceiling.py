@@ -9,7 +9,7 @@ from platoon import ceiling
 from platoon.evaluation import play
 from platoon.planner import PlannerBudget, planner_policy
 from platoon.runs import RunFileError
-from platoon.scenes import DEFAULT_ENV_CONFIG
+from platoon.scenes import DEFAULT_ENV_CONFIG, unshielded
 
 SHORT = {**DEFAULT_ENV_CONFIG, "duration": 3}  # 3 decisions: a planner episode in about a second
 CHEAP = PlannerBudget(horizon=2)
@@ -75,21 +75,42 @@ def test_a_cached_row_has_every_field_a_summary_reads():
 
 
 def test_the_budget_check_by_hand():
-    """low: 100 -> 101 on the two scenes both have (the third is only at the budget): +1%, passes; middle: 50 -> 45,
-    -10%, fails; high: nothing played."""
-    budget = PlannerBudget()
+    """Layers on, low: 100 -> 101 on the two scenes both have (the third is only at the budget): +1%, passes;
+    middle: 50 -> 45, -10%, fails; high: nothing played. Unshielded, low: 80 -> 78 at the three-base budget, -2.5%,
+    fails; the two-base budget's unshielded episodes are not the check's."""
+    budget, off = PlannerBudget(), ceiling.unshielded_budget()
+    twin = unshielded(DEFAULT_ENV_CONFIG)
     cache = {**cached("low", {200: 90.0, 201: 110.0, 202: 0.0}), **cached("low", {200: 92.0, 201: 110.0},
                                                                         budget.doubled()),
-             **cached("middle", {200: 50.0}), **cached("middle", {200: 45.0}, budget.doubled())}
-    rows = {r["density"]: r for r in ceiling.budget_check(cache, budget)}
-    assert rows["low"]["scenes"] == 2 and rows["low"]["mean"] == 100.0 and rows["low"]["doubled"] == 101.0
-    assert rows["low"]["change"] == pytest.approx(0.01) and rows["low"]["passes"]
-    assert rows["middle"]["change"] == pytest.approx(-0.1) and rows["middle"]["passes"] is False
-    assert rows["high"]["scenes"] == 0 and rows["high"]["passes"] is None
+             **cached("middle", {200: 50.0}), **cached("middle", {200: 45.0}, budget.doubled()),
+             **cached("low", {200: 80.0}, off, twin), **cached("low", {200: 78.0}, off.doubled(), twin),
+             **cached("middle", {200: 1.0}, budget, twin), **cached("middle", {200: 9.0}, budget.doubled(), twin)}
+    rows = {(r["layers"], r["density"]): r for r in ceiling.budget_check(cache, budget)}
+    assert list(rows) == [(layers, d) for layers in ("on", "off") for d in ("low", "middle", "high")]
+    on = {d: rows[("on", d)] for d in ("low", "middle", "high")}
+    assert on["low"]["scenes"] == 2 and on["low"]["mean"] == 100.0 and on["low"]["doubled"] == 101.0
+    assert on["low"]["change"] == pytest.approx(0.01) and on["low"]["passes"]
+    assert on["middle"]["change"] == pytest.approx(-0.1) and on["middle"]["passes"] is False
+    assert on["high"]["scenes"] == 0 and on["high"]["passes"] is None
+    assert rows[("off", "low")]["change"] == pytest.approx(-0.025) and rows[("off", "low")]["passes"] is False
+    assert rows[("off", "middle")]["scenes"] == 0  # played at the layers-on budget: not the twin's check
     text = ceiling.format_budget_check(list(rows.values()), budget)
-    assert "| low | 2 of 20 | 100.0 | 101.0 | +1.0% | yes |" in text
-    assert "| middle | 1 of 20 | 50.0 | 45.0 | -10.0% | no |" in text
-    assert "| high | 0 of 20 |" in text and "below 2%" in text
+    assert "| on | low | 2 of 20 | 100.0 | 101.0 | +1.0% | yes |" in text
+    assert "| on | middle | 1 of 20 | 50.0 | 45.0 | -10.0% | no |" in text
+    assert "| on | high | 0 of 20 |" in text and "below 2%" in text
+    assert "| off | low | 1 of 20 | 80.0 | 78.0 | -2.5% | no |" in text and str(off) in text
+
+
+def test_the_check_plays_both_budgets_and_their_doubles():
+    """Oracle: the check's groups by hand, the layers on at the budget and at horizon 40, unshielded with SLOWER
+    as a third base at both, every density, the screen's scenes."""
+    twin, three = unshielded(DEFAULT_ENV_CONFIG), ("scripted", "FASTER", "SLOWER")
+    want = {(d, json.dumps(c, sort_keys=True), h, b) for c, b in ((DEFAULT_ENV_CONFIG, ("scripted", "FASTER")),
+                                                                  (twin, three))
+            for d in ("low", "middle", "high") for h in (20, 40)}
+    groups = ceiling.check_groups()
+    assert {(d, json.dumps(c, sort_keys=True), b.horizon, b.bases) for d, c, b, _ in groups} == want
+    assert len(groups) == 12 and all(seeds == tuple(range(200, 220)) for *_, seeds in groups)
 
 
 def evaluation(returns: dict) -> dict:
@@ -135,9 +156,9 @@ def test_a_crafted_cache_is_one_line_and_left_as_it_is(tmp_path, content):
 
 
 def test_the_command_plays_the_check_and_a_presets_rows(monkeypatch, tmp_path, capsys):
-    """`python -m platoon ceiling`: the budget check's 6 groups (3 densities x the budget and its double, on the
-    screen's scenes) and the preset's 6 (3 densities x shielded and unshielded, on its held-out scenes); --only
-    picks one half."""
+    """`python -m platoon ceiling`: the budget check's 12 groups (3 densities x the budget and its double, on the
+    screen's scenes and on their unshielded twins) and the preset's 6 (3 densities x shielded and unshielded, on
+    its held-out scenes); --only picks one half."""
     from platoon.__main__ import main
 
     seen = []
@@ -145,10 +166,11 @@ def test_the_command_plays_the_check_and_a_presets_rows(monkeypatch, tmp_path, c
     monkeypatch.setattr(ceiling, "CACHE", tmp_path / "ceiling.json")
     assert main(["ceiling", "--presets", "default"]) == 0
     groups = seen[0]
-    assert len(groups) == 12
-    check, rows = groups[:6], groups[6:]
+    assert len(groups) == 18
+    check, rows = groups[:12], groups[12:]
     h = PlannerBudget().horizon
-    assert {(d, b.horizon) for d, _, b, _ in check} == {(d, k) for d in ("low", "middle", "high") for k in (h, 2 * h)}
+    assert {(d, b.horizon, c.get("safety_supervisor")) for d, c, b, _ in check} == {
+        (d, k, on) for d in ("low", "middle", "high") for k in (h, 2 * h) for on in (True, False)}
     assert all(s == tuple(range(200, 220)) for *_, s in check)
     assert all(s == tuple(range(400, 450)) for *_, s in rows)  # the default's confirmation after the safety screen
     assert sorted(c.get("safety_supervisor", False) for _, c, _, _ in rows) == [False] * 3 + [True] * 3
@@ -156,11 +178,11 @@ def test_the_command_plays_the_check_and_a_presets_rows(monkeypatch, tmp_path, c
     assert {c.get("safety_supervisor"): b.bases for _, c, b, _ in rows} == {
         True: ("scripted", "FASTER"), False: ("scripted", "FASTER", "SLOWER")}
     assert "The planner's budget check" in capsys.readouterr().out
-    assert main(["ceiling", "--only", "check"]) == 0 and len(seen[1]) == 6
+    assert main(["ceiling", "--only", "check"]) == 0 and len(seen[1]) == 12
     # the paper's scene has no safety layer: it is its own unshielded twin, 3 groups
     assert main(["ceiling", "--only", "rows", "--presets", "paper"]) == 0 and len(seen[2]) == 3
     assert json.dumps(seen[2][0][1], sort_keys=True) != json.dumps(rows[0][1], sort_keys=True)
-    assert main(["ceiling"]) == 0 and len(seen[3]) == 6 + 6 + 3  # the two confirmations' reports
+    assert main(["ceiling"]) == 0 and len(seen[3]) == 12 + 6 + 3  # the two confirmations' reports
     # a confirmation's scenes before its runs exist: the preset's scene, other env seeds
     assert main(["ceiling", "--only", "rows", "--presets", "default", "--scenes", "400-402"]) == 0
     assert [g[:3] for g in seen[4]] == [g[:3] for g in rows] and all(s == (400, 401, 402) for *_, s in seen[4])

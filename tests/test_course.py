@@ -270,7 +270,7 @@ def test_what_the_results_page_says_of_the_budget_check_is_the_committed_cache()
     """docs/results.md quotes the planner's finished budget check (results/ceiling.json): every scene played, each
     density's change in mean return at twice the horizon, and that it passes. When the cache or the budget changes,
     fix that sentence."""
-    rows = ceiling.budget_check(ceiling.read_ceiling(ROOT / ceiling.CACHE))
+    rows = [r for r in ceiling.budget_check(ceiling.read_ceiling(ROOT / ceiling.CACHE)) if r["layers"] == "on"]
     text = " ".join((ROOT / "docs" / "results.md").read_text(encoding="utf-8").split())
     assert f"on all {rows[0]['of']} of the screen's scenes at each density" in text
     assert all(r["scenes"] == r["of"] and r["passes"] for r in rows), "the check is not complete and passing"
