@@ -26,7 +26,8 @@ goal of the unshielded platoon is out of reach of these meta-actions, not only o
 
 The budget check: `PlannerBudget()`'s defaults are the budget, kept only if doubling its horizon changes the mean
 return on the screen's scenes (`evaluation.HELD_OUT_SEEDS`, the default scene) by less than `TOLERANCE` at every
-density; the unshielded twin's budget gets the same check on the twins of those scenes.
+density, the change read relative to the mean's size, |mean at twice the horizon - mean| / |mean|; the unshielded
+twin's budget gets the same check on the twins of those scenes.
 """
 from __future__ import annotations
 
@@ -142,12 +143,14 @@ def budget_check(cache: dict, budget: PlannerBudget = PlannerBudget(), seeds=HEL
         for density in DENSITIES:
             at, twice = (cache.get(scene_key(density, env_config, b), {}) for b in (one, one.doubled()))
             both = [str(s) for s in seeds if str(s) in at and str(s) in twice]
-            mean = float(np.mean([at[s]["return"] for s in both])) if both else None
-            doubled = float(np.mean([twice[s]["return"] for s in both])) if both else None
-            change = doubled / mean - 1 if both else None
-            rows.append({"layers": layers, "density": density, "scenes": len(both), "of": len(seeds), "mean": mean,
-                         "doubled": doubled, "change": change,
-                         "passes": None if change is None else abs(change) < TOLERANCE})
+            row = {"layers": layers, "density": density, "scenes": len(both), "of": len(seeds), "mean": None,
+                   "doubled": None, "change": None, "passes": None}
+            if both:
+                mean, doubled = (float(np.mean([e[s]["return"] for s in both])) for e in (at, twice))
+                # relative to the mean's size: a negative mean (an unshielded twin's crashes) that rises reads +
+                change = (doubled - mean) / abs(mean) if mean else (np.inf if doubled else 0.0)
+                row.update(mean=mean, doubled=doubled, change=change, passes=abs(change) < TOLERANCE)
+            rows.append(row)
     return rows
 
 
@@ -156,7 +159,8 @@ def format_budget_check(rows: list[dict], budget: PlannerBudget = PlannerBudget(
     lines = [f"The planner's budget check: its mean return at its budget and at twice its horizon on the screen's "
              f"scenes (env seeds {seeds[0]}-{seeds[-1]}, the default scene), with the safety layers on (at {budget}) "
              f"and unshielded (at {unshielded_budget(budget)}), on the scenes both have played; a budget is kept "
-             f"where the change is below {TOLERANCE:.0%}", "",
+             f"where the change, (the mean at twice the horizon - the mean) / |the mean|, is below {TOLERANCE:.0%}",
+             "",
              f"| safety layers | density | scenes | horizon {budget.horizon} | horizon {budget.doubled().horizon} | "
              f"change | below {TOLERANCE:.0%} |", "|---|---|---|---|---|---|---|"]
     for r in rows:

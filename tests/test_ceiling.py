@@ -77,14 +77,16 @@ def test_a_cached_row_has_every_field_a_summary_reads():
 def test_the_budget_check_by_hand():
     """Layers on, low: 100 -> 101 on the two scenes both have (the third is only at the budget): +1%, passes;
     middle: 50 -> 45, -10%, fails; high: nothing played. Unshielded, low: 80 -> 78 at the three-base budget, -2.5%,
-    fails; the two-base budget's unshielded episodes are not the check's."""
+    fails; high: -20 -> -10, a rise of half the mean's size, +50%; the two-base budget's unshielded episodes are
+    not the check's."""
     budget, off = PlannerBudget(), ceiling.unshielded_budget()
     twin = unshielded(DEFAULT_ENV_CONFIG)
     cache = {**cached("low", {200: 90.0, 201: 110.0, 202: 0.0}), **cached("low", {200: 92.0, 201: 110.0},
                                                                         budget.doubled()),
              **cached("middle", {200: 50.0}), **cached("middle", {200: 45.0}, budget.doubled()),
              **cached("low", {200: 80.0}, off, twin), **cached("low", {200: 78.0}, off.doubled(), twin),
-             **cached("middle", {200: 1.0}, budget, twin), **cached("middle", {200: 9.0}, budget.doubled(), twin)}
+             **cached("middle", {200: 1.0}, budget, twin), **cached("middle", {200: 9.0}, budget.doubled(), twin),
+             **cached("high", {200: -20.0}, off, twin), **cached("high", {200: -10.0}, off.doubled(), twin)}
     rows = {(r["layers"], r["density"]): r for r in ceiling.budget_check(cache, budget)}
     assert list(rows) == [(layers, d) for layers in ("on", "off") for d in ("low", "middle", "high")]
     on = {d: rows[("on", d)] for d in ("low", "middle", "high")}
@@ -94,6 +96,7 @@ def test_the_budget_check_by_hand():
     assert on["high"]["scenes"] == 0 and on["high"]["passes"] is None
     assert rows[("off", "low")]["change"] == pytest.approx(-0.025) and rows[("off", "low")]["passes"] is False
     assert rows[("off", "middle")]["scenes"] == 0  # played at the layers-on budget: not the twin's check
+    assert rows[("off", "high")]["change"] == pytest.approx(0.5) and rows[("off", "high")]["passes"] is False
     text = ceiling.format_budget_check(list(rows.values()), budget)
     assert "| on | low | 2 of 20 | 100.0 | 101.0 | +1.0% | yes |" in text
     assert "| on | middle | 1 of 20 | 50.0 | 45.0 | -10.0% | no |" in text
