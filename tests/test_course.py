@@ -100,6 +100,18 @@ def planned_runs(preset: str) -> int:
     return len(compare.comparison(preset, out=ROOT / compare.default_out(preset)))
 
 
+def complete_cells(preset: str) -> tuple[str, str]:
+    """The densities whose every planned run has finished, and how many seeds each learner has there."""
+    runs = compare.comparison(preset, out=ROOT / compare.default_out(preset))
+    done = tables.finished(runs)
+    planned = {}
+    for run in runs:
+        planned.setdefault(run.config.density, set()).add(tables.learner(run))
+    whole = [d for d in scenes.DENSITIES if all(len(done.get((d, name), [])) == len(compare.SAFETY_CONFIRMATION_SEEDS)
+                                                 for name in planned.get(d, ()))]
+    return ", ".join(whole), str(len(compare.SAFETY_CONFIRMATION_SEEDS))
+
+
 @functools.lru_cache(maxsize=1)
 def safety() -> dict:
     """The committed safety screen, read (`safety_screen.screen`)."""
@@ -176,6 +188,8 @@ DOC_FACTS = [  # (file, pattern with groups, today's value of the groups)
      r"training seeds (\d+-\d+), fresh scenes (\d+-\d+)",
      lambda: (str(finished_runs("default")), str(planned_runs("default")), span(compare.SAFETY_CONFIRMATION_SEEDS),
               span(compare.SAFETY_CONFIRMATION_SCENES))),
+    ("docs/results.md", r"Its cells at (\w+(?:, \w+)*) density are complete \(NoisyNet-MADQN, MADQN and the noise-free\s+"
+     r"network, (\d+) seeds each", lambda: complete_cells("default")),
 ]
 
 
