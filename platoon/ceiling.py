@@ -105,12 +105,17 @@ def play_ceiling(groups: list[tuple[str, dict, PlannerBudget, tuple]], path: str
     return len(todo)
 
 
+def checked_budgets(budget: PlannerBudget = PlannerBudget()) -> dict[str, tuple[dict, PlannerBudget]]:
+    """What the budget check doubles, by safety layers: {"on": (the default scene, `budget`), "off": (its unshielded
+    twin, `unshielded_budget`)}."""
+    return {"on": (DEFAULT_ENV_CONFIG, budget), "off": (unshielded(DEFAULT_ENV_CONFIG), unshielded_budget(budget))}
+
+
 def check_groups(budget: PlannerBudget = PlannerBudget(), seeds=HELD_OUT_SEEDS) -> list[tuple]:
-    """The budget check's groups for `play_ceiling`: the budget and its double on the screen's scenes, and the
-    unshielded twin's budget (`unshielded_budget`) and its double on their unshielded twins."""
-    pairs = [(DEFAULT_ENV_CONFIG, budget), (unshielded(DEFAULT_ENV_CONFIG), unshielded_budget(budget))]
-    return [(d, env_config, b, tuple(seeds)) for env_config, one in pairs for d in DENSITIES
-            for b in (one, one.doubled())]
+    """The budget check's groups for `play_ceiling`: each of `checked_budgets` and its double on the screen's
+    scenes (the unshielded one on their unshielded twins)."""
+    return [(d, env_config, b, tuple(seeds)) for env_config, one in checked_budgets(budget).values()
+            for d in DENSITIES for b in (one, one.doubled())]
 
 
 def unshielded_budget(budget: PlannerBudget = PlannerBudget()) -> PlannerBudget:
@@ -138,8 +143,7 @@ def budget_check(cache: dict, budget: PlannerBudget = PlannerBudget(), seeds=HEL
     planner's mean return at that budget and at twice its horizon on the scenes both have played -> rows {"layers":
     "on" or "off", "density", "scenes", "of", "mean", "doubled", "change", "passes"} (None values before any scene)."""
     rows = []
-    pairs = {"on": (DEFAULT_ENV_CONFIG, budget), "off": (unshielded(DEFAULT_ENV_CONFIG), unshielded_budget(budget))}
-    for layers, (env_config, one) in pairs.items():
+    for layers, (env_config, one) in checked_budgets(budget).items():
         for density in DENSITIES:
             at, twice = (cache.get(scene_key(density, env_config, b), {}) for b in (one, one.doubled()))
             both = [str(s) for s in seeds if str(s) in at and str(s) in twice]

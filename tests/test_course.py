@@ -107,9 +107,9 @@ def complete_cells(preset: str) -> tuple[str, str]:
     planned = {}
     for run in runs:
         planned.setdefault(run.config.density, set()).add(tables.learner(run))
-    whole = [d for d in scenes.DENSITIES if all(len(done.get((d, name), [])) == len(compare.SAFETY_CONFIRMATION_SEEDS)
-                                                 for name in planned.get(d, ()))]
-    return ", ".join(whole), str(len(compare.SAFETY_CONFIRMATION_SEEDS))
+    seeds = len(compare.SAFETY_CONFIRMATION_SEEDS)
+    whole = [d for d in scenes.DENSITIES if all(len(done.get((d, name), [])) == seeds for name in planned.get(d, ()))]
+    return ", ".join(whole), str(seeds)
 
 
 @functools.lru_cache(maxsize=1)
@@ -188,8 +188,8 @@ DOC_FACTS = [  # (file, pattern with groups, today's value of the groups)
      r"training seeds (\d+-\d+), fresh scenes (\d+-\d+)",
      lambda: (str(finished_runs("default")), str(planned_runs("default")), span(compare.SAFETY_CONFIRMATION_SEEDS),
               span(compare.SAFETY_CONFIRMATION_SCENES))),
-    ("docs/results.md", r"Its cells at (\w+(?:, \w+)*) density are complete \(NoisyNet-MADQN, MADQN and the noise-free\s+"
-     r"network, (\d+) seeds each", lambda: complete_cells("default")),
+    ("docs/results.md", r"Its cells at (\w+(?:, \w+)*) density are complete \(NoisyNet-MADQN, MADQN and the "
+     r"noise-free\s+network, (\d+) seeds each", lambda: complete_cells("default")),
 ]
 
 
