@@ -109,7 +109,7 @@ def complete_cells(preset: str) -> tuple[str, str]:
         planned.setdefault(run.config.density, set()).add(tables.learner(run))
     seeds = len(compare.SAFETY_CONFIRMATION_SEEDS)
     whole = [d for d in scenes.DENSITIES if all(len(done.get((d, name), [])) == seeds for name in planned.get(d, ()))]
-    return ", ".join(whole), str(seeds)
+    return (" and ".join(whole) if len(whole) < 3 else f"{whole[0]}, {whole[1]} and {whole[2]}"), str(seeds)
 
 
 @functools.lru_cache(maxsize=1)
@@ -188,8 +188,8 @@ DOC_FACTS = [  # (file, pattern with groups, today's value of the groups)
      r"training seeds (\d+-\d+), fresh scenes (\d+-\d+)",
      lambda: (str(finished_runs("default")), str(planned_runs("default")), span(compare.SAFETY_CONFIRMATION_SEEDS),
               span(compare.SAFETY_CONFIRMATION_SCENES))),
-    ("docs/results.md", r"Its cells at (\w+(?:, \w+)*) density are complete \(NoisyNet-MADQN, MADQN and the "
-     r"noise-free\s+network, (\d+) seeds each", lambda: complete_cells("default")),
+    ("docs/results.md", r"Its cells at (\w+(?:(?:, | and )\w+)*) density are complete "
+     r"\(NoisyNet-MADQN, MADQN and the noise-free\s+network, (\d+) seeds each", lambda: complete_cells("default")),
 ]
 
 
