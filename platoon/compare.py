@@ -275,15 +275,17 @@ def progress_line(runs: list[Run]) -> str:
 
 
 def summary(result: dict, figures: str | os.PathLike) -> str:
-    """The report (`report`'s result) in a few lines: each cell's learned test and each held-out comparison, and
-    where the full report is."""
+    """The report (`report`'s result) in a few lines: each cell's learned test, one line per density with its
+    held-out comparisons, and where the full report is."""
     lines = [result["progress"].strip()] if result["progress"] else []
     for (density, algo), test in result["tests"].items():
         lines.append(f"  {density} / {ALGO_NAMES[algo]}: {test['did']} (return {test['learner']:.1f}, - best "
                      f"constant {format_interval(test['vs_constant'])})")
+    compared: dict[str, list[str]] = {}
     for row in (r for r in result["verdicts"] if r["score"] == "held-out evaluation return"):
         pair = " - ".join(ALGO_NAMES[a] for a in row["pair"])
-        lines.append(f"  {row['density']}, held out: {row['verdict']} ({pair} "
-                     f"{format_interval((row['diff'], *row['diff_ci']))})")
+        compared.setdefault(row["density"], []).append(
+            f"{pair} {format_interval((row['diff'], *row['diff_ci']))}: {row['verdict']}")
+    lines += [f"  {density}, held out: " + "; ".join(rows) for density, rows in compared.items()]
     return "\n".join(["Has each learner learned, and which is better held out (figures' verdict.md):", *lines,
                       f"The full report (Table 2, metrics, verdict, Fig. 4, Fig. 5) is in {Path(figures)}/"])

@@ -394,6 +394,23 @@ def test_a_report_drawn_mid_sweep_says_how_many_runs_it_reads(tiny):
     assert "Runs finished" not in (out / "whole" / "verdict.md").read_text() + compare.summary(whole, out / "whole")
 
 
+def test_the_summary_puts_a_densitys_held_out_comparisons_on_one_line():
+    """Three learners make two comparisons a density: the summary keeps them on one line, so the main job's
+    summary stays short (one line a cell, one a density); the training-return rows stay out of it."""
+    def row(density, pair, score, diff, verdict):
+        return {"density": density, "pair": pair, "score": score, "diff": diff, "diff_ci": (diff - 1, diff + 1),
+                "verdict": verdict}
+    held = "held-out evaluation return"
+    verdicts = [row("high", ("noisynet", "madqn"), held, 13.2, "NoisyNet-MADQN better"),
+                row("high", ("noisynet", "madqn"), "last-interval training return", 4.9, "no clear difference"),
+                row("high", ("noisynet", "noisefree"), held, 2.2, "no clear difference")]
+    text = compare.summary({"progress": "", "tests": {}, "verdicts": verdicts}, "figures")
+    assert text.splitlines()[1] == ("  high, held out: NoisyNet-MADQN - MADQN +13.2 [+12.2, +14.2]: NoisyNet-MADQN "
+                                    "better; NoisyNet-MADQN - noise-free (σ0 = 0) +2.2 [+1.2, +3.2]: no clear "
+                                    "difference")
+    assert len(text.splitlines()) == 3
+
+
 def test_report_refuses_without_finished_runs(tmp_path):
     runs = compare.comparison("default", ("low",), ("madqn",), [0], tmp_path / "r", TINY)
     with pytest.raises(ValueError, match="no finished runs"):

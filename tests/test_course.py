@@ -280,13 +280,15 @@ def test_what_the_results_page_says_of_the_goals_is_the_committed_report():
     assert all(": short by " in row[4] for row in rows if row[0].startswith("| low / "))
 
 
-def test_what_the_results_page_says_of_the_budget_check_is_the_committed_cache():
-    """docs/results.md quotes the planner's finished budget check (results/ceiling.json): every scene played, each
-    density's change in mean return at twice the horizon, and that it passes. When the cache or the budget changes,
-    fix that sentence."""
-    rows = [r for r in ceiling.budget_check(ceiling.read_ceiling(ROOT / ceiling.CACHE)) if r["layers"] == "on"]
+@pytest.mark.parametrize("layers, scenes_phrase", [("on", "of the screen's scenes"),
+                                                   ("off", "of the unshielded twins")])
+def test_what_the_results_page_says_of_the_budget_check_is_the_committed_cache(layers, scenes_phrase):
+    """docs/results.md quotes the planner's finished budget checks (results/ceiling.json), with the safety layers on
+    and off: every scene played, each density's change in mean return at twice the horizon, and that it passes.
+    When the cache or a budget changes, fix that sentence."""
+    rows = [r for r in ceiling.budget_check(ceiling.read_ceiling(ROOT / ceiling.CACHE)) if r["layers"] == layers]
     text = " ".join((ROOT / "docs" / "results.md").read_text(encoding="utf-8").split())
-    assert f"on all {rows[0]['of']} of the screen's scenes at each density" in text
+    assert f"on all {rows[0]['of']} {scenes_phrase} at each density" in text
     assert all(r["scenes"] == r["of"] and r["passes"] for r in rows), "the check is not complete and passing"
     low, middle, high = (f"{r['change']:+.1%}" for r in rows)
     assert (f"moved the mean return by {low} (low), {middle} (middle) and {high} (high), all below "
