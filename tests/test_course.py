@@ -100,6 +100,12 @@ def planned_runs(preset: str) -> int:
     return len(compare.comparison(preset, out=ROOT / compare.default_out(preset)))
 
 
+def complete_runs(preset: str) -> str:
+    """How many runs the preset's comparison plans, where every one has finished (the docs call it complete)."""
+    done, planned = finished_runs(preset), planned_runs(preset)
+    return str(planned) if done == planned else f"{done} of {planned} (not complete)"
+
+
 def complete_cells(preset: str) -> tuple[str, str]:
     """The densities whose every planned run has finished, and how many seeds each learner has there."""
     runs = compare.comparison(preset, out=ROOT / compare.default_out(preset))
@@ -182,12 +188,15 @@ DOC_FACTS = [  # (file, pattern with groups, today's value of the groups)
     ("docs/results.md", r"crashes unshielded in about (\d+)-(\d+)% of its episodes", safety_collisions),
     ("docs/results.md", r"led learner - best constant by under (\d+) points", safety_shield_margin),
     ("docs/results.md", r"σ0 = 0 against σ0 ([\d.]+) is ([-+\d.]+) per seed on average", safety_noise),
-    ("README.md", r"confirmation after the safety screen \((\d+) of (\d+) runs finished",
-     lambda: (str(finished_runs("default")), str(planned_runs("default")))),
-    ("docs/results.md", r"after the safety screen is under way\*\* \((\d+) of (\d+) runs finished: fresh\s+"
+    ("README.md", r"confirmation after the safety screen \(complete: (\d+) runs", lambda: complete_runs("default")),
+    ("docs/results.md", r"after the safety screen is complete\*\* \((\d+) runs: fresh\s+"
      r"training seeds (\d+-\d+), fresh scenes (\d+-\d+)",
-     lambda: (str(finished_runs("default")), str(planned_runs("default")), span(compare.SAFETY_CONFIRMATION_SEEDS),
+     lambda: (complete_runs("default"), span(compare.SAFETY_CONFIRMATION_SEEDS),
               span(compare.SAFETY_CONFIRMATION_SCENES))),
+    ("docs/results.md", r"(\d+) fresh training seeds \((\d+-\d+)\) per cell, held out on (\d+) fresh scenes "
+     r"\((\d+-\d+)\),", lambda: (str(len(compare.SAFETY_CONFIRMATION_SEEDS)), span(compare.SAFETY_CONFIRMATION_SEEDS),
+                                  str(len(compare.SAFETY_CONFIRMATION_SCENES)),
+                                  span(compare.SAFETY_CONFIRMATION_SCENES))),
     ("docs/results.md", r"Its cells at (\w+(?:(?:, | and )\w+)*) density are complete "
      r"\(NoisyNet-MADQN, MADQN and the noise-free\s+network, (\d+) seeds each", lambda: complete_cells("default")),
 ]
@@ -278,6 +287,66 @@ def test_what_the_results_page_says_of_the_goals_is_the_committed_report():
     assert len(rows) == 6, "the goals table has one row per density and learner"
     assert all(": short by " in row[2] for row in rows)
     assert all(": short by " in row[4] for row in rows if row[0].startswith("| low / "))
+
+
+def report_rows(path: Path, start: str, end: str) -> list[list[str]]:
+    """The (density / learner) rows of one table of a committed report, between its heading `start` and `end`."""
+    text = path.read_text(encoding="utf-8")
+    section = text[text.index(start):text.index(end)]
+    return [line.strip("| ").split(" | ") for line in section.splitlines() if re.match(r"\| (low|middle|high) / ", line)]
+
+
+def spread(values: list[float]) -> str:
+    """[0.20, 0.23, 0.22] -> "0.20-0.23"; one value alone when they agree to two places."""
+    low, high = f"{min(values):.2f}", f"{max(values):.2f}"
+    return low if low == high else f"{low}-{high}"
+
+
+def collision_spreads(verdict: Path) -> tuple[dict[str, str], dict[str, str]]:
+    """Per density, the spread over learners of the unshielded collision rate and of how far it is short of the goal
+    (the goals table of `verdict`)."""
+    rows = report_rows(verdict, "The goals", "What each part did")
+    rates, short = {}, {}
+    for row in rows:
+        density = row[0].split(" / ")[0]
+        rate, _, by = row[2].partition(": short by ")
+        rates.setdefault(density, []).append(float(rate))
+        short.setdefault(density, []).append(float(by))
+    return {d: spread(v) for d, v in rates.items()}, {d: spread(v) for d, v in short.items()}
+
+
+def test_what_the_results_page_says_of_the_confirmation_is_the_committed_report():
+    """docs/results.md's section on the default's confirmation after the safety screen: which densities learned, the
+    collision rates with the layers off and how far they are from the goal (against the first confirmation's),
+    Table 2's last-interval ratios and what a run cost, each against the committed report (its intervals are
+    checked by test_every_interval_the_docs_quote_is_in_a_committed_report). When the report changes, fix the text."""
+    text = " ".join((ROOT / "docs" / "results.md").read_text(encoding="utf-8").split())
+    assert finished_runs("default") == planned_runs("default"), "the section says the confirmation is complete"
+    learned = {}
+    for row in report_rows(ROOT / "figures" / "verdict.md", "Has each learner learned?", "The goals"):
+        learned.setdefault(row[0].split(" / ")[0], []).append(row[8] == "yes")
+    assert [d for d, v in learned.items() if all(v)] == ["low", "middle"] and not any(learned["high"])
+    assert "Every learner learned at low and middle density and none at high density" in text
+    assert "**Learned at low and middle density, not at high.**" in text
+    rates, short = collision_spreads(ROOT / "figures" / "verdict.md")
+    assert (f"the collision rate is {rates['low']} at low density, {rates['middle']} at middle and {rates['high']} at "
+            f"high, against a goal of at most 0.10: short by {short['low']}, {short['middle']} and {short['high']}") in text
+    percent = {d: "-".join(str(round(100 * float(x))) for x in v.split("-")) + "%" for d, v in rates.items()}
+    readme = " ".join((ROOT / "README.md").read_text(encoding="utf-8").split())
+    assert (f"the learners still crash in {percent['low']}, {percent['middle']} and {percent['high']} of the "
+            "episodes") in readme
+    before, _ = collision_spreads(ROOT / "figures" / "default-before-shield" / "verdict.md")
+    assert f"On the first confirmation it was {before['low']}, {before['middle']} and {before['high']}" in text
+    table2 = (ROOT / "figures" / "table2.md").read_text(encoding="utf-8")
+    ratios = re.findall(r"\| (?:low|middle|high) \| ([\d.]+) \| [\d.]+ \|", table2)[:3]  # training returns' ratios
+    assert f"the last-interval ratios are {ratios[0]}, {ratios[1]} and {ratios[2]}" in text
+    cost = {}
+    for folder in ("", "default-before-shield"):
+        metrics = (ROOT / "figures" / folder / "metrics.md").read_text(encoding="utf-8")
+        cost[folder] = re.search(r"\| all \| (\d+) \| \d+ \| (\d+) \| ([\d.]+) \|", metrics).groups()
+    runs, per_run, hours = cost[""]
+    assert f"{per_run} s of wall time a run ({hours} h summed over the {runs} runs" in text
+    assert f"against {cost['default-before-shield'][1]} s a run for the first confirmation" in text
 
 
 @pytest.mark.parametrize("layers, scenes_phrase", [("on", "of the screen's scenes"),
