@@ -275,20 +275,6 @@ def test_every_interval_the_docs_quote_is_in_a_committed_report(doc):
     assert not stale, f"{doc} quotes intervals no committed report holds:\n" + "\n".join(stale)
 
 
-def test_what_the_results_page_says_of_the_goals_is_the_committed_report():
-    """docs/results.md: on the default's first confirmation no cell meets the collision goal and none returns at
-    least its teacher at low density (figures/default-before-shield/verdict.md, "The goals"). When the report
-    changes, fix that sentence."""
-    text = " ".join((ROOT / "docs" / "results.md").read_text(encoding="utf-8").split())
-    assert "no cell meets the collision goal, and no cell returns at least its teacher at low density" in text
-    verdict = (ROOT / "figures" / "default-before-shield" / "verdict.md").read_text(encoding="utf-8")
-    section = verdict[verdict.index("The goals"):verdict.index("What each part did")]
-    rows = [line.split(" | ") for line in section.splitlines() if re.match(r"\| (low|middle|high) / ", line)]
-    assert len(rows) == 6, "the goals table has one row per density and learner"
-    assert all(": short by " in row[2] for row in rows)
-    assert all(": short by " in row[4] for row in rows if row[0].startswith("| low / "))
-
-
 def report_rows(path: Path, start: str, end: str) -> list[list[str]]:
     """The (density / learner) rows of one table of a committed report, between its heading `start` and `end`."""
     text = path.read_text(encoding="utf-8")
@@ -313,6 +299,18 @@ def collision_spreads(verdict: Path) -> tuple[dict[str, str], dict[str, str]]:
         rates.setdefault(density, []).append(float(rate))
         short.setdefault(density, []).append(float(by))
     return {d: spread(v) for d, v in rates.items()}, {d: spread(v) for d, v in short.items()}
+
+
+def test_what_the_results_page_says_of_the_goals_is_the_committed_report():
+    """docs/results.md: on the default's first confirmation no cell meets the collision goal and none returns at
+    least its teacher at low density (figures/default-before-shield/verdict.md, "The goals"). When the report
+    changes, fix that sentence."""
+    text = " ".join((ROOT / "docs" / "results.md").read_text(encoding="utf-8").split())
+    assert "no cell meets the collision goal, and no cell returns at least its teacher at low density" in text
+    rows = report_rows(ROOT / "figures" / "default-before-shield" / "verdict.md", "The goals", "What each part did")
+    assert len(rows) == 6, "the goals table has one row per density and learner"
+    assert all(": short by " in row[2] for row in rows)
+    assert all(": short by " in row[4] for row in rows if row[0].startswith("low / "))
 
 
 def test_what_the_results_page_says_of_the_confirmation_is_the_committed_report():
