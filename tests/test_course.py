@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from platoon import ceiling, compare, evaluation, tables
+from platoon import ceiling, compare, evaluation, goals, tables
 from platoon import safety_screen, scenes
 from platoon.madqn import TrainConfig
 from platoon.env import PlatoonOvertakingEnv
@@ -345,6 +345,68 @@ def test_what_the_results_page_says_of_the_confirmation_is_the_committed_report(
     runs, per_run, hours = cost[""]
     assert f"{per_run} s of wall time a run ({hours} h summed over the {runs} runs" in text
     assert f"against {cost['default-before-shield'][1]} s a run for the first confirmation" in text
+
+
+def ceiling_rows(verdict: Path) -> dict[str, dict]:
+    """The ceiling table of a committed report (`ceiling.format_ceiling`), by density: the planner's return and
+    collision rate with the layers on and unshielded, its scenes, the headroom over the best constant platoon and
+    the scripted one, and each learner's mean share of that headroom."""
+    text = verdict.read_text(encoding="utf-8")
+    section = text[text.index("The ceiling:"):]
+    rows = {}
+    for line in section.splitlines():
+        cells = line.strip("| ").split(" | ")
+        if cells[0] in scenes.DENSITIES and len(cells) == 8:
+            on, off = re.fullmatch(r"([\d.]+) \(([\d.]+)\)", cells[4]).groups()
+            best = re.fullmatch(r"([+-][\d.]+) \(constant:(\w+)\)", cells[5]).groups()
+            shares = dict(re.findall(r"(?:; )?([^;]+?) ([+-][\d.]+) \[", cells[7]))
+            rows[cells[0]] = {"scenes": cells[1], "planner": cells[2], "unshielded": cells[3].split(" (")[0],
+                              "collisions": on, "collisions_off": off, "above_best": best[0], "best": best[1],
+                              "above_scripted": cells[6], "shares": {k: float(v) for k, v in shares.items()}}
+    return rows
+
+
+def test_what_the_results_page_says_of_the_ceiling_is_the_committed_report():
+    """docs/results.md and the README quote the planner's rows on both confirmations' 50 scenes (figures/verdict.md
+    and figures/paper/verdict.md, "The ceiling"): its returns, collision rates and headroom, and how the learners'
+    shares read (their intervals are checked by test_every_interval_the_docs_quote_is_in_a_committed_report).
+    When the cache or the report changes, fix the text."""
+    text = " ".join((ROOT / "docs" / "results.md").read_text(encoding="utf-8").split())
+    readme = " ".join((ROOT / "README.md").read_text(encoding="utf-8").split())
+    rows = ceiling_rows(ROOT / "figures" / "verdict.md")
+    low, middle, high = (rows[d] for d in scenes.DENSITIES)
+    assert all(r["scenes"] == "50 of 50" and r["unshielded"] and r["collisions"] == "0.00" for r in rows.values())
+
+    def three(key):
+        return f"{low[key]}, {middle[key]} and {high[key]}"
+
+    assert (f"the planner returns {three('planner')} at low, middle and high density and never crashes: "
+            f"{three('above_best')} above the best constant platoon, and {three('above_scripted')} above the "
+            "scripted platoon") in text
+    assert (f"the planner (with every AV on SLOWER as a third base) returns {three('unshielded')} and crashes in "
+            f"{three('collisions_off')} of the scenes") in text
+    assert float(high["unshielded"]) > float(high["planner"]), "at high density it returns more without the layers"
+    assert all(0.7 < s < 0.9 for s in low["shares"].values()), "about four fifths of the headroom at low density"
+    assert all(0 < s < 0.5 for s in middle["shares"].values()), "less than half at middle"
+    assert all(s <= 0 for s in high["shares"].values()), "none at high"
+    assert f"finds {round(float(high['above_best']))} points above pressing one button there" in text
+    assert f"scenes finds {high['above_best']} above the best constant platoon at high density" in text
+    assert f"({three('above_best')} at low, middle and high density), NoisyNet-MADQN takes" in readme
+    bound = goals.Goals().collision_unshielded
+    assert float(low["collisions_off"]) <= bound < float(high["collisions_off"])
+    assert middle["collisions_off"] == f"{bound:.2f}", "at the bound at middle density"
+    assert (f"at low density it meets the collision goal unshielded ({low['collisions_off']}) and returns "
+            f"{low['above_scripted']} over the teacher") in text
+    assert (f"at middle density its collision rate unshielded is {middle['collisions_off']}, at the bound; at high "
+            f"density {high['collisions_off']}, above it") in text
+    paper = ceiling_rows(ROOT / "figures" / "paper" / "verdict.md")
+    assert all(r["scenes"] == "50 of 50" and r["best"] == "SLOWER" and r["unshielded"] == r["planner"]
+               and r["collisions"] == r["collisions_off"] == "0.00" for r in paper.values())
+    p_low, p_middle, p_high = (paper[d] for d in scenes.DENSITIES)
+    assert (f"the planner returns {p_low['planner']}, {p_middle['planner']} and {p_high['planner']} at low, middle "
+            f"and high density and never crashes, {p_low['above_best']}, {p_middle['above_best']} and "
+            f"{p_high['above_best']} above SLOWER") in text
+    assert p_middle["shares"]["MADQN"] > 1 and "MADQN above the planner" in text
 
 
 @pytest.mark.parametrize("layers, scenes_phrase", [("on", "of the screen's scenes"),
