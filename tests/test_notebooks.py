@@ -49,6 +49,13 @@ def test_stored_without_outputs(path):
     assert not dirty, f"{path.name}: code cells {dirty} have stored outputs; clear them before committing"
 
 
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_every_cell_has_an_id(path):
+    """nbformat 4.5 cells carry an id; without one nbformat warns now (MissingIDFieldWarning) and errors later."""
+    missing = [i for i, c in enumerate(json.loads(path.read_text())["cells"]) if not c.get("id")]
+    assert not missing, f"{path.name}: cells {missing} have no id; run nbformat.validator.normalize on it"
+
+
 # ----- "never redefines": normalised expression shapes -----------------------------------------------------------
 _ARITHMETIC = (ast.BinOp, ast.UnaryOp, ast.BoolOp, ast.Compare, ast.IfExp)
 _OPERATORS = (ast.operator, ast.unaryop, ast.boolop, ast.cmpop)
