@@ -409,6 +409,32 @@ def test_what_the_results_page_says_of_the_ceiling_is_the_committed_report():
     assert p_middle["shares"]["MADQN"] > 1 and "MADQN above the planner" in text
 
 
+def test_what_the_results_page_says_of_the_first_confirmations_ceiling_is_the_committed_report():
+    """docs/results.md quotes the planner's rows on the default's first confirmation, a record (scenes 300-349,
+    figures/default-before-shield/verdict.md, "The ceiling"), and the learners' shares there. When the cache or the
+    report changes, fix that bullet."""
+    text = " ".join((ROOT / "docs" / "results.md").read_text(encoding="utf-8").split())
+    rows = ceiling_rows(ROOT / "figures" / "default-before-shield" / "verdict.md")
+    low, middle, high = (rows[d] for d in scenes.DENSITIES)
+    assert all(r["scenes"] == "50 of 50" and r["best"] == "FASTER" and r["collisions"] == "0.00"
+               for r in rows.values())
+
+    def three(key):
+        return f"{low[key]}, {middle[key]} and {high[key]}"
+
+    assert (f"the planner returns {three('planner')} at low, middle and high density and never crashes, "
+            f"{three('above_best')} above FASTER and {three('above_scripted')} above the scripted platoon; "
+            f"unshielded it returns {three('unshielded')} and crashes in {three('collisions_off')} of the "
+            "scenes") in text
+    points = high["above_best"].lstrip("+")
+    assert f"finds {points} points above FASTER there, and both learners fall below FASTER" in text
+    assert all(s < 0 for s in high["shares"].values())
+    for density, row in rows.items():
+        for learner, share in row["shares"].items():
+            assert f"{share:+.2f} [" in text, f"{density} / {learner}'s share {share:+.2f} is not quoted"
+    assert "It has played all 50 scenes of the default's first confirmation too" in text
+
+
 @pytest.mark.parametrize("layers, scenes_phrase", [("on", "of the screen's scenes"),
                                                    ("off", "of the unshielded twins")])
 def test_what_the_results_page_says_of_the_budget_check_is_the_committed_cache(layers, scenes_phrase):
