@@ -366,6 +366,12 @@ def ceiling_rows(verdict: Path) -> dict[str, dict]:
     return rows
 
 
+def three(rows: dict[str, dict], key: str) -> str:
+    """`key` of the low, middle and high rows as the docs write them: "a, b and c"."""
+    low, middle, high = (rows[d][key] for d in scenes.DENSITIES)
+    return f"{low}, {middle} and {high}"
+
+
 def test_what_the_results_page_says_of_the_ceiling_is_the_committed_report():
     """docs/results.md and the README quote the planner's rows on both confirmations' 50 scenes (figures/verdict.md
     and figures/paper/verdict.md, "The ceiling"): its returns, collision rates and headroom, and how the learners'
@@ -377,21 +383,18 @@ def test_what_the_results_page_says_of_the_ceiling_is_the_committed_report():
     low, middle, high = (rows[d] for d in scenes.DENSITIES)
     assert all(r["scenes"] == "50 of 50" and r["unshielded"] and r["collisions"] == "0.00" for r in rows.values())
 
-    def three(key):
-        return f"{low[key]}, {middle[key]} and {high[key]}"
-
-    assert (f"the planner returns {three('planner')} at low, middle and high density and never crashes: "
-            f"{three('above_best')} above the best constant platoon, and {three('above_scripted')} above the "
-            "scripted platoon") in text
-    assert (f"the planner (with every AV on SLOWER as a third base) returns {three('unshielded')} and crashes in "
-            f"{three('collisions_off')} of the scenes") in text
+    assert (f"the planner returns {three(rows, 'planner')} at low, middle and high density and never crashes: "
+            f"{three(rows, 'above_best')} above the best constant platoon, and {three(rows, 'above_scripted')} "
+            "above the scripted platoon") in text
+    assert (f"the planner (with every AV on SLOWER as a third base) returns {three(rows, 'unshielded')} and "
+            f"crashes in {three(rows, 'collisions_off')} of the scenes") in text
     assert float(high["unshielded"]) > float(high["planner"]), "at high density it returns more without the layers"
     assert all(0.7 < s < 0.9 for s in low["shares"].values()), "about four fifths of the headroom at low density"
     assert all(0 < s < 0.5 for s in middle["shares"].values()), "less than half at middle"
     assert all(s <= 0 for s in high["shares"].values()), "none at high"
     assert f"finds {round(float(high['above_best']))} points above pressing one button there" in text
     assert f"scenes finds {high['above_best']} above the best constant platoon at high density" in text
-    assert f"({three('above_best')} at low, middle and high density), NoisyNet-MADQN takes" in readme
+    assert f"({three(rows, 'above_best')} at low, middle and high density), NoisyNet-MADQN takes" in readme
     bound = goals.Goals().collision_unshielded
     assert float(low["collisions_off"]) <= bound < float(high["collisions_off"])
     assert middle["collisions_off"] == f"{bound:.2f}", "at the bound at middle density"
@@ -419,13 +422,10 @@ def test_what_the_results_page_says_of_the_first_confirmations_ceiling_is_the_co
     assert all(r["scenes"] == "50 of 50" and r["best"] == "FASTER" and r["collisions"] == "0.00"
                for r in rows.values())
 
-    def three(key):
-        return f"{low[key]}, {middle[key]} and {high[key]}"
-
-    assert (f"the planner returns {three('planner')} at low, middle and high density and never crashes, "
-            f"{three('above_best')} above FASTER and {three('above_scripted')} above the scripted platoon; "
-            f"unshielded it returns {three('unshielded')} and crashes in {three('collisions_off')} of the "
-            "scenes") in text
+    assert (f"the planner returns {three(rows, 'planner')} at low, middle and high density and never crashes, "
+            f"{three(rows, 'above_best')} above FASTER and {three(rows, 'above_scripted')} above the scripted "
+            f"platoon; unshielded it returns {three(rows, 'unshielded')} and crashes in "
+            f"{three(rows, 'collisions_off')} of the scenes") in text
     points = high["above_best"].lstrip("+")
     assert f"finds {points} points above FASTER there, and both learners fall below FASTER" in text
     assert all(s < 0 for s in high["shares"].values())
@@ -433,6 +433,12 @@ def test_what_the_results_page_says_of_the_first_confirmations_ceiling_is_the_co
         for learner, share in row["shares"].items():
             assert f"{share:+.2f} [" in text, f"{density} / {learner}'s share {share:+.2f} is not quoted"
     assert "It has played all 50 scenes of the default's first confirmation too" in text
+    bound = goals.Goals().collision_unshielded
+    assert float(low["collisions_off"]) <= bound < float(middle["collisions_off"]) <= float(high["collisions_off"])
+    assert (f"The planner's column, on all 50 scenes: at low density it meets the collision goal unshielded "
+            f"({low['collisions_off']}) and returns {low['above_scripted']} over the teacher; at middle density "
+            f"({middle['collisions_off']}) and high ({high['collisions_off']}) it misses the collision goal "
+            "too") in text
 
 
 @pytest.mark.parametrize("layers, scenes_phrase", [("on", "of the screen's scenes"),
